@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Callable, NamedTuple
 
@@ -117,55 +118,31 @@ class GridSettings:
         return d
 
 
+#: jitted deflection / trace functions per lens (LRU): compiling one per grid cost ~0.1 s each
+_JITS: "OrderedDict[tuple, tuple]" = OrderedDict()
+_JIT_LIMIT = 16
+
+
+def _jitted(lens, z_source=None, cosmology=None):
+    """A jitted alpha(theta) of ``lens`` (``z_source`` None) or beta(theta) at ``z_source``, cached per lens."""
+    key = (id(lens), None if z_source is None else float(z_source), id(cosmology))
+    hit = _JITS.get(key)
+    if hit is not None and hit[0] is lens and hit[1] is cosmology:
+        _JITS.move_to_end(key)
+        return hit[2]
+    if z_source is None:
+        fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
+    else:
+        fn = jax.jit(lambda x, y: lens.source_positions(x, y, z_source, cosmology))
+    _JITS[key] = (lens, cosmology, fn)
+    while len(_JITS) > _JIT_LIMIT:
+        _JITS.popitem(last=False)
+    return fn
+
+
 def _shooter(lens, z_source: float, cosmology: Cosmology | None):
-    """A jitted beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out)."""
-
-    @jax.jit
-    def shoot(x, y):
-        return lens.source_positions(x, y, z_source, cosmology)
-
-    def run(x, y):
-        return _finite(*_chunked(shoot, x, y))
-
-    return run
-
-
-class _LatticeMemo:
-    """Deflections (D_LS/D_S = 1) of one single-plane lens on the global pixel lattice, memoised.
-
-    The lattice is anchored at the frame origin, so cells traced for one source are reused for every
-    other source behind the same lens (any redshift: beta = theta - eff alpha). Keys: coarse boxes and
-    (cell I, J) blocks of fine sub-rays for a given (pixel, cells-per-coarse m, supersample s).
-    """
-
-    def __init__(self, lens):
-        self.lens = lens
-        self.boxes: dict = {}
-        self.cells: dict = {}
-
-        @jax.jit
-        def alpha(x, y):
-            return lens.deflection_arcsec(x, y)
-
-        self._alpha = alpha
-
-    def alpha(self, x, y):
-        """Deflection at arbitrary points (arcsec), traced in fixed-size chunks."""
-        return _chunked(self._alpha, x, y)
-
-
-_MEMOS: dict = {}
-_MEMO_LIMIT = 4
-
-
-def _memo_for(lens) -> _LatticeMemo:
-    key = id(lens)
-    m = _MEMOS.get(key)
-    if m is None or m.lens is not lens:
-        if len(_MEMOS) >= _MEMO_LIMIT:
-            _MEMOS.pop(next(iter(_MEMOS)))
-        m = _MEMOS[key] = _LatticeMemo(lens)
-    return m
+    """beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out, arcsec)."""
+    return _Tracer(lens, z_source, cosmology).points
 
 
 def _chunked(fn, x, y):
@@ -181,69 +158,101 @@ def _chunked(fn, x, y):
         cy = np.zeros(chunk)
         cx[: stop - start] = x[start:stop]
         cy[: stop - start] = y[start:stop]
-        rx, ry = fn(jnp.asarray(cx), jnp.asarray(cy))
+        rx, ry = fn(cx, cy)
         ox[start:stop] = np.asarray(rx)[: stop - start]
         oy[start:stop] = np.asarray(ry)[: stop - start]
     return ox, oy
 
 
+def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) -> float:
+    """Compile the ray shooter of ``lens`` at ``z_source`` for every chunk shape :func:`_chunked` uses
+    (seconds taken; once per process and lens, or per redshift for multi-plane lenses)."""
+    t0 = time.perf_counter()
+    tr = _Tracer(lens, z_source, cosmology)
+    c = lens.footprint() if hasattr(lens, "footprint") and lens.footprint() is not None else None
+    x0 = 0.5 * (c[0] + c[1]) if c is not None else 0.0
+    y0 = 0.5 * (c[2] + c[3]) if c is not None else 0.0
+    small = 1024
+    while small <= _TRACE_CHUNK // 4:  # the shapes of _chunked: powers of two up to a quarter chunk, then a chunk
+        _chunked(tr._fn, np.full(small, x0), np.full(small, y0))
+        small *= 2
+    _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0))
+    return time.perf_counter() - t0
+
+
 class _Tracer:
-    """Source-plane positions for one (lens, z_source): direct, or via the lattice memo when exact."""
+    """Source-plane positions beta (arcsec) for one (lens, z_source).
+
+    Single-plane lenses (``linear_efficiency``): beta = theta - (D_LS/D_S) alpha(theta) with one compiled
+    alpha per lens, shared by every source redshift (lens/base.py); otherwise one compiled multi-plane
+    trace per (lens, z_source).
+    """
 
     def __init__(self, lens, z_source, cosmology):
         self.lens = lens
-        self.eff = None
+        self.z_source = float(z_source)
+        self.cosmology = cosmology
         lin = getattr(lens, "linear_efficiency", None)
-        if lin is not None:
-            self.eff = lin(z_source, cosmology)
-        self.memo = _memo_for(lens) if self.eff is not None else None
-        self._direct = _shooter(lens, z_source, cosmology)
+        self.eff = None if lin is None else float(lin(z_source, cosmology))
+        self._fn = _jitted(lens) if self.eff is not None else _jitted(lens, z_source, cosmology)
 
     def points(self, x, y):
-        """beta (arcsec) of arbitrary image-plane points."""
-        if self.memo is None:
-            return self._direct(x, y)
-        ax, ay = self.memo.alpha(x, y)
+        """beta (arcsec) of arbitrary image-plane points (flattened NumPy arrays)."""
+        if self.eff is None:
+            return _finite(*_chunked(self._fn, x, y))
         x = np.asarray(x, dtype=float).ravel()
         y = np.asarray(y, dtype=float).ravel()
+        ax, ay = _chunked(self._fn, x, y)
         return _finite(x - self.eff * ax, y - self.eff * ay)
 
-    def box(self, key, x, y):
-        """beta of a coarse lattice (x, y arrays) identified by ``key`` (memoised deflections)."""
-        if self.memo is None:
-            bx, by = self._direct(x, y)
-            return bx.reshape(np.shape(x)), by.reshape(np.shape(x))
-        hit = self.memo.boxes.get(key)
-        if hit is None:
-            hit = self.memo.alpha(x, y)
-            self.memo.boxes[key] = hit
-        ax, ay = hit
-        bx, by = _finite(np.ravel(x) - self.eff * ax, np.ravel(y) - self.eff * ay)
-        return bx.reshape(np.shape(x)), by.reshape(np.shape(x))
 
-    def cells(self, key, I, J, make_points):
-        """beta of the sub-rays of coarse cells (I, J): arrays (n_cells, rays_per_cell), memoised per cell."""
-        if self.memo is None:
-            x, y = make_points(I, J)
-            bx, by = self._direct(x, y)
-            return x, y, bx.reshape(len(I), -1), by.reshape(len(I), -1)
-        store = self.memo.cells.setdefault(key, {})
-        missing = [k for k, ij in enumerate(zip(I.tolist(), J.tolist())) if ij not in store]
-        if missing:
-            mi = np.asarray(missing)
-            x, y = make_points(I[mi], J[mi])
-            ax, ay = self.memo.alpha(x, y)
-            ax = ax.reshape(len(mi), -1)
-            ay = ay.reshape(len(mi), -1)
-            for r, k in enumerate(missing):
-                store[(int(I[k]), int(J[k]))] = (ax[r], ay[r])
-        x, y = make_points(I, J)
-        ax = np.stack([store[(int(i), int(j))][0] for i, j in zip(I, J)]) if len(I) else np.zeros((0, 1))
-        ay = np.stack([store[(int(i), int(j))][1] for i, j in zip(I, J)]) if len(I) else np.zeros((0, 1))
-        x = x.reshape(ax.shape)
-        y = y.reshape(ax.shape)
-        bx, by = _finite(x - self.eff * ax, y - self.eff * ay)
-        return x, y, bx, by
+#: coarse-lattice footprints per (lens, z, cosmology, cell, box) (LRU): shared by every pixel level of one
+#: source, so a source's levels trace the search box once
+_COARSE: "OrderedDict[tuple, tuple]" = OrderedDict()
+_COARSE_LIMIT = 8
+
+
+def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: int, Jmax: int) -> np.ndarray:
+    """Source-plane bounding boxes (4, nI, nJ: x min, x max, y min, y max; arcsec) of the coarse cells
+    I in [Imin, Imax), J in [Jmin, Jmax) of size ``cp``, from the mapped corners and centre of each cell.
+
+    Cell (I, J) spans x in [-(I + 1) cp, -I cp], y in [J cp, (J + 1) cp] (x grows East, I West). The
+    fine pixels assigned to it are offset from this by half a fine pixel; the selection is dilated by a
+    cell and grown until converged, so the bounding boxes need not be exact. The traced lattice is
+    cached (deflections of single-plane lenses, shared by every redshift; else source positions).
+    """
+    ex = -np.arange(Imin, Imax + 1) * cp
+    ey = np.arange(Jmin, Jmax + 1) * cp
+    EX, EY = np.meshgrid(ex, ey, indexing="ij")
+    CX = 0.5 * (EX[:-1, :-1] + EX[1:, 1:])
+    CY = 0.5 * (EY[:-1, :-1] + EY[1:, 1:])
+    x = np.concatenate([EX.ravel(), CX.ravel()])
+    y = np.concatenate([EY.ravel(), CY.ravel()])
+    box = (round(cp, 12), Imin, Imax, Jmin, Jmax)
+    if tracer.eff is not None:
+        key = (id(tracer.lens), "alpha") + box
+    else:
+        key = (id(tracer.lens), tracer.z_source, id(tracer.cosmology)) + box
+    hit = _COARSE.get(key)
+    if hit is not None and hit[0] is tracer.lens and hit[1] is tracer.cosmology:
+        _COARSE.move_to_end(key)
+        a, b = hit[2]
+    else:
+        a, b = _chunked(tracer._fn, x, y)
+        _COARSE[key] = (tracer.lens, tracer.cosmology, (a, b))
+        while len(_COARSE) > _COARSE_LIMIT:
+            _COARSE.popitem(last=False)
+    bx, by = (x - tracer.eff * a, y - tracer.eff * b) if tracer.eff is not None else (a, b)
+    bx, by = _finite(bx, by)
+    nc = EX.size
+    bxc, byc = bx[:nc].reshape(EX.shape), by[:nc].reshape(EX.shape)
+    bxm, bym = bx[nc:].reshape(CX.shape), by[nc:].reshape(CX.shape)
+    out = np.empty((4,) + CX.shape)
+    for k, (c, mid) in enumerate(((bxc, bxm), (byc, bym))):
+        st = (c[:-1, :-1], c[1:, :-1], c[:-1, 1:], c[1:, 1:], mid)
+        out[2 * k] = np.minimum.reduce(st)
+        out[2 * k + 1] = np.maximum.reduce(st)
+    return out
 
 
 def _finite(bx, by):
@@ -307,10 +316,10 @@ class SourcePlaneGrid:
     with ``rbx``, ``rby`` (n_ref, (s r)^2); those pixels use the refined values instead.
     """
 
-    bx: jax.Array
-    by: jax.Array
-    rbx: jax.Array
-    rby: jax.Array
+    bx: np.ndarray
+    by: np.ndarray
+    rbx: np.ndarray
+    rby: np.ndarray
     ref_rows: np.ndarray = field(metadata={"static": True})
     ij: np.ndarray = field(metadata={"static": True})
     pixel_arcsec: float = field(metadata={"static": True})
@@ -511,14 +520,20 @@ class RayTable:
         cx, cy = (float(v) for v in centre_arcsec)
         dx, dy, w = np.asarray(bx, float) - cx, np.asarray(by, float) - cy, np.asarray(w, float)
         d = np.hypot(dx, dy)
-        order = np.argsort(d, kind="stable")
+        # sorted by distance quantised to 2^16 shells (a linear-time radix sort, ~5x faster than sorting
+        # floats); a prefix cut at distance D keeps every ray of every shell starting within D, so every
+        # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535)
+        shell = float(d.max()) / 65535.0 if d.size and d.max() > 0 else 1.0
+        key = np.minimum(d / shell, 65535).astype(np.uint16)
+        order = np.argsort(key, kind="stable")
         self.n = int(d.size)
         self.size = int(_BUCKETS[np.searchsorted(_BUCKETS, self.n)])
-        pad = self.size - self.n
-        self.d = d[order]
-        self.dx = np.concatenate([dx[order], np.full(pad, 1e6)])   # padding: far away, weight 0
-        self.dy = np.concatenate([dy[order], np.full(pad, 1e6)])
-        self.w = np.concatenate([w[order], np.zeros(pad)])
+        self._shell = shell
+        self._key = key[order].astype(np.int32)  # sorted shell indices: a shell's inner edge is key * shell
+        self.dx, self.dy, self.w = (np.empty(self.size) for _ in range(3))
+        for src, dst, fill in ((dx, self.dx, 1e6), (dy, self.dy, 1e6), (w, self.w, 0.0)):
+            np.take(src, order, out=dst[: self.n])
+            dst[self.n:] = fill  # padding: far away, weight 0
         self.centre_arcsec = (cx, cy)
         self.radius_arcsec = float(radius_arcsec)
         self.tail_fraction = float(tail_fraction)
@@ -527,22 +542,33 @@ class RayTable:
     @classmethod
     def from_grid(cls, g: "SourcePlaneGrid") -> "RayTable":
         """The table of every ray of ``g`` with its quadrature weight."""
-        x, y, w = (np.asarray(a) for a in g.ray_table())
+        keep = g._normal_mask()
+        bx, by = np.asarray(g.bx), np.asarray(g.by)
+        rbx, rby = np.asarray(g.rbx), np.asarray(g.rby)
+        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
+        y = np.concatenate([by[keep].ravel(), rby.ravel()])
+        n0 = int(keep.sum()) * bx.shape[1]
+        w = np.full(x.size, g.pixel_arcsec**2 / bx.shape[1])
+        w[n0:] = g.pixel_arcsec**2 / max(rbx.shape[1], 1)
         return cls(x, y, w, g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction)
 
     def _arrays(self, size: int, precision: str):
         key = (size, precision)
         hit = self._device.get(key)
         if hit is None:
-            dt = jnp.float32 if precision == "float32" else jnp.float64
-            hit = tuple(jnp.asarray(a[:size], dtype=dt) for a in (self.dx, self.dy, self.w))
+            dt = np.float32 if precision == "float32" else np.float64
+            # device_put, not jnp.asarray: the latter compiles a staging function per new shape
+            hit = tuple(jax.device_put(np.ascontiguousarray(a[:size], dtype=dt)) for a in (self.dx, self.dy, self.w))
             self._device[key] = hit
         return hit
 
     def rays_within_tail(self, r_d_arcsec) -> np.ndarray:
         """Number of rays (the sorted prefix) within the tail radius of disks of scale ``r_d_arcsec`` [arcsec]."""
         x = hi_disk_radius_arcsec(1.0, self.tail_fraction)  # tail radius in units of r_d
-        return np.minimum(np.searchsorted(self.d, x * np.asarray(r_d_arcsec, float), side="right"), self.n)
+        r = x * np.asarray(r_d_arcsec, float) / self._shell
+        # every ray of a shell whose inner edge (key * shell) lies within the radius
+        k = np.minimum(np.floor(r), 65536.0).astype(np.int64)
+        return np.minimum(np.searchsorted(self._key, k, side="right"), self.n)
 
     def magnifications(self, params: dict, precision: str = "float32") -> np.ndarray:
         """mu of each draw (``params``: arrays of :data:`HI_DISK` parameters, positions in the grid's frame,
@@ -666,20 +692,9 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     if nI * nJ > 4e6:
         raise InputError(f"search region too large for coarse_pixel_arcsec={st.coarse_pixel_arcsec}: "
                          f"{nI} x {nJ} cells; reduce search_half_size_arcsec or raise coarse_pixel_arcsec")
-    # corner k of the x lattice sits at the West/East edge between fine pixels: x = -(k m - 1/2) p
-    kx = np.arange(Imin, Imax + 1)
-    ky = np.arange(Jmin, Jmax + 1)
-    ex = -(kx * m - 0.5) * p
-    ey = (ky * m - 0.5) * p
-    EX, EY = np.meshgrid(ex, ey, indexing="ij")
-    bxc, byc = tracer.box(("corners", p, m, Imin, Imax, Jmin, Jmax), EX, EY)
-    CX = 0.5 * (EX[:-1, :-1] + EX[1:, 1:])
-    CY = 0.5 * (EY[:-1, :-1] + EY[1:, 1:])
-    bxm, bym = tracer.box(("centres", p, m, Imin, Imax, Jmin, Jmax), CX, CY)
-    stackx = np.stack([bxc[:-1, :-1], bxc[1:, :-1], bxc[:-1, 1:], bxc[1:, 1:], bxm])
-    stacky = np.stack([byc[:-1, :-1], byc[1:, :-1], byc[:-1, 1:], byc[1:, 1:], bym])
-    dx = np.maximum.reduce([stackx.min(0) - xs, np.zeros_like(bxm), xs - stackx.max(0)])
-    dy = np.maximum.reduce([stacky.min(0) - ys, np.zeros_like(bym), ys - stacky.max(0)])
+    fx_lo, fx_hi, fy_lo, fy_hi = _coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
+    dx = np.maximum(np.maximum(fx_lo - xs, xs - fx_hi), 0.0)
+    dy = np.maximum(np.maximum(fy_lo - ys, ys - fy_hi), 0.0)
     sel = dx**2 + dy**2 < radius_arcsec**2
     if not sel.any():
         raise InputError(f"no image of the source at ({xs:.3f}, {ys:.3f}) arcsec (radius {radius_arcsec:.3f}) "
@@ -692,42 +707,32 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     sub_dx = (-OX * p).ravel()  # i grows West: x decreases
     sub_dy = (OY * p).ravel()
     r2max = radius_arcsec**2
-
     a_m = np.arange(m)
 
-    def pixel_indices(I, J):
-        fi = (I[:, None, None] * m + a_m[None, :, None]).repeat(m, axis=2).reshape(-1)
-        fj = (J[:, None, None] * m + a_m[None, None, :]).repeat(m, axis=1).reshape(-1)
-        return fi, fj
-
-    def cell_points(I, J):
-        fi, fj = pixel_indices(I, J)
-        return ((-fi * p)[:, None] + sub_dx[None, :]).ravel(), ((fj * p)[:, None] + sub_dy[None, :]).ravel()
-
     def trace_cells(cells_mask):
+        """(I, J) of the cells, their sub-rays' beta (n_cells, m m, s^2) and which land in the circle."""
         I, J = np.nonzero(cells_mask)
         I = I + Imin
         J = J + Jmin
-        fi, fj = pixel_indices(I, J)
-        _, _, rx, ry = tracer.cells(("cells", p, m, s), I, J, cell_points)
-        rx = rx.reshape(-1, s * s)
-        ry = ry.reshape(-1, s * s)
-        inside = ((rx - xs) ** 2 + (ry - ys) ** 2 < r2max)
-        return np.stack([fi, fj], axis=1), rx, ry, inside
+        fi = (I[:, None] * m + a_m[None, :])[:, :, None, None]          # (n, m, 1, 1)
+        fj = (J[:, None] * m + a_m[None, :])[:, None, :, None]          # (n, 1, m, 1)
+        x = (-fi * p + sub_dx).repeat(m, axis=2)                          # (n, m, m, s^2)
+        y = (fj * p + sub_dy).repeat(m, axis=1)
+        rx, ry = tracer.points(x, y)
+        rx = rx.reshape(I.size, m * m, s * s)
+        ry = ry.reshape(I.size, m * m, s * s)
+        return I, J, rx, ry, (rx - xs) ** 2 + (ry - ys) ** 2 < r2max
 
-    ij, rx, ry, inside = trace_cells(sel)
-    total_in = int(inside.sum())
+    parts = [trace_cells(sel)]
+    total_in = int(parts[0][4].sum())
     grown = 0
+    added = 0
     for grown in range(1, st.max_grow + 1):
         ring = ndimage.binary_dilation(sel, structure=np.ones((3, 3), bool)) & ~sel
         if not ring.any():
             break
-        ij2, rx2, ry2, in2 = trace_cells(ring)
-        added = int(in2.sum())
-        ij = np.concatenate([ij, ij2])
-        rx = np.concatenate([rx, rx2])
-        ry = np.concatenate([ry, ry2])
-        inside = np.concatenate([inside, in2])
+        parts.append(trace_cells(ring))
+        added = int(parts[-1][4].sum())
         sel = sel | ring
         total_in += added
         if added <= st.converge_tol * max(total_in, 1):
@@ -735,26 +740,31 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     else:
         raise InputError(f"image region did not converge after {st.max_grow} rings (last ring added {added} of "
                          f"{total_in} rays); increase search_half_size_arcsec or coarse_pixel_arcsec")
+    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) for k in range(5))
     if sel[0, :].any() or sel[-1, :].any() or sel[:, 0].any() or sel[:, -1].any():
-        edge_rays = 0
         # rays in the outer coarse ring are allowed only if none lands in the circle
-        ei = np.isin(ij[:, 0] // m, [Imin, Imax - 1]) | np.isin(ij[:, 1] // m, [Jmin, Jmax - 1])
-        edge_rays = int(inside[ei].sum())
-        if edge_rays:
+        edge = np.isin(I, [Imin, Imax - 1]) | np.isin(J, [Jmin, Jmax - 1])
+        if int(inside[edge].sum()):
             where = "the lens model's footprint" if fp is not None else f"the search box (half-size {H} arcsec)"
             raise InputError(f"images of the source reach the edge of {where}: enlarge "
                              f"GridSettings.search_half_size_arcsec or use a larger map")
 
-    keep = inside.any(axis=1)
-    ij, rx, ry = ij[keep], rx[keep], ry[keep]
+    keep = inside.any(axis=2)                                              # (n_cells, m m)
+    crit = None
+    if st.refine and st.refine_factor > 1 and keep.any():
+        crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).reshape(-1, m, m), (ry.mean(2) - ys).reshape(-1, m, m))
+        crit = crit.reshape(keep.shape)[keep]
+    fi = (I[:, None, None] * m + a_m[None, :, None]).repeat(m, axis=2).reshape(keep.shape)
+    fj = (J[:, None, None] * m + a_m[None, None, :]).repeat(m, axis=1).reshape(keep.shape)
+    ij = np.stack([fi[keep], fj[keep]], axis=1)
+    rx, ry = rx[keep], ry[keep]
 
     # adaptive refinement: critical-curve crossings and large source-plane footprints
     ref_rows = np.zeros(0, dtype=int)
     rbx = np.zeros((0, (s * st.refine_factor) ** 2))
     rby = np.zeros_like(rbx)
-    if st.refine and st.refine_factor > 1 and ij.shape[0]:
+    if crit is not None and ij.shape[0]:
         size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
-        crit = _crosses_critical(ij, rx.mean(1), ry.mean(1))
         rsize = st.refine_size_arcsec if st.refine_size_arcsec is not None else np.inf
         ref_rows = np.nonzero(crit | (size > rsize))[0]
         if ref_rows.size:
@@ -769,47 +779,72 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
             rby = qy.reshape(-1, sr * sr)
     info = {"n_coarse_cells": int(sel.sum()), "grow_rings": grown, "n_pixels": int(ij.shape[0]),
             "n_refined": int(ref_rows.size), "coarse_pixel_arcsec": cp}
-    return SourcePlaneGrid(bx=jnp.asarray(rx), by=jnp.asarray(ry), rbx=jnp.asarray(rbx), rby=jnp.asarray(rby),
+    # NumPy arrays (jnp functions take them as they are): converting data-dependent shapes to device arrays
+    # compiled a staging function per grid
+    return SourcePlaneGrid(bx=rx, by=ry, rbx=rbx, rby=rby,
                            ref_rows=ref_rows, ij=ij, pixel_arcsec=p, z_source=float(z_source),
                            centre_arcsec=(xs, ys), radius_arcsec=float(radius_arcsec), settings=st,
                            lens_name=getattr(lens, "name", type(lens).__name__), frame=getattr(lens, "frame", None),
                            info=info)
 
 
-def _crosses_critical(ij: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
     """True for pixels next to a critical curve: the lattice triangles of neighbouring pixel centres
     around them map to the source plane with different orientations (det A changes sign).
 
-    Uses only the rays already traced (one representative position per pixel); pixels without all
-    neighbours (the rim of the traced region, where no flux lands) are judged from those they have.
+    The traced pixels come in coarse cells: ``bx``, ``by`` (n_cells, m, m) hold one representative source
+    position per pixel of cell (I, J) (pixel (a, b) is fine pixel (I m + a, J m + b)). Neighbours across a
+    cell edge are looked up in the adjacent cells; pixels at the rim of the traced region (where no flux
+    lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans.
     """
-    i0, j0 = ij.min(0)
-    ni, nj = ij.max(0) - ij.min(0) + 1
-    BX = np.full((ni + 1, nj + 1), np.nan)
-    BY = np.full_like(BX, np.nan)
-    BX[ij[:, 0] - i0, ij[:, 1] - j0] = bx
-    BY[ij[:, 0] - i0, ij[:, 1] - j0] = by
+    n, m, _ = bx.shape
+    I0, J0 = int(I.min()) - 1, int(J.min()) - 1
+    look = np.full((int(I.max()) - I0 + 2, int(J.max()) - J0 + 2), -1)
+    look[I - I0, J - J0] = np.arange(n)
 
-    def orient(a, b, c):
-        return (BX[b] - BX[a]) * (BY[c] - BY[a]) - (BX[c] - BX[a]) * (BY[b] - BY[a])
+    def nb(di, dj):
+        k = look[I - I0 + di, J - J0 + dj]
+        return np.nonzero(k >= 0)[0], k[k >= 0]
 
-    s00 = (slice(0, ni), slice(0, nj))
-    s10 = (slice(1, ni + 1), slice(0, nj))
-    s01 = (slice(0, ni), slice(1, nj + 1))
-    s11 = (slice(1, ni + 1), slice(1, nj + 1))
+    def pad_after(A):  # (n, m + 1, m + 1): row m from cell I + 1, column m from cell J + 1
+        P = np.full((n, m + 1, m + 1), np.nan, dtype=np.float32)
+        P[:, :m, :m] = A
+        r, k = nb(1, 0)
+        P[r, m, :m] = A[k, 0, :]
+        r, k = nb(0, 1)
+        P[r, :m, m] = A[k, :, 0]
+        r, k = nb(1, 1)
+        P[r, m, m] = A[k, 0, 0]
+        return P
+
+    # float32 (positions are offsets from the source centre): only orientation signs are needed, and a sign
+    # can flip by rounding only where |det A| is ~1e-6 of a pixel's area, on the curve itself (flagged anyway)
+    X, Y = pad_after(bx), pad_after(by)
+    # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
+    # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
+    # xa(a, b+1) yb(a+1, b) - xb(a+1, b) ya(a, b+1)
+    xa, ya = X[:, 1:, :] - X[:, :-1, :], Y[:, 1:, :] - Y[:, :-1, :]     # (n, m, m + 1)
+    xb, yb = X[:, :, 1:] - X[:, :, :-1], Y[:, :, 1:] - Y[:, :, :-1]     # (n, m + 1, m)
     with np.errstate(invalid="ignore"):
-        t1 = np.sign(orient(s00, s10, s01))  # triangles of the square with lower-left pixel (i, j)
-        t2 = np.sign(orient(s11, s01, s10))
-    pos = np.zeros((ni + 1, nj + 1), dtype=bool)
-    neg = np.zeros_like(pos)
-    for t in (t1, t2):
-        for di in (0, 1):
-            for dj in (0, 1):
-                # every square touches its 4 corner pixels
-                pos[di:di + ni, dj:dj + nj] |= t > 0
-                neg[di:di + ni, dj:dj + nj] |= t < 0
-    mixed = pos & neg
-    return mixed[ij[:, 0] - i0, ij[:, 1] - j0]
+        t1 = xa[:, :, :m] * yb[:, :m, :] - xb[:, :m, :] * ya[:, :, :m]
+        t2 = xa[:, :, 1:] * yb[:, 1:, :] - xb[:, 1:, :] * ya[:, :, 1:]
+
+    def pad_before(S):  # (n, m + 1, m + 1): row 0 from cell I - 1, column 0 from cell J - 1
+        Q = np.zeros((n, m + 1, m + 1), dtype=bool)
+        Q[:, 1:, 1:] = S
+        r, k = nb(-1, 0)
+        Q[r, 0, 1:] = S[k, m - 1, :]
+        r, k = nb(0, -1)
+        Q[r, 1:, 0] = S[k, :, m - 1]
+        r, k = nb(-1, -1)
+        Q[r, 0, 0] = S[k, m - 1, m - 1]
+        return Q
+
+    out = []
+    for S in ((t1 > 0) | (t2 > 0), (t1 < 0) | (t2 < 0)):
+        Q = pad_before(S)  # every square touches its 4 corner pixels
+        out.append(Q[:, :-1, :-1] | Q[:, 1:, :-1] | Q[:, :-1, 1:] | Q[:, 1:, 1:])
+    return out[0] & out[1]
 
 
 # --------------------------------------------------------------------------------------------

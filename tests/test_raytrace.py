@@ -44,7 +44,7 @@ class KernelLens:
 
 @dataclass(frozen=True)
 class MemoKernelLens(KernelLens):
-    """The same lens, declaring the single-plane identity so the tracer memoises its deflections."""
+    """The same lens, declaring the single-plane identity (one compiled deflection shared by every redshift)."""
 
     def linear_efficiency(self, z_source, cosmology=None):
         return self.efficiency
@@ -260,10 +260,11 @@ class MemoZLens(ZLens):
         return self.eff(z_source)
 
 
-def test_memoised_deflections_equal_direct_tracing():
-    # memo path: beta = theta - eff * alpha(theta) from lattice-cached alpha; must equal direct tracing,
-    # for one source and for a second source at another redshift that reuses the cached cells
-    from hilens_infer.raytrace import _memo_for
+def test_single_plane_deflections_equal_direct_tracing():
+    # single-plane path: beta = theta - eff * alpha(theta) with one compiled alpha per lens and the coarse
+    # search lattice's deflections cached; must equal direct multi-step tracing, for one source and for a
+    # second source at another redshift, which reuses the cached lattice (no new entry)
+    from hilens_infer import raytrace as R
 
     kernels = ((P.sie_deflection, dict(x0=0.0, y0=0.0, theta_e=12.0, q=0.75, phi_rad=0.4, s_arcsec=0.5)),)
     direct = ZLens(kernels)
@@ -275,14 +276,27 @@ def test_memoised_deflections_equal_direct_tracing():
     assert np.array_equal(g1.ij, g2.ij)
     assert np.allclose(np.asarray(g1.bx), np.asarray(g2.bx), atol=1e-12)
     assert float(g1.magnification(HI_DISK, p)) == pytest.approx(float(g2.magnification(HI_DISK, p)), rel=1e-12)
-    cells = _memo_for(memo).cells[("cells", st.pixel_arcsec, 5, 1)]
-    n_first = len(cells)
+    n_alpha = sum(1 for k in R._COARSE if k[0] == id(memo) and k[1] == "alpha")
+    assert n_alpha == 1
     h1 = build_source_plane_grid(direct, 1.2, (1.5, 0.0), 6.0, st)
     h2 = build_source_plane_grid(memo, 1.2, (1.5, 0.0), 6.0, st)
+    assert np.array_equal(h1.ij, h2.ij)
     assert np.allclose(np.asarray(h1.bx), np.asarray(h2.bx), atol=1e-12)
-    # the second source's region overlaps the first: fewer new cells than it uses
-    n_used = h2.info["n_coarse_cells"]
-    assert len(cells) - n_first < n_used
+    assert sum(1 for k in R._COARSE if k[0] == id(memo) and k[1] == "alpha") == n_alpha
+
+
+def test_critical_pixels_found_across_coarse_cells():
+    # SIS: the critical curve is the Einstein circle; every pixel whose centre lies within ~1 pixel of it
+    # must be flagged (and none far from it), whichever coarse cell its neighbours belong to
+    st = GridSettings(pixel_arcsec=0.2, search_half_size_arcsec=30, refine_factor=2)
+    g = build_source_plane_grid(SIS, 1.0, (0.0, 0.3), 2.0, st)
+    r = np.hypot(-g.ij[:, 0] * 0.2, g.ij[:, 1] * 0.2)
+    e = THETA_E
+    flagged = np.zeros(g.n_pixels, bool)
+    flagged[g.ref_rows] = True
+    near = np.abs(r - e) < 0.1  # within half a pixel: the lattice triangles around it straddle the curve
+    assert near.sum() > 100 and flagged[near].all()
+    assert not flagged[np.abs(r - e) > 0.45].any()
 
 
 @pytest.mark.slow
