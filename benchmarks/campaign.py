@@ -1,7 +1,7 @@
 """Benchmark: ray-traced HI draws per second per core, grid-building time per (source, lens model), and the
 projected wall time of a campaign of 400 sources x 1000 draws x 5 lens models on this machine.
 
-Run:  .venv/bin/python benchmarks/campaign.py [--n 1000] [--typical 3] [--cores N] [--bin-dex 0.5]
+Run:  .venv/bin/python benchmarks/campaign.py [--n 1000] [--typical 5] [--repeat 3] [--cores N] [--no-lenstool]
 
 What is measured (one process, JAX/XLA limited to one thread, as in a campaign's workers). Times are
 CPU seconds of this process (``time.process_time``): with one compute thread that is what a
@@ -15,6 +15,12 @@ printed too).
   free orientation; seeded): the Great Arc is the most magnified target (long arc, mu ~ 10-60), so
   it bounds the cost from above, and a catalogue of ~100 sources per cluster is mostly made of
   these mildly magnified ones.
+
+Lens models: the Lenstool model itself (300 dPIE in two planes, ~3.8 us per ray per core: timed once,
+``--no-lenstool`` skips it) and its main plane exported as HFF-style deflection maps (the format in which
+the HFF teams publish their models, so what a 5-team campaign reads). Deflection-map ensembles are run
+``--repeat`` times from scratch (grid, search-lattice and deflection caches cleared) and the median is
+reported: single runs on this shared 2-core VM scatter by up to 2x (memory first-touch, neighbours).
 
 Projection: wall = n_sources x n_models x (seconds per (source, model) ensemble) / cores, for the
 Great Arc cost (upper bound) and the typical-source cost; the target is 30 minutes. Lens-model
@@ -37,7 +43,7 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hilens_infer.raytrace import GridSettings  # noqa: E402
+from hilens_infer.raytrace import GridSettings, warm_up_tracer  # noqa: E402
 from hilens_infer.simulate import (SimulationConfig, chunk_plan, load_lens_cached, simulate_chunk,  # noqa: E402
                                    warm_up)
 from hilens_infer.sources import Source, load_source, shared_data_dir  # noqa: E402
@@ -45,8 +51,18 @@ from hilens_infer.sources import Source, load_source, shared_data_dir  # noqa: E
 TARGET_S = 30 * 60
 
 
-def run_one(src, spec, cfg, label, z_lens=None):
-    """Simulate one (source, lens model) ensemble (no files); return its timings."""
+def run_one(src, spec, cfg, label, z_lens=None, repeat: int = 1):
+    """Simulate one (source, lens model) ensemble (no files); return its timings (the run with the median
+    CPU time of ``repeat`` runs, every run from scratch: grid, search-lattice and deflection caches cleared)."""
+    if repeat > 1:
+        runs = sorted((run_one(src, spec, cfg, f"{label}-r{k}", z_lens) for k in range(repeat)),
+                      key=lambda t: t["cpu_s"])
+        return runs[len(runs) // 2]
+    from hilens_infer import raytrace as R
+    from hilens_infer import simulate as S
+
+    R._COARSE.clear()
+    S._ALPHA_CACHE.clear()
     lens = load_lens_cached(spec, z_lens)
     tim: dict = {}
     t0, c0 = time.perf_counter(), time.process_time()
@@ -78,9 +94,9 @@ def export_map(lens, out_dir: Path) -> str:
     return f"{x},{y}"
 
 
-def time_model(label, spec, z_lens, cfg, arc, n_typical, rows):
+def time_model(label, spec, z_lens, cfg, arc, n_typical, rows, repeat):
     """Time the Great Arc and ``n_typical`` catalogue-like sources behind one lens model (appends to rows)."""
-    tim = run_one(arc, spec, cfg, label + "-arc", z_lens)
+    tim = run_one(arc, spec, cfg, label + "-arc", z_lens, repeat)
     rows.append((label, "Great Arc (a370-great-arc)", tim))
     rng = np.random.default_rng(2024)
     for k in range(n_typical):
@@ -90,16 +106,17 @@ def time_model(label, spec, z_lens, cfg, arc, n_typical, rows):
         ra = 39.97134 + r * np.sin(phi) / 3600 / np.cos(np.radians(-1.58226))
         dec = -1.58226 + r * np.cos(phi) / 3600
         src = Source(name=f"typical{k}", z=z, ra_deg=float(ra), dec_deg=float(dec))
-        tim = run_one(src, spec, cfg, f"{label}-typ{k}", z_lens)
+        tim = run_one(src, spec, cfg, f"{label}-typ{k}", z_lens, repeat)
         rows.append((label, f"typical {k}: r = {r:.0f}\", z = {z:.2f}", tim))
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=1000, help="draws per (source, lens model) (default 1000)")
-    ap.add_argument("--typical", type=int, default=3, help="catalogue-like sources to time (default 3)")
+    ap.add_argument("--typical", type=int, default=5, help="catalogue-like sources to time (default 5)")
     ap.add_argument("--cores", type=int, default=os.cpu_count() or 1, help="cores of the projection")
-    ap.add_argument("--bin-dex", type=float, default=0.5, help="log M_HI bin width of the grids (default 0.5)")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="runs per deflection-map ensemble, each from scratch; the median is reported (default 3)")
     ap.add_argument("--sources", type=int, default=400)
     ap.add_argument("--models", type=int, default=5)
     ap.add_argument("--map-dir", default="/tmp/hilens-bench-maps",
@@ -113,32 +130,38 @@ def main(argv=None) -> int:
     t0 = time.process_time()
     lens = load_lens_cached(spec)
     t_load = time.process_time() - t0
-    cfg = SimulationConfig(n=args.n, chunk=250, prior="uniform:8,11", settings=GridSettings(), bin_dex=args.bin_dex)
+    cfg = SimulationConfig(n=args.n, chunk=250, prior="uniform:8,11", settings=GridSettings())
     arc = load_source("a370-great-arc")
     # warm-up (jit compilation of the tracer and of the draw evaluation): not part of the per-pair cost
+    # (a chunk of 250 draws compiles the draw functions at the campaign's chunk shape)
+    warm_cfg = SimulationConfig(n=250, chunk=250, prior="uniform:8,8.2", settings=GridSettings())
     t0 = time.process_time()
-    run_one(arc, spec, SimulationConfig(n=4, chunk=4, prior="uniform:8,8.2", settings=GridSettings()), "warm")
+    if not args.no_lenstool:
+        run_one(arc, spec, warm_cfg, "warm")
+        warm_up_tracer(lens, arc.z)
     t_warm = time.process_time() - t0
     t_compile = warm_up(1 << 22)
 
     print(f"machine: {os.cpu_count()} cores; projection for {args.cores} core(s), one single-threaded worker each")
     print(f"one-off per worker (cpu-s): load {t_load:.1f}, tracer warm-up {t_warm:.1f}, evaluator compilation "
           f"{t_compile:.1f}")
-    print(f"settings: default GridSettings(), bins of {args.bin_dex} dex, prior uniform:8,11, {args.n} draws, "
+    print(f"settings: default GridSettings(), one grid per pixel level, prior uniform:8,11, {args.n} draws, "
           f"chunks of 250")
     rows: list = []
     models = []
     if not args.no_lenstool:
-        time_model("lenstool", spec, None, cfg, arc, args.typical, rows)
+        time_model("lenstool", spec, None, cfg, arc, args.typical, rows, 1)
         models.append(("lenstool", f"Lenstool CATS v4 Abell 370 ({len(lens.potentials)} potentials, "
                                    f"{len(lens.planes)} planes): {spec}"))
     if not args.no_map:
         mdir = Path(args.map_dir)
         mdir.mkdir(parents=True, exist_ok=True)
         mspec = export_map(lens, mdir)
-        run_one(arc, mspec, SimulationConfig(n=4, chunk=4, prior="uniform:8,8.2", settings=GridSettings()),
-                "warm-map", 0.375)
-        time_model("map", mspec, 0.375, cfg, arc, args.typical, rows)
+        t0 = time.process_time()
+        run_one(arc, mspec, warm_cfg, "warm-map", 0.375)
+        warm_up_tracer(load_lens_cached(mspec, 0.375), arc.z)
+        print(f"one-off per worker (cpu-s): deflection-map tracer warm-up {time.process_time() - t0:.1f}")
+        time_model("map", mspec, 0.375, cfg, arc, args.typical, rows, args.repeat)
         models.append(("map", "HFF-style deflection maps (main plane of that model, 0.2\" pixels, 500\" field, "
                               "bilinear)"))
     print()

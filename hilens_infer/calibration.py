@@ -54,7 +54,7 @@ from .cosmology import HI_MASS_CONST, Cosmology, default_cosmology
 from .emulator import Emulator, EmulatorWarning, mixture_log_prob
 from .errors import InputError
 from .raytrace import GridSettings
-from .simulate import SimulationConfig, draw_parameters, load_lens_cached, magnify_draws
+from .simulate import SimulationConfig, draw_parameters, load_lens_cached, magnify_draws, source_q_min
 from .sources import Source, load_source
 
 __all__ = [
@@ -124,7 +124,7 @@ class ForwardModel:
     ``source``: a :class:`~hilens_infer.sources.Source` or SOURCE spec; ``lens_spec``: what
     :func:`hilens_infer.lens.registry.load_lens` accepts (the lens is loaded through the per-process
     cache of :mod:`hilens_infer.simulate`); ``config``: the :class:`SimulationConfig` of the source's
-    simulations (its ray-tracer ``settings``, ``bin_dex``, ``nuisance`` priors, ``position`` mode,
+    simulations (its ray-tracer ``settings``, ``nuisance`` priors, ``position`` mode,
     ``cosmology`` and mass ``prior``, which fixes the grids). With the same config and lens spec the
     source-plane grids are those of :func:`hilens_infer.simulate.simulate` (shared through its grid cache).
     """
@@ -174,8 +174,8 @@ class ForwardModel:
         d["log_mhi"] = x
         d.pop("log_mstar", None)
         res = magnify_draws(self.lens, self.source.z, self.centre, d, self.config.settings, self.cosmo,
-                            self.config.bin_dex, self.config.nuisance, cache_key=(self.lens_spec, self.z_lens, None),
-                            log_mhi_range=mp.support())
+                            self.config.nuisance, cache_key=(self.lens_spec, self.z_lens, None),
+                            log_mhi_range=mp.support(), q_min=source_q_min(self.source))
         d["mu"] = res["mu"]
         d["r_d_kpc"] = res["r_d_kpc"]
         d["flux_jyhz"] = self.flux_jyhz(x, res["mu"])

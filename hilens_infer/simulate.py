@@ -17,18 +17,20 @@ ran, in which process, or in which order. With the same seed every (source, lens
 the same nuisance draws (common random numbers: differences between lens models are not noise).
 
 Efficiency: the ray-traced grid (:func:`~hilens_infer.raytrace.build_source_plane_grid`) must contain
-the largest disk drawn and resolve the smallest (``GridSettings.for_disk``). Draws are binned in log10
-M_HI on a fixed lattice (``bin_dex`` wide, edges at multiples of it); each bin's r_d range comes from its
-mass range and the R_c prior's +-6 sigma range, and consecutive bins needing the same pixel share one
-grid (sized for the group's largest disk). Which grids exist depends on the configuration only (the
-prior's mass range, redshift, settings), never on the draws, so results do not depend on chunking
-history or caches. A draw outside its group's r_d range (R_c beyond 6 sigma, p ~ 2e-9) is traced on an
-extra grid made for it. A grid's rays become one flat table sorted by source-plane distance
-(:class:`~hilens_infer.raytrace.RayTable`): each draw sums only the rays within its own tail radius
-(:func:`~hilens_infer.raytrace.hi_disk_radius_arcsec`, < ``tail_fraction`` of its mass outside), with
-exactly the weights of :meth:`~hilens_infer.raytrace.SourcePlaneGrid.magnification`, one draw at a time
-in a jitted ``lax.map`` (on CPUs ~3.5x faster than vmapping the (draws, rays) block), in float32 with
-float64 block sums (|d mu| / mu ~ 1e-8, half the cost of float64). The image search
+the largest disk drawn and resolve the smallest (``GridSettings.for_disk``). Each draw is put on the
+coarsest pixel level that resolves it (:func:`pixel_levels`: level k has pixel ``pixel_arcsec / 2^k``;
+thin, nearly edge-on disks need finer levels), and each level has one grid, sized for the largest disk
+the configuration can put there: the prior's mass range with R_c within +-6 sigma and axis ratios down
+to :func:`source_q_min`. Which grids exist depends on the configuration only (the prior's mass range,
+redshift, orientation prior, settings), never on the draws, so results do not depend on chunking
+history or caches. A draw larger than its level's grid allows (R_c beyond 6 sigma, p ~ 2e-9, or an
+inclination beyond 4 sigma of a fixed orientation) is traced on an extra grid made for it. The levels
+of one source share one traced search lattice. A grid's rays become one flat table sorted by
+source-plane distance (:class:`~hilens_infer.raytrace.RayTable`): each draw sums only the rays within
+its own tail radius (:func:`~hilens_infer.raytrace.hi_disk_radius_arcsec`, < ``tail_fraction`` of its
+mass outside), with exactly the weights of :meth:`~hilens_infer.raytrace.SourcePlaneGrid.magnification`,
+one draw at a time in a jitted ``lax.map`` (on CPUs ~3.5x faster than vmapping the (draws, rays) block),
+in float32 with float64 block sums (|d mu| / mu ~ 1e-8, half the cost of float64). The image search
 box of a grid is centred on the source with half-size radius + max|alpha| (every image of a point at
 beta lies |alpha(theta)| from it).
 
@@ -61,14 +63,16 @@ from . import __version__
 from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, InputError
 from .hi.scaling import MADDOX2015, MaddoxRelation
-from .raytrace import (HI_DISK, GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec,
-                       warm_up)
+from .hi.disk import Q_MIN
+from .raytrace import (HI_DISK, GridSettings, RayTable, _shooter, build_source_plane_grid, hi_disk_params,
+                       hi_disk_radius_arcsec, warm_up)
 from .simset import DRAW_DIM, open_simsets, validate_simset
 from .sources import Source, load_source
 
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
     "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "magnify_draws",
+    "pixel_levels", "source_q_min",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",
@@ -81,8 +85,10 @@ LN_RC_MEAN = -0.1
 LN_RC_SD = 0.3
 #: log10 M_HI [Msun] range every draw is kept in (Normal and M*-based priors are truncated to it)
 LOG_MHI_LIMITS = (6.0, 12.0)
-#: sigma range of ln R_c a bin's grid is sized for (draws beyond get their own grid)
+#: sigma range of ln R_c a level's grid is sized for (draws beyond get their own grid)
 _RC_NSIGMA = 6.0
+#: sigma range of a fixed orientation's inclination scatter the level grids are sized for
+_INC_NSIGMA = 4.0
 #: grids kept per process (LRU), keyed by lens, redshift, centre, radius and settings (a task uses 3-6)
 _GRID_CACHE_SIZE = 8
 
@@ -240,7 +246,7 @@ class SimulationConfig:
     ``n`` draws in all (split evenly over MCMC realisations when ``realisations`` is set), ``chunk``
     draws per file, ``prior`` (a :class:`MassPrior` spec), ``seed``, ``realisations`` (number of
     lens-model MCMC realisations, spread evenly over the available samples; None: the given model),
-    ``settings`` (ray-tracer accuracy), ``bin_dex`` (log M_HI bin width for grids), ``nuisance``,
+    ``settings`` (ray-tracer accuracy), ``nuisance``,
     ``position`` (``Source.source_offsets`` mode), ``cosmology`` (default Planck 2015).
     """
 
@@ -250,7 +256,6 @@ class SimulationConfig:
     seed: int = 0
     realisations: int | None = None
     settings: GridSettings = field(default_factory=GridSettings)
-    bin_dex: float = 0.5
     nuisance: NuisancePriors = field(default_factory=NuisancePriors)
     position: str = "auto"
     cosmology: Cosmology | None = None
@@ -264,8 +269,6 @@ class SimulationConfig:
         if self.realisations is not None and (not isinstance(self.realisations, (int, np.integer))
                                               or self.realisations < 1):
             raise InputError(f"realisations must be a positive integer or None, got {self.realisations!r}")
-        if not (0.05 <= float(self.bin_dex) <= 10):
-            raise InputError(f"bin_dex must lie in [0.05, 10] dex, got {self.bin_dex!r}")
         if self.position not in ("auto", "images", "stored"):
             raise InputError(f"position must be auto, images or stored, got {self.position!r}")
 
@@ -443,14 +446,7 @@ def _alpha_max(lens, z, centre, reach, cosmo) -> float:
     g = np.arange(-reach, reach + 1e-9, 4.0)
     X, Y = np.meshgrid(centre[0] + g, centre[1] + g)
     x, y = X.ravel(), Y.ravel()
-    n, chunk = x.size, 16384  # fixed-size calls: one compiled shape whatever the box
-    bx, by = np.empty(n), np.empty(n)
-    for s0 in range(0, n, chunk):
-        px = np.full(chunk, x[s0]); py = np.full(chunk, y[s0])
-        m = min(chunk, n - s0)
-        px[:m], py[:m] = x[s0:s0 + m], y[s0:s0 + m]
-        rx, ry = lens.source_positions(jnp.asarray(px), jnp.asarray(py), float(z), cosmo)
-        bx[s0:s0 + m], by[s0:s0 + m] = np.asarray(rx)[:m], np.asarray(ry)[:m]
+    bx, by = _shooter(lens, float(z), cosmo)(x, y)
     a = np.hypot(x - bx, y - by)
     a = float(np.max(a[np.isfinite(a)])) if np.any(np.isfinite(a)) else 0.0
     _ALPHA_CACHE[key] = (lens, a)
@@ -464,8 +460,9 @@ def _search_settings(st: GridSettings, centre, radius: float, lens=None, z=None,
 
     Every image theta of a source point beta satisfies |theta - beta| = |alpha(theta)|, so the images of
     the disk lie within radius + max|alpha| of its centre: the box is centred on the source with that
-    half-size (max|alpha| sampled around it, +10 % + 10"); without a lens, the configured box is
-    enlarged to reach |centre| + 2 radius + 20".
+    half-size (max|alpha| sampled around it, +10 % + 10", rounded up to 50"), and its centre is rounded to
+    the coarse cell, so that the grids of one source share one traced search lattice; without a lens,
+    the configured box is enlarged to reach |centre| + 2 radius + 20".
     """
     if lens is not None:
         fp = lens.footprint() if hasattr(lens, "footprint") else None
@@ -473,9 +470,12 @@ def _search_settings(st: GridSettings, centre, radius: float, lens=None, z=None,
         if fp is not None:  # stay inside a map's footprint when sampling the deflection
             reach = min(reach, max(10.0, min(abs(centre[0] - fp[0]), abs(fp[1] - centre[0]),
                                              abs(centre[1] - fp[2]), abs(fp[3] - centre[1])) - 1.0))
-        a = _alpha_max(lens, z, centre, reach, cosmo)
-        half = float(math.ceil((radius + 1.1 * a + 10.0) / 10.0) * 10.0)
-        return dataclasses.replace(st, search_centre_arcsec=(round(float(centre[0]), 6), round(float(centre[1]), 6)),
+        a = _alpha_max(lens, z, (round(float(centre[0]), 3), round(float(centre[1]), 3)), 50.0 * math.ceil(reach / 50.0),
+                       cosmo)
+        half = float(math.ceil((radius + 1.1 * a + 10.0 + st.coarse_pixel_arcsec) / 50.0) * 50.0)
+        c = st.coarse_pixel_arcsec
+        return dataclasses.replace(st, search_centre_arcsec=(round(float(centre[0]) / c) * c,
+                                                             round(float(centre[1]) / c) * c),
                                    search_half_size_arcsec=half)
     need = max(abs(centre[0] - st.search_centre_arcsec[0]), abs(centre[1] - st.search_centre_arcsec[1])) \
         + 2.0 * radius + 20.0
@@ -495,12 +495,10 @@ class _GridSummary:
     settings: GridSettings
 
 
-def _grid(lens, z, centre, rd_min_arcsec, rd_max_arcsec, settings, cosmo, cache_key, timings, q_min=1.0):
-    """(grid summary, ray table) for disks with r_d in [rd_min, rd_max] arcsec and cos i >= q_min
-    (cached when ``cache_key`` is given)."""
+def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
+    """(grid summary, ray table) of the images of the circle (centre, ``radius``) [arcsec] traced with the
+    settings ``st`` (pixel already chosen; search box sized here), cached when ``cache_key`` is given."""
     ts, cs = time.perf_counter(), time.process_time()
-    st = settings.for_disk(rd_min_arcsec, q_min)
-    radius = hi_disk_radius_arcsec(rd_max_arcsec, st.tail_fraction)
     st = _search_settings(st, centre, radius, lens, z, cosmo)
     if timings is not None:  # sizing the search box (deflection sampled once per lens, z, box) counts as grid time
         timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - ts
@@ -533,53 +531,58 @@ def _grid(lens, z, centre, rd_min_arcsec, rd_max_arcsec, settings, cosmo, cache_
     return hit
 
 
-@dataclass(frozen=True)
-class _GridGroup:
-    bins: tuple
-    rd_lo: float   # arcsec
-    rd_hi: float   # arcsec
-    pixel: float
+def pixel_levels(r_d_arcsec, q, settings: GridSettings) -> np.ndarray:
+    """Per disk, how many times :meth:`GridSettings.for_disk` halves ``settings.pixel_arcsec`` for a disk of
+    scale length ``r_d_arcsec`` [arcsec] and axis ratio ``q`` = cos i (floored at hi.disk.Q_MIN): level k
+    has pixel ``pixel_arcsec / 2**k``."""
+    rd = np.asarray(r_d_arcsec, float)
+    qq = np.maximum(np.asarray(q, float), Q_MIN)
+    st = settings
+    k = np.zeros(np.broadcast(rd, qq).shape, dtype=int)
+    p = np.full(k.shape, float(st.pixel_arcsec))
+    for _ in range(80):
+        bad = np.zeros(k.shape, bool)
+        if st.min_pixels_per_rd > 0:
+            bad |= rd / p < st.min_pixels_per_rd
+        if st.min_pixels_per_thickness > 0:
+            bad |= qq * rd / p < st.min_pixels_per_thickness
+        if not bad.any():
+            break
+        p = np.where(bad, 0.5 * p, p)
+        k = k + bad
+    return k
 
 
-def _grid_groups(log_mhi_range, z, settings, cosmo, bin_dex, nuisance) -> dict:
-    """{bin: group}: consecutive log M_HI bins whose smallest disk needs the same pixel share one grid.
+def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
+    """Largest r_d [arcsec] a disk at pixel level ``k`` can have when r_d <= rd_hi and q >= q_lo.
 
-    Depends on the configuration only (mass range of the prior, redshift, settings), never on the draws.
+    A disk is at level k >= 1 when the pixel of level k - 1 fails a rule of :meth:`GridSettings.for_disk`:
+    r_d < min_pixels_per_rd p_(k-1) or q r_d < min_pixels_per_thickness p_(k-1); the bound is largest at q_lo.
     """
-    kpa = float(cosmo.kpc_per_arcsec(z))
-    lo, hi = log_mhi_range
-    b0 = int(math.floor(lo / bin_dex))
-    b1 = int(math.floor((hi - 1e-12) / bin_dex))
-    per = []
-    for b in range(b0, b1 + 1):
-        a, c = _rd_range_kpc(float(b * bin_dex), float((b + 1) * bin_dex), nuisance)
-        per.append((b, a / kpa, c / kpa, settings.for_disk(a / kpa).pixel_arcsec))
-    out: dict = {}
-    i = 0
-    while i < len(per):
-        j = i
-        while j + 1 < len(per) and per[j + 1][3] == per[i][3]:
-            j += 1
-        grp = _GridGroup(tuple(p[0] for p in per[i:j + 1]), min(p[1] for p in per[i:j + 1]),
-                         max(p[2] for p in per[i:j + 1]), per[i][3])
-        for p in per[i:j + 1]:
-            out[p[0]] = grp
-        i = j + 1
-    return out
+    if k == 0:
+        return rd_hi
+    p_prev = st.pixel_arcsec / 2.0 ** (k - 1)
+    t = max(st.min_pixels_per_rd * p_prev, st.min_pixels_per_thickness * p_prev / max(q_lo, Q_MIN))
+    return min(rd_hi, t)
 
 
 def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
-                  cosmology: Cosmology | None = None, bin_dex: float = 0.5, nuisance: NuisancePriors | None = None,
-                  cache_key=None, timings: dict | None = None, log_mhi_range=None) -> dict:
+                  cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None,
+                  cache_key=None, timings: dict | None = None, log_mhi_range=None,
+                  q_min: float | None = None) -> dict:
     """mu_HI and r_d for many draws of one source (centre: source-plane x, y arcsec in the lens frame).
 
-    ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Draws are binned in log M_HI
-    (``bin_dex``; ``log_mhi_range`` is the range the prior can produce, default that of the draws);
-    consecutive bins needing the same pixel share one grid, sized for the largest disk of the group and
-    resolving its smallest (``GridSettings.for_disk``), and each draw sums only the rays within its own
-    tail radius (:class:`~hilens_infer.raytrace.RayTable`). A draw outside its group's r_d range (R_c beyond 6 sigma) is traced
-    on an extra grid. Returns ``{"mu", "r_d_kpc", "grids"}`` (``grids``: one dict per grid used: bins,
-    pixel, radius, rays, draws). Raises if any magnification is not finite and > 0.
+    ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Each draw is traced at the coarsest
+    pixel level that resolves it (:func:`pixel_levels`, the rules of ``GridSettings.for_disk``), on one
+    grid per level. A level's grid is sized for the largest disk the prior can put on it: the r_d range
+    of ``log_mhi_range`` (the prior's support; default the draws' range) with R_c within +-6 sigma, and
+    axis ratios down to ``q_min`` (default hi.disk.Q_MIN, i.e. any inclination); so which grids exist
+    depends on the configuration, never on the draws, and results do not depend on chunking history or
+    caches. Each draw sums only the rays within its own tail radius
+    (:class:`~hilens_infer.raytrace.RayTable`); draws larger than their level's grid allows (R_c beyond
+    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. Returns ``{"mu", "r_d_kpc",
+    "grids"}`` (``grids``: one dict per grid used: level, pixel, radius, rays, draws). Raises if any
+    magnification is not finite and > 0.
     """
     st = settings or GridSettings()
     cosmo = cosmology or default_cosmology()
@@ -595,50 +598,36 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     kpa = float(cosmo.kpc_per_arcsec(z))
     n = rd.size
     lm = np.asarray(draws["log_mhi"], float)
-    rng = log_mhi_range or (float(lm.min()), float(lm.max()) + 1e-9)
-    groups = _grid_groups(rng, z, st, cosmo, bin_dex, nz)
-    bins = np.floor(lm / bin_dex).astype(int)
-    gid = np.full(n, -1)
-    glist = list(dict.fromkeys(groups.values()))
-    for i in range(n):
-        g = groups.get(int(bins[i]))
-        if g is not None and g.rd_lo * (1 - 1e-9) <= rd[i] <= g.rd_hi * (1 + 1e-9):
-            gid[i] = glist.index(g)
+    lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
+    rd_hi = _rd_range_kpc(float(lo), float(hi), nz)[1] / kpa
+    q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    q = np.maximum(np.abs(np.cos(p["inc_rad"])), Q_MIN)
+    level = pixel_levels(rd, q, st)
     mu = np.full(n, np.nan)
     info = []
     t0, c0 = time.perf_counter(), time.process_time()
     g_before = (timings or {}).get("grid_s", 0.0)
     gc_before = (timings or {}).get("grid_cpu_s", 0.0)
-    jobs = [(np.nonzero(gid == k)[0], g.rd_lo, g.rd_hi, "group", list(g.bins)) for k, g in enumerate(glist)]
-    over = np.nonzero(gid < 0)[0]
-    if over.size:  # outside the prior's groups (R_c beyond 6 sigma): one grid for exactly these draws
-        jobs.append((over, float(rd[over].min()), float(rd[over].max()), "overflow",
-                     sorted({int(b) for b in bins[over]})))
-    # thin (nearly edge-on) disks need finer pixels (GridSettings.min_pixels_per_thickness): split each
-    # job by axis-ratio class, cos i in [2^-(k+1), 2^-k); classes needing the same pixel share a grid
-    q_all = np.maximum(np.abs(np.cos(p["inc_rad"])), 1e-300)
-    split = []
-    for sel, a, c, what, bl in jobs:
-        if sel.size == 0:
-            continue
-        cls = np.minimum(np.floor(-np.log2(q_all[sel])).astype(int), 8)
-        by_pixel: dict = {}
-        for k in np.unique(cls):
-            qlo = 2.0 ** -(k + 1)
-            pix = st.for_disk(a, qlo).pixel_arcsec
-            ent = by_pixel.setdefault(pix, [np.zeros(0, int), 1.0])
-            ent[0] = np.concatenate([ent[0], sel[cls == k]])
-            ent[1] = min(ent[1], qlo)
-        for pix, (ss, qlo) in sorted(by_pixel.items(), reverse=True):
-            split.append((np.sort(ss), a, c, what, bl, qlo))
-    for sel, a, c, what, bl, qlo in split:
-        g, table = _grid(lens, z, centre, a, c, st, cosmo, cache_key if what == "group" else None, timings, qlo)
-        mu[sel] = table.magnifications({k: v[sel] for k, v in p.items()})
-        info.append({"bins": bl, "log_mhi_lo": bl[0] * bin_dex, "log_mhi_hi": (bl[-1] + 1) * bin_dex,
-                     "kind": what, "q_min": qlo, "pixel_arcsec": g.pixel_arcsec, "radius_arcsec": g.radius_arcsec,
-                     "n_pixels": g.n_pixels, "n_rays": g.n_rays, "n_draws": int(sel.size),
-                     "mean_rays_per_draw": float(np.mean(table.rays_within_tail(rd[sel]))),
-                     "search_half_size_arcsec": g.settings.search_half_size_arcsec})
+    for k in np.unique(level):
+        sel = np.nonzero(level == k)[0]
+        p_k = st.pixel_arcsec / 2.0 ** int(k)
+        st_k = st if k == 0 else dataclasses.replace(st, pixel_arcsec=p_k,
+                                                     coarse_pixel_arcsec=max(st.coarse_pixel_arcsec, p_k))
+        rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
+        jobs = [(sel[rd[sel] <= rd_max], rd_max, "level")]
+        over = sel[rd[sel] > rd_max]
+        if over.size:  # beyond what the prior puts on this level: a grid made for exactly these draws
+            jobs.append((over, float(rd[over].max()), "overflow"))
+        for ss, r_max, what in jobs:
+            if ss.size == 0:
+                continue
+            radius = hi_disk_radius_arcsec(r_max, st.tail_fraction)
+            g, table = _grid(lens, z, centre, radius, st_k, cosmo, cache_key if what == "level" else None, timings)
+            mu[ss] = table.magnifications({key: v[ss] for key, v in p.items()})
+            info.append({"level": int(k), "kind": what, "rd_max_arcsec": float(r_max), "pixel_arcsec": g.pixel_arcsec,
+                         "radius_arcsec": g.radius_arcsec, "n_pixels": g.n_pixels, "n_rays": g.n_rays,
+                         "n_draws": int(ss.size), "mean_rays_per_draw": float(np.mean(table.rays_within_tail(rd[ss]))),
+                         "search_half_size_arcsec": g.settings.search_half_size_arcsec})
     if timings is not None:
         total = time.perf_counter() - t0
         timings["mu_s"] = timings.get("mu_s", 0.0) + total - (timings.get("grid_s", 0.0) - g_before)
@@ -650,6 +639,15 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
         raise InputError(f"ray tracing gave mu = {mu[bad]!r} for draw {bad}: the disk left the traced region or "
                          f"the lens model is not finite there")
     return {"mu": mu, "r_d_kpc": rd * kpa, "grids": info}
+
+
+def source_q_min(source: Source | None) -> float:
+    """Smallest axis ratio cos i the inclination prior of ``source`` produces within 4 sigma (hi.disk.Q_MIN
+    for free orientations or when the range reaches edge-on); sizes the pixel-level grids."""
+    if source is None or source.inc_deg is None:
+        return Q_MIN
+    top = float(source.inc_deg) + _INC_NSIGMA * float(source.inc_sigma_deg)
+    return Q_MIN if top >= 90.0 else max(Q_MIN, math.cos(math.radians(top)))
 
 
 # ============================================================================================
@@ -664,7 +662,7 @@ def config_hash(source: Source, lens_spec: str, z_lens, config: SimulationConfig
     d = {"source": source.to_dict(), "lens": str(lens_spec).strip(), "z_lens": z_lens,
          "prior": config.mass_prior(source).attr(), "n": int(config.n), "chunk": int(config.chunk),
          "seed": int(config.seed), "realisations": list(realisations) if realisations else None,
-         "settings": config.settings.describe(), "bin_dex": float(config.bin_dex),
+         "settings": config.settings.describe(),
          "nuisance": dataclasses.asdict(config.nuisance), "position": config.position,
          "cosmology": config.cosmo.describe()}
     return hashlib.sha256(_json(d).encode()).hexdigest()[:16]
@@ -685,8 +683,9 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     key = jax.random.fold_in(jax.random.PRNGKey(int(config.seed)), int(spec.index))
     draws = draw_parameters(key, spec.size, prior, source, config.nuisance)
     centre = source.source_offsets(lens, cosmo, config.position)
-    res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.bin_dex, config.nuisance,
-                        cache_key=cache_key, timings=timings, log_mhi_range=prior.support())
+    res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
+                        cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
+                        q_min=source_q_min(source))
     flux = cosmo.hi_flux_jyhz(draws["log_mhi"], res["mu"], source.z)
     idx = np.arange(spec.start, spec.start + spec.size)
     data = {
@@ -718,7 +717,7 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
         "source_ra_deg": float(ra), "source_dec_deg": float(dec), "position_mode": config.position,
         "prior_json": _json(prior.describe()), "nuisance_json": _json(config.nuisance.describe(source)),
         "mhi_relation": _json(prior.relation.describe()),
-        "grid_settings": _json(config.settings.describe()), "bin_dex": float(config.bin_dex),
+        "grid_settings": _json(config.settings.describe()),
         "grids_json": _json(res["grids"]), "cosmology": _json(cosmo.describe()),
         "flux_relation": "S_HI [Jy Hz] = mu M_HI / (49.7 D_L^2) (METHOD.md)",
     }
@@ -1096,7 +1095,8 @@ def mu_versus_pa(source: Source, lens, log_mhi: float, pa_deg=None, inc_deg: flo
                        centre[0], centre[1], source.z, cosmo)
     p = {k: np.asarray(v, float) for k, v in p.items()}
     rd = float(p["r_d_arcsec"][0])
-    g, table = _grid(lens, source.z, centre, rd, rd, settings or GridSettings(), cosmo, None, None)
+    st = (settings or GridSettings()).for_disk(rd, abs(math.cos(math.radians(inc))))
+    g, table = _grid(lens, source.z, centre, hi_disk_radius_arcsec(rd, st.tail_fraction), st, cosmo, None, None)
     mu = table.magnifications(p)
     return {"pa_deg": pa, "mu": mu, "log_mhi": float(log_mhi), "inc_deg": inc, "r_c": float(r_c),
             "pixel_arcsec": g.pixel_arcsec, "n_rays": g.n_rays}

@@ -129,10 +129,14 @@ def test_simulation_set_contents_and_provenance():
     rd = np.asarray(solve_rd_kpc(ds["log_mhi"].values, ds["r_c"].values))
     assert np.allclose(ds["r_d_kpc"].values, rd, rtol=1e-9)
     grids = json.loads(a["grids_json"])
-    # 0.5-dex bins [8, 8.5) and [8.5, 9); a bin may be split further by axis-ratio class (thin disks
-    # need finer pixels), but every draw is traced on exactly one grid
-    assert sorted({b for g in grids for b in g["bins"]}) == [16, 17]
-    assert sum(g["n_draws"] for g in grids) == 6  # grids_json describes the last chunk (chunk = 6)
+    # one grid per pixel level the first chunk's draws need (chunk = 6; the attributes are the first chunk's):
+    # level k has pixel 0.4" / 2^k (FAST) and holds exactly the draws whose scale length and thickness need it
+    last = ds.isel(draw=slice(0, 6))
+    kpa = float(PLANCK15.kpc_per_arcsec(1.0))
+    lv = S.pixel_levels(last["r_d_kpc"].values / kpa, np.cos(np.radians(last["inc_deg"].values)), FAST)
+    assert sorted(g["level"] for g in grids) == sorted(set(lv.tolist()))
+    assert {g["level"]: g["n_draws"] for g in grids} == {int(k): int((lv == k).sum()) for k in set(lv.tolist())}
+    assert all(g["pixel_arcsec"] == pytest.approx(0.4 / 2 ** g["level"]) for g in grids)
     assert "Normal(80" in json.loads(a["nuisance_json"])["inc_deg"]
 
 

@@ -21,7 +21,6 @@ def _grid_args(p) -> None:
                              "automatically from the disk radius and the lens deflection)")
     g.add_argument("--pixel", type=float, default=None, help="image-plane pixel, arcsec (default 0.2)")
     g.add_argument("--supersample", type=int, default=None, help="sub-rays per pixel per axis (default 1)")
-    g.add_argument("--bin-dex", type=float, default=0.5, help="log M_HI bin width of the grids, dex (default 0.5)")
 
 
 def _ensemble_args(p) -> None:
@@ -114,7 +113,7 @@ def _config(args):
     if args.supersample is not None:
         kw["supersample"] = args.supersample
     return SimulationConfig(n=args.n, prior=args.prior, chunk=args.chunk, seed=args.seed,
-                            realisations=args.realisations, settings=GridSettings(**kw), bin_dex=args.bin_dex,
+                            realisations=args.realisations, settings=GridSettings(**kw),
                             position=args.position)
 
 
