@@ -93,23 +93,44 @@ class GridSettings:
         in_range("min_pixels_per_rd", self.min_pixels_per_rd, 0, None)
         in_range("min_pixels_per_thickness", self.min_pixels_per_thickness, 0, None)
 
+    def pixel_levels(self, r_d_arcsec, q=1.0) -> np.ndarray:
+        """How many times the pixel must be halved (level k: pixel ``pixel_arcsec / 2**k``) to resolve disks of
+        scale length ``r_d_arcsec`` [arcsec] and projected axis ratio ``q`` = cos i (floored at hi.disk.Q_MIN):
+        the smallest k with r_d / p >= min_pixels_per_rd and q r_d / p >= min_pixels_per_thickness.
+        Vectorised over r_d and q (int array of their broadcast shape)."""
+        from .hi.disk import Q_MIN
+
+        rd = np.asarray(r_d_arcsec, float)
+        qq = np.maximum(np.asarray(q, float), Q_MIN)
+        k = np.zeros(np.broadcast(rd, qq).shape, dtype=int)
+        p = np.full(k.shape, float(self.pixel_arcsec))
+        for _ in range(80):  # halving in floating point, exactly as the pixel of each level is formed
+            bad = np.zeros(k.shape, bool)
+            if self.min_pixels_per_rd > 0:
+                bad |= rd / p < self.min_pixels_per_rd
+            if self.min_pixels_per_thickness > 0:
+                bad |= qq * rd / p < self.min_pixels_per_thickness
+            if not bad.any():
+                break
+            p = np.where(bad, 0.5 * p, p)
+            k = k + bad
+        return k
+
+    def at_level(self, k: int) -> "GridSettings":
+        """These settings with the pixel halved ``k`` times (the coarse search cell at least one pixel)."""
+        if k == 0:
+            return self
+        p = self.pixel_arcsec / 2.0 ** int(k)
+        return dataclasses.replace(self, pixel_arcsec=p, coarse_pixel_arcsec=max(self.coarse_pixel_arcsec, p))
+
     def for_disk(self, r_d_min_arcsec: float, q_min: float = 1.0) -> "GridSettings":
-        """These settings with the pixel halved until it resolves the smallest disk.
+        """These settings with the pixel halved until it resolves the smallest disk (:meth:`pixel_levels`).
 
         ``r_d_min_arcsec``: smallest scale length (arcsec); ``q_min``: smallest projected axis ratio
         cos i of the disks (floored at hi.disk.Q_MIN). Requires r_d / p >= min_pixels_per_rd and
         q r_d / p >= min_pixels_per_thickness.
         """
-        from .hi.disk import Q_MIN
-
-        q = max(float(q_min), Q_MIN)
-        p = self.pixel_arcsec
-        while ((self.min_pixels_per_rd > 0 and r_d_min_arcsec / p < self.min_pixels_per_rd)
-               or (self.min_pixels_per_thickness > 0 and q * r_d_min_arcsec / p < self.min_pixels_per_thickness)):
-            p *= 0.5
-        if p == self.pixel_arcsec:
-            return self
-        return dataclasses.replace(self, pixel_arcsec=p, coarse_pixel_arcsec=max(self.coarse_pixel_arcsec, p))
+        return self.at_level(int(self.pixel_levels(r_d_min_arcsec, q_min)))
 
     def describe(self) -> dict:
         """Settings as a flat dict (for metadata and FITS headers)."""
@@ -141,7 +162,8 @@ def _jitted(lens, z_source=None, cosmology=None):
 
 
 def _shooter(lens, z_source: float, cosmology: Cosmology | None):
-    """beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out, arcsec)."""
+    """beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out, arcsec; the returned
+    function takes ``finite=False`` to return non-finite positions instead of raising)."""
     return _Tracer(lens, z_source, cosmology).points
 
 
@@ -169,9 +191,8 @@ def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) ->
     (seconds taken; once per process and lens, or per redshift for multi-plane lenses)."""
     t0 = time.perf_counter()
     tr = _Tracer(lens, z_source, cosmology)
-    c = lens.footprint() if hasattr(lens, "footprint") and lens.footprint() is not None else None
-    x0 = 0.5 * (c[0] + c[1]) if c is not None else 0.0
-    y0 = 0.5 * (c[2] + c[3]) if c is not None else 0.0
+    c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
+    x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
     small = 1024
     while small <= _TRACE_CHUNK // 4:  # the shapes of _chunked: powers of two up to a quarter chunk, then a chunk
         _chunked(tr._fn, np.full(small, x0), np.full(small, y0))
@@ -196,14 +217,17 @@ class _Tracer:
         self.eff = None if lin is None else float(lin(z_source, cosmology))
         self._fn = _jitted(lens) if self.eff is not None else _jitted(lens, z_source, cosmology)
 
-    def points(self, x, y):
-        """beta (arcsec) of arbitrary image-plane points (flattened NumPy arrays)."""
+    def points(self, x, y, finite: bool = True):
+        """beta (arcsec) of arbitrary image-plane points (flattened NumPy arrays); ``finite``: raise a named
+        error if any is not finite (else return them as they are)."""
         if self.eff is None:
-            return _finite(*_chunked(self._fn, x, y))
-        x = np.asarray(x, dtype=float).ravel()
-        y = np.asarray(y, dtype=float).ravel()
-        ax, ay = _chunked(self._fn, x, y)
-        return _finite(x - self.eff * ax, y - self.eff * ay)
+            bx, by = _chunked(self._fn, x, y)
+        else:
+            x = np.asarray(x, dtype=float).ravel()
+            y = np.asarray(y, dtype=float).ravel()
+            ax, ay = _chunked(self._fn, x, y)
+            bx, by = x - self.eff * ax, y - self.eff * ay
+        return _finite(bx, by) if finite else (bx, by)
 
 
 #: coarse-lattice footprints per (lens, z, cosmology, cell, box) (LRU): shared by every pixel level of one
@@ -365,18 +389,22 @@ class SourcePlaneGrid:
             v = v.at[jnp.asarray(self.ref_rows)].set(vr)
         return v
 
+    def ray_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y, weight) of every ray that enters mu, NumPy (arcsec, arcsec, arcsec^2): plain sub-rays weighted
+        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped)."""
+        keep = self._normal_mask()
+        bx, by, rbx, rby = (np.asarray(a) for a in (self.bx, self.by, self.rbx, self.rby))
+        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
+        y = np.concatenate([by[keep].ravel(), rby.ravel()])
+        w = np.full(x.size, self.pixel_arcsec**2 / bx.shape[1])
+        w[int(keep.sum()) * bx.shape[1]:] = self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        return x, y, w
+
     def ray_table(self):
-        """(x, y, weight) of every ray that enters mu: plain sub-rays weighted p^2/s^2, the sub-rays of
-        refined pixels p^2/(s r)^2 (their plain sub-rays dropped); cached (NumPy arrays)."""
+        """:meth:`ray_arrays` as device arrays, cached."""
         t = getattr(self, "_ray_table_cache", None)
         if t is None:
-            keep = self._normal_mask()
-            s2 = self.bx.shape[1]
-            xs = [np.asarray(self.bx)[keep].ravel(), np.asarray(self.rbx).ravel()]
-            ys = [np.asarray(self.by)[keep].ravel(), np.asarray(self.rby).ravel()]
-            ws = [np.full(xs[0].size, self.pixel_arcsec**2 / s2),
-                  np.full(xs[1].size, self.pixel_arcsec**2 / max(self.rbx.shape[1], 1))]
-            t = (jnp.asarray(np.concatenate(xs)), jnp.asarray(np.concatenate(ys)), jnp.asarray(np.concatenate(ws)))
+            t = tuple(jax.device_put(a) for a in self.ray_arrays())
             object.__setattr__(self, "_ray_table_cache", t)  # frozen dataclass: a private memo
         return t
 
@@ -450,7 +478,7 @@ class SourcePlaneGrid:
         x0, y0 = self.centre_arcsec
         xe = x0 + h - np.arange(n + 1) * c  # decreasing: West to the right
         ye = y0 - h + np.arange(n + 1) * c
-        bx, by, w = (np.asarray(a) for a in self.ray_table())
+        bx, by, w = self.ray_arrays()
         hist, _, _ = np.histogram2d(by, -bx, bins=[ye, -xe], weights=w)
         return hist / c**2, xe, ye
 
@@ -542,15 +570,7 @@ class RayTable:
     @classmethod
     def from_grid(cls, g: "SourcePlaneGrid") -> "RayTable":
         """The table of every ray of ``g`` with its quadrature weight."""
-        keep = g._normal_mask()
-        bx, by = np.asarray(g.bx), np.asarray(g.by)
-        rbx, rby = np.asarray(g.rbx), np.asarray(g.rby)
-        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
-        y = np.concatenate([by[keep].ravel(), rby.ravel()])
-        n0 = int(keep.sum()) * bx.shape[1]
-        w = np.full(x.size, g.pixel_arcsec**2 / bx.shape[1])
-        w[n0:] = g.pixel_arcsec**2 / max(rbx.shape[1], 1)
-        return cls(x, y, w, g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction)
+        return cls(*g.ray_arrays(), g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction)
 
     def _arrays(self, size: int, precision: str):
         key = (size, precision)
@@ -709,16 +729,19 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     r2max = radius_arcsec**2
     a_m = np.arange(m)
 
+    def pixel_indices(I, J):
+        """Fine-lattice indices (n_cells, m, m) of the pixels of coarse cells (I, J)."""
+        fi = np.broadcast_to((I[:, None] * m + a_m)[:, :, None], (I.size, m, m))
+        fj = np.broadcast_to((J[:, None] * m + a_m)[:, None, :], (J.size, m, m))
+        return fi, fj
+
     def trace_cells(cells_mask):
         """(I, J) of the cells, their sub-rays' beta (n_cells, m m, s^2) and which land in the circle."""
         I, J = np.nonzero(cells_mask)
         I = I + Imin
         J = J + Jmin
-        fi = (I[:, None] * m + a_m[None, :])[:, :, None, None]          # (n, m, 1, 1)
-        fj = (J[:, None] * m + a_m[None, :])[:, None, :, None]          # (n, 1, m, 1)
-        x = (-fi * p + sub_dx).repeat(m, axis=2)                          # (n, m, m, s^2)
-        y = (fj * p + sub_dy).repeat(m, axis=1)
-        rx, ry = tracer.points(x, y)
+        fi, fj = pixel_indices(I, J)
+        rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (n, m, m, s^2)
         rx = rx.reshape(I.size, m * m, s * s)
         ry = ry.reshape(I.size, m * m, s * s)
         return I, J, rx, ry, (rx - xs) ** 2 + (ry - ys) ** 2 < r2max
@@ -754,8 +777,7 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     if st.refine and st.refine_factor > 1 and keep.any():
         crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).reshape(-1, m, m), (ry.mean(2) - ys).reshape(-1, m, m))
         crit = crit.reshape(keep.shape)[keep]
-    fi = (I[:, None, None] * m + a_m[None, :, None]).repeat(m, axis=2).reshape(keep.shape)
-    fj = (J[:, None, None] * m + a_m[None, None, :]).repeat(m, axis=1).reshape(keep.shape)
+    fi, fj = (f.reshape(keep.shape) for f in pixel_indices(I, J))
     ij = np.stack([fi[keep], fj[keep]], axis=1)
     rx, ry = rx[keep], ry[keep]
 

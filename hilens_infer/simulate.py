@@ -18,7 +18,7 @@ the same nuisance draws (common random numbers: differences between lens models 
 
 Efficiency: the ray-traced grid (:func:`~hilens_infer.raytrace.build_source_plane_grid`) must contain
 the largest disk drawn and resolve the smallest (``GridSettings.for_disk``). Each draw is put on the
-coarsest pixel level that resolves it (:func:`pixel_levels`: level k has pixel ``pixel_arcsec / 2^k``;
+coarsest pixel level that resolves it (``GridSettings.pixel_levels``: level k has pixel ``pixel_arcsec / 2^k``;
 thin, nearly edge-on disks need finer levels), and each level has one grid, sized for the largest disk
 the configuration can put there: the prior's mass range with R_c within +-6 sigma and axis ratios down
 to :func:`source_q_min`. Which grids exist depends on the configuration only (the prior's mass range,
@@ -72,7 +72,7 @@ from .sources import Source, load_source
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
     "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "magnify_draws",
-    "pixel_levels", "source_q_min",
+    "source_q_min",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",
@@ -446,7 +446,7 @@ def _alpha_max(lens, z, centre, reach, cosmo) -> float:
     g = np.arange(-reach, reach + 1e-9, 4.0)
     X, Y = np.meshgrid(centre[0] + g, centre[1] + g)
     x, y = X.ravel(), Y.ravel()
-    bx, by = _shooter(lens, float(z), cosmo)(x, y)
+    bx, by = _shooter(lens, float(z), cosmo)(x, y, finite=False)
     a = np.hypot(x - bx, y - by)
     a = float(np.max(a[np.isfinite(a)])) if np.any(np.isfinite(a)) else 0.0
     _ALPHA_CACHE[key] = (lens, a)
@@ -531,28 +531,6 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
     return hit
 
 
-def pixel_levels(r_d_arcsec, q, settings: GridSettings) -> np.ndarray:
-    """Per disk, how many times :meth:`GridSettings.for_disk` halves ``settings.pixel_arcsec`` for a disk of
-    scale length ``r_d_arcsec`` [arcsec] and axis ratio ``q`` = cos i (floored at hi.disk.Q_MIN): level k
-    has pixel ``pixel_arcsec / 2**k``."""
-    rd = np.asarray(r_d_arcsec, float)
-    qq = np.maximum(np.asarray(q, float), Q_MIN)
-    st = settings
-    k = np.zeros(np.broadcast(rd, qq).shape, dtype=int)
-    p = np.full(k.shape, float(st.pixel_arcsec))
-    for _ in range(80):
-        bad = np.zeros(k.shape, bool)
-        if st.min_pixels_per_rd > 0:
-            bad |= rd / p < st.min_pixels_per_rd
-        if st.min_pixels_per_thickness > 0:
-            bad |= qq * rd / p < st.min_pixels_per_thickness
-        if not bad.any():
-            break
-        p = np.where(bad, 0.5 * p, p)
-        k = k + bad
-    return k
-
-
 def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
     """Largest r_d [arcsec] a disk at pixel level ``k`` can have when r_d <= rd_hi and q >= q_lo.
 
@@ -573,7 +551,7 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     """mu_HI and r_d for many draws of one source (centre: source-plane x, y arcsec in the lens frame).
 
     ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Each draw is traced at the coarsest
-    pixel level that resolves it (:func:`pixel_levels`, the rules of ``GridSettings.for_disk``), on one
+    pixel level that resolves it (``GridSettings.pixel_levels``, the rules of ``for_disk``), on one
     grid per level. A level's grid is sized for the largest disk the prior can put on it: the r_d range
     of ``log_mhi_range`` (the prior's support; default the draws' range) with R_c within +-6 sigma, and
     axis ratios down to ``q_min`` (default hi.disk.Q_MIN, i.e. any inclination); so which grids exist
@@ -601,8 +579,7 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
     rd_hi = _rd_range_kpc(float(lo), float(hi), nz)[1] / kpa
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
-    q = np.maximum(np.abs(np.cos(p["inc_rad"])), Q_MIN)
-    level = pixel_levels(rd, q, st)
+    level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
     mu = np.full(n, np.nan)
     info = []
     t0, c0 = time.perf_counter(), time.process_time()
@@ -610,9 +587,7 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     gc_before = (timings or {}).get("grid_cpu_s", 0.0)
     for k in np.unique(level):
         sel = np.nonzero(level == k)[0]
-        p_k = st.pixel_arcsec / 2.0 ** int(k)
-        st_k = st if k == 0 else dataclasses.replace(st, pixel_arcsec=p_k,
-                                                     coarse_pixel_arcsec=max(st.coarse_pixel_arcsec, p_k))
+        st_k = st.at_level(int(k))
         rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
         jobs = [(sel[rd[sel] <= rd_max], rd_max, "level")]
         over = sel[rd[sel] > rd_max]

@@ -133,7 +133,7 @@ def test_simulation_set_contents_and_provenance():
     # level k has pixel 0.4" / 2^k (FAST) and holds exactly the draws whose scale length and thickness need it
     last = ds.isel(draw=slice(0, 6))
     kpa = float(PLANCK15.kpc_per_arcsec(1.0))
-    lv = S.pixel_levels(last["r_d_kpc"].values / kpa, np.cos(np.radians(last["inc_deg"].values)), FAST)
+    lv = FAST.pixel_levels(last["r_d_kpc"].values / kpa, np.cos(np.radians(last["inc_deg"].values)))
     assert sorted(g["level"] for g in grids) == sorted(set(lv.tolist()))
     assert {g["level"]: g["n_draws"] for g in grids} == {int(k): int((lv == k).sum()) for k in set(lv.tolist())}
     assert all(g["pixel_arcsec"] == pytest.approx(0.4 / 2 ** g["level"]) for g in grids)
