@@ -21,6 +21,9 @@ Lens models: the Lenstool model itself (300 dPIE in two planes, ~3.8 us per ray 
 the HFF teams publish their models, so what a 5-team campaign reads). Deflection-map ensembles are run
 ``--repeat`` times from scratch (grid, search-lattice and deflection caches cleared) and the median is
 reported: single runs on this shared 2-core VM scatter by up to 2x (memory first-touch, neighbours).
+The script re-executes itself with the campaign workers' malloc settings
+(``hilens_infer.campaign.WORKER_MALLOC_ENV``: freed memory is reused instead of being faulted in again;
+``--default-malloc`` keeps the process's own).
 
 Projection: wall = n_sources x n_models x (seconds per (source, model) ensemble) / cores, for the
 Great Arc cost (upper bound) and the typical-source cost; the target is 30 minutes. Lens-model
@@ -124,7 +127,14 @@ def main(argv=None) -> int:
     ap.add_argument("--no-map", action="store_true", help="skip the deflection-map model")
     ap.add_argument("--no-lenstool", action="store_true",
                     help="skip timing the Lenstool model itself (it is still loaded to export the maps)")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="keep this process's malloc settings instead of a campaign worker's")
     args = ap.parse_args(argv)
+    from hilens_infer.campaign import WORKER_ENV, WORKER_MALLOC_ENV
+
+    if not args.default_malloc and any(os.environ.get(k) != v for k, v in WORKER_MALLOC_ENV.items()):
+        # glibc reads them at start-up only: run again as a campaign worker is started (local_cluster)
+        os.execve(sys.executable, [sys.executable, *sys.argv], {**os.environ, **WORKER_ENV, **WORKER_MALLOC_ENV})
 
     spec = str(shared_data_dir() / "hff_lenstool/abell370/cats_v4/best.par")
     t0 = time.process_time()
@@ -142,7 +152,8 @@ def main(argv=None) -> int:
     t_warm = time.process_time() - t0
     t_compile = warm_up(1 << 22)
 
-    print(f"machine: {os.cpu_count()} cores; projection for {args.cores} core(s), one single-threaded worker each")
+    print(f"machine: {os.cpu_count()} cores; projection for {args.cores} core(s), one single-threaded worker each; "
+          f"malloc: {'process default' if args.default_malloc else WORKER_MALLOC_ENV}")
     print(f"one-off per worker (cpu-s): load {t_load:.1f}, tracer warm-up {t_warm:.1f}, evaluator compilation "
           f"{t_compile:.1f}")
     print(f"settings: default GridSettings(), one grid per pixel level, prior uniform:8,11, {args.n} draws, "

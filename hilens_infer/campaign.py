@@ -9,7 +9,8 @@ Each task simulates one (source, lens model[, realisation]) ensemble with
 * a failing task is reported with its source and lens model and does not stop the others.
 
 Schedulers: ``None`` / ``"local"`` starts a :class:`distributed.LocalCluster` (processes,
-``n_workers`` = CPU cores, one thread each, JAX/XLA limited to one thread per worker);
+``n_workers`` = CPU cores, one thread each, JAX/XLA limited to one thread per worker, freed memory
+kept by malloc for the next task: :func:`local_cluster`);
 ``"sync"`` runs the tasks one after the other in this process (debugging, tests); any other string
 is the address of a running Dask scheduler (``tcp://host:8786``). Lens models are loaded once per
 worker process and reused by its tasks (:func:`hilens_infer.simulate.load_lens_cached`).
@@ -30,12 +31,19 @@ from .simulate import (SimulationConfig, chunk_is_valid, chunk_path, chunk_plan,
 from .sources import Source, load_source
 
 __all__ = ["CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run_task", "task_is_done",
-           "run_campaign", "WORKER_ENV"]
+           "run_campaign", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV"]
 
 #: environment of LocalCluster workers: one compute thread each (n_workers = cores)
 WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
               "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "JAX_PLATFORMS": "cpu"}
+#: glibc malloc settings of LocalCluster workers, set before they are spawned (Dask's
+#: ``distributed.nanny.pre-spawn-environ``; Dask's own default trims freed memory at 64 KiB): large arrays
+#: come from the heap and freed memory is kept for the next task instead of being returned to the OS and
+#: faulted in again. A grid's arrays (tens of MB each) are otherwise mmap-ed afresh every time; measured on
+#: this VM, the Great Arc ensemble took 1.6-3.2 cpu-s in a row without this and 1.42-1.50 with it. A worker
+#: then keeps its peak memory (~1-2 GB for the largest ensembles).
+WORKER_MALLOC_ENV = {"MALLOC_MMAP_MAX_": "0", "MALLOC_TRIM_THRESHOLD_": str(1 << 40)}
 
 
 @dataclass(frozen=True)
@@ -230,14 +238,25 @@ def run_campaign(sources: Sequence, lens_specs: Sequence[str], config: Simulatio
     return CampaignReport(results, skipped, time.perf_counter() - t0)
 
 
+def local_cluster(n_workers: int | None = None):
+    """A :class:`distributed.LocalCluster` of campaign workers: ``n_workers`` processes (default: CPU cores) of
+    one thread each, with :data:`WORKER_ENV` and, set before they are spawned, :data:`WORKER_MALLOC_ENV`."""
+    import dask
+    from distributed import LocalCluster
+
+    n = int(n_workers or os.cpu_count() or 1)
+    pre = {**dask.config.get("distributed.nanny.pre-spawn-environ", {}), **WORKER_MALLOC_ENV}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": pre}):
+        return LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                            env=dict(WORKER_ENV))
+
+
 def _run_dask(todo, scheduler, n_workers, record, bar) -> None:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, as_completed
 
     cluster = None
     if scheduler in (None, "", "local"):
-        n = int(n_workers or os.cpu_count() or 1)
-        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                               env=dict(WORKER_ENV))
+        cluster = local_cluster(n_workers)
         client = Client(cluster)
     else:
         client = Client(scheduler)

@@ -534,10 +534,11 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
 def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
     """Largest r_d [arcsec] a disk at pixel level ``k`` can have when r_d <= rd_hi and q >= q_lo.
 
-    A disk is at level k >= 1 when the pixel of level k - 1 fails a rule of :meth:`GridSettings.for_disk`:
-    r_d < min_pixels_per_rd p_(k-1) or q r_d < min_pixels_per_thickness p_(k-1); the bound is largest at q_lo.
+    A disk is at level k above the coarsest when the next coarser pixel p_(k-1) = 2 p_k fails a rule of
+    :meth:`GridSettings.pixel_levels`: r_d < min_pixels_per_rd p_(k-1) or q r_d < min_pixels_per_thickness
+    p_(k-1); the bound is largest at q_lo. The coarsest level takes every disk up to rd_hi.
     """
-    if k == 0:
+    if k == st.coarsest_level:
         return rd_hi
     p_prev = st.pixel_arcsec / 2.0 ** (k - 1)
     t = max(st.min_pixels_per_rd * p_prev, st.min_pixels_per_thickness * p_prev / max(q_lo, Q_MIN))

@@ -104,6 +104,24 @@ def test_sigkill_then_resume_equals_an_uninterrupted_run(tmp_path):
 
 
 @pytest.mark.slow
+def test_local_cluster_workers_get_their_environment():
+    # malloc settings only act when set before the worker process starts (Dask's pre-spawn environment)
+    import os
+
+    from distributed import Client
+
+    def seen():
+        # /proc/self/environ is the environment the process was started with (what glibc read)
+        with open("/proc/self/environ", "rb") as fh:
+            start = dict(e.decode().split("=", 1) for e in fh.read().split(b"\0") if b"=" in e)
+        return ({k: os.environ.get(k) for k in C.WORKER_ENV}, {k: start.get(k) for k in C.WORKER_MALLOC_ENV})
+
+    with C.local_cluster(1) as cl, Client(cl) as client:
+        got = list(client.run(seen).values())
+    assert got == [(C.WORKER_ENV, C.WORKER_MALLOC_ENV)]
+
+
+@pytest.mark.slow
 def test_local_cluster_matches_sync(tmp_path):
     srcs = _sources(tmp_path, 2)
     rep = C.run_campaign(srcs, [SIS_A], CFG, tmp_path / "dask", n_workers=2, progress=False)

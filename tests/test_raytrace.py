@@ -239,6 +239,14 @@ def test_default_settings_within_0p2_percent(log_mhi, inc, where):
     print(f"ACCURACY log_mhi={log_mhi} inc={inc} {where}: mu={default.mu:.5f} ref={ref.mu:.5f} "
           f"rel={default.mu / ref.mu - 1:+.2e}")
     assert default.mu == pytest.approx(ref.mu, rel=2e-3)
+    # the pixel a simulation traces this disk on (GridSettings.pixel_levels may coarsen it up to
+    # max_pixel_arcsec for large disks: 0.4" for log M_HI 10.5 here)
+    st = GridSettings(search_half_size_arcsec=90)
+    d = hi_disk_params(log_mhi, float(np.exp(-0.1)), inc, 40.0, x, y, 0.725)
+    level = int(st.pixel_levels(float(d["r_d_arcsec"]), abs(np.cos(float(d["inc_rad"])))))
+    sim = magnify_hi_disk(lens, x, y, 0.725, log_mhi, inc, 40.0, settings=st.at_level(level))
+    print(f"ACCURACY-SIM level={level} pixel={st.at_level(level).pixel_arcsec}: rel={sim.mu / ref.mu - 1:+.2e}")
+    assert sim.mu == pytest.approx(ref.mu, rel=2e-3)
 
 
 @dataclass(frozen=True)
