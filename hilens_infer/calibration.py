@@ -71,10 +71,10 @@ FRESH_KEY_TAG = 0x5BC0FFEE & 0x7FFFFFFF
 #: ray-tracer settings of the demo, the notebooks' quick mode and the calibration tests: the default
 #: GridSettings except that nearly edge-on disks need only 1/8 of a pixel across their projected scale
 #: length cos(i) r_d instead of 1/2 (``min_pixels_per_thickness``), so draws with cos i < 1/4 are traced on
-#: grids up to 4x coarser than the default; for uniform:8,11 ensembles of the demo source this needs
-#: 4 source-plane grids instead of 10 (~7x less ray tracing). Calibration studies are unaffected because the
-#: simulations and the fresh mocks share the settings. Measured against the default for the demo source at
-#: i = 85-89 deg (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %.
+#: pixels up to 4x coarser than the default. Calibration studies are unaffected because the simulations and
+#: the fresh mocks share the settings. Measured against the default for the demo source at i = 85-89 deg
+#: (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %; next to a caustic cusp of the SIE + shear test lens at
+#: i = 80-90 deg (log M_HI 9) it reaches 1.4 % (session 3), so it is not the default.
 FAST_GRID_SETTINGS = GridSettings(min_pixels_per_thickness=0.125)
 #: nominal central-interval levels and their quantiles (the 16/84 and 2.5/97.5 % of infer.summarize)
 LEVELS = {"68": (0.68, 0.16, 0.84), "95": (0.95, 0.025, 0.975)}
