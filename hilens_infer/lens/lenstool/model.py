@@ -124,12 +124,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..cosmology import ARCSEC_PER_RAD, Cosmology
-from ..errors import FileFormatError, InputError, read_text_lines
-from ..sky import SkyFrame
-from . import profiles as _prof
-from .base import check_source_behind
-from .multiplane import MultiPlaneLens, trace_with_ratios
+from ...cosmology import ARCSEC_PER_RAD, Cosmology
+from ...errors import FileFormatError, InputError, read_text_lines
+from ...sky import SkyFrame
+from .. import profiles as _prof
+from ..base import check_source_behind
+from ..multiplane import MultiPlaneLens, trace_with_ratios
 
 __all__ = [
     "ParEntry", "ParBlock", "ParFile", "read_par",
@@ -995,7 +995,7 @@ class LenstoolModel:
         metadata and realisation bookkeeping are left out: two models with the same numbers give
         the same fingerprint.
         """
-        from .cache import cosmology_fingerprint
+        from ..cache import cosmology_fingerprint
 
         return {"type": "LenstoolModel", "frame": [float(self.frame.ra0_deg), float(self.frame.dec0_deg)],
                 "cosmology": cosmology_fingerprint(self.cosmology), "z_lens": self.z_lens,
