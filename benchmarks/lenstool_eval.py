@@ -5,7 +5,7 @@ Case (issue "real cluster lens models"): Abell 2744 (CATS, 258 dPIE potentials: 
 Lenstool coordinates (``LenstoolPlane.deflection_lt``; the grid is built there once, so no RA/Dec
 round trip per point). Target: < 5 s on the 2-core development machine, memory < 2 GB.
 
-* hilens: ``plane.deflection_lt(X, Y)`` (jitted; points in chunks of ``lenstool._POINT_CHUNK`` with
+* hilens: ``plane.deflection_lt(X, Y)`` (jitted; points in chunks of ``lenstool.plane._POINT_CHUNK`` with
   ``lax.map``, ``lax.scan`` over potentials, vectorisable log/atan2). Compiled first (timed
   separately), then the best and median of ``--repeat`` runs.
 * baseline: a direct NumPy implementation of the same dPIE formulas (Lenstool e_grad.c case 81:
@@ -34,6 +34,7 @@ import numpy as np
 
 import hilens_infer  # noqa: F401  (x64)
 from hilens_infer.lens import lenstool as LT
+from hilens_infer.lens.lenstool import plane as LT_plane
 from hilens_infer.lens import profiles as P
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1].parent / "shared/data/hff_lenstool/abell2744/cats/best.par"
@@ -139,11 +140,11 @@ def main(argv=None) -> int:
     npts = X.size
     print(f"model {model.name}: {plane}")
     print(f"grid {args.n} x {args.n} = {npts} points, {len(plane.potentials)} potentials, chunk "
-          f"{LT._POINT_CHUNK} points; load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on "
+          f"{LT_plane._POINT_CHUNK} points; load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on "
           f"{os.cpu_count()} CPUs")
 
     t = time.perf_counter()
-    compiled = jax.jit(LT._plane_deflection).lower(plane._consts, Xj, Yj).compile()
+    compiled = jax.jit(LT_plane._plane_deflection).lower(plane._consts, Xj, Yj).compile()
     t_compile = time.perf_counter() - t
     (ax, ay), ts, cs = _timed(lambda: compiled(plane._consts, Xj, Yj), args.repeat)
     ax, ay = np.asarray(ax), np.asarray(ay)

@@ -275,7 +275,7 @@ def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster
     ``lens_spec``: recorded in the sources' files; ``image_catalogue``: optional Lenstool
     multiple-image catalogue (path or ImageCatalogue) of the field. Returns a :class:`SelectionResult`.
     """
-    from .lens.lenstool import ImageCatalogue, read_image_catalogue
+    from .images import ImageCatalogue, read_image_catalogue
 
     cosmo = cosmology or default_cosmology()
     n = len(cat)

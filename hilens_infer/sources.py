@@ -476,7 +476,7 @@ def derive_source_position(model, catalogue, system_id, z: float, image_ids: Seq
     equation (METHOD.md, ``cosmology`` default Planck 2015); the position is mean_i beta_i in the
     lens frame, converted to RA/Dec with the model's frame.
     """
-    from .lens.lenstool import ImageCatalogue, read_image_catalogue
+    from .images import ImageCatalogue, read_image_catalogue
     from .lens.registry import load_lens
 
     lens = load_lens(model) if isinstance(model, (str, os.PathLike)) else model

@@ -11,6 +11,7 @@ import json
 import math
 import tempfile
 from contextlib import redirect_stdout
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -23,6 +24,8 @@ from hypothesis import strategies as st
 from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS, Cosmology
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.lens import lenstool as L
+from hilens_infer.lens.lenstool.frame import _internal_to_lt, _lt_to_internal
+from hilens_infer.lens.lenstool.model import _model_from_par
 from hilens_infer.lens.base import LensModel, ray_shoot_single_plane
 from hilens_infer.lens.multiplane import MultiPlaneLens, plane_distance_ratios, trace_planes
 from hilens_infer.sky import SkyFrame
@@ -71,7 +74,7 @@ fini
 
 
 def _par(text, name="mini.par"):
-    return L._model_from_par(L.read_par(name, text=text))
+    return _model_from_par(L.read_par(name, text=text))
 
 
 def _write(tmp_path, name, text):
@@ -248,8 +251,8 @@ def test_frame_conversions_are_exact_and_lenstool_is_linear(ref):
     rng = np.random.default_rng(3)
     xl = rng.uniform(-150, 150, 200)
     yl = rng.uniform(-150, 150, 200)
-    xi, yi = L._lt_to_internal(xl, yl, *ref)
-    xb, yb = L._internal_to_lt(xi, yi, *ref)
+    xi, yi = _lt_to_internal(xl, yl, *ref)
+    xb, yb = _internal_to_lt(xi, yi, *ref)
     np.testing.assert_allclose(xb, xl, atol=1e-9)
     np.testing.assert_allclose(yb, yl, atol=1e-9)
     # through RA/Dec: the internal frame is the TAN SkyFrame, Lenstool's the linear offset
@@ -469,7 +472,7 @@ _LINES = st.one_of(
 def test_fuzz_par_reader_raises_only_file_format_errors(lines):
     text = "\n".join(lines)
     try:
-        m = L._model_from_par(L.read_par("fuzz.par", text=text))
+        m = _model_from_par(L.read_par("fuzz.par", text=text))
     except FileFormatError:
         return
     assert isinstance(m, L.LenstoolModel) and m.potentials
@@ -502,7 +505,7 @@ def test_fuzz_mutated_par_raises_only_file_format_errors(edits):
                 t[j % len(t)] = tok
             lines[i] = "\t" + " ".join(t)
     try:
-        m = L._model_from_par(L.read_par("fuzz.par", text="\n".join(lines)))
+        m = _model_from_par(L.read_par("fuzz.par", text="\n".join(lines)))
     except FileFormatError:
         return
     assert m.potentials and all(math.isfinite(p.b0_arcsec) and p.rcut_arcsec > p.rc_arcsec >= 0 for p in m.potentials)
@@ -588,7 +591,7 @@ def test_a370_needs_the_weighted_barycentre_and_two_planes(a370):
     worst = max(abs(s.rms_source_arcsec / ch.systems[s.id].rmss - 1) for s in mean.systems)
     assert worst > 0.10
     # one plane (the z = 1.05 group moved to z = 0.375): sources behind 1.05 then miss chires.dat
-    single = m.copy(potentials=[L.replace(p, z_lens=0.375) for p in m.potentials])
+    single = m.copy(potentials=[replace(p, z_lens=0.375) for p in m.potentials])
     assert single.z_planes == [0.375]
     res = L.check_images(single, cat, redshifts=zs)
     miss = [abs(s.rms_source_arcsec / ch.systems[s.id].rmss - 1) for s in res.systems if s.z > 1.05]

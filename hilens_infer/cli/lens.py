@@ -36,8 +36,8 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import InputError
-from ..lens.lenstool import (check_images, load_lens_model, read_chires, read_image_catalogue,
-                             redshifts_from_chires)
+from ..images import check_images, read_image_catalogue
+from ..lens.lenstool import load_lens_model, read_chires, redshifts_from_chires
 
 
 def register(subparsers) -> argparse.ArgumentParser:
