@@ -17,6 +17,7 @@ from scipy import stats
 
 import hilens_infer  # noqa: F401
 from hilens_infer import infer as I
+from hilens_infer.infer.stack import _prepare
 from hilens_infer.cosmology import default_cosmology
 from hilens_infer.emulator import EmulatorWarning, fit_emulator
 from hilens_infer.errors import InputError
@@ -142,7 +143,7 @@ def test_bad_inputs_are_named_errors(emus):
 def test_prior_beyond_emulator_range_warns_with_distance(emus):
     src = I.SourceInput(emus, flux_of(9.4, 0.45), 2.0, I.LogUniformPrior(7.5, 11.2))
     with pytest.warns(EmulatorWarning, match=r"0\.500 dex below and 0\.200 dex above"):
-        I._prepare([src], None)
+        _prepare([src], None)
 
 
 # ---- one fast NUTS run -------------------------------------------------------------------------------

@@ -1,0 +1,129 @@
+"""Diagnostics, summaries and I/O of posteriors: :class:`ConvergenceWarning` and :func:`check_convergence`
+(r_hat, ESS, divergences), :func:`summarize` (medians, intervals, lens-model probabilities), netCDF
+:func:`save_posterior` / :func:`load_posterior` and :func:`corner_plot`. Works on ArviZ InferenceData only; may
+import no other module of this package.
+"""
+from __future__ import annotations
+
+import importlib.util
+import logging
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class ConvergenceWarning(UserWarning):
+    """NUTS did not converge well enough to trust the posterior (r_hat, ESS or divergences)."""
+
+
+def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var_names=("log_mhi", "log_mu")) -> dict:
+    """Warn (:class:`ConvergenceWarning` + logging) when r_hat > ``rhat_max``, bulk or tail ESS <
+    ``ess_min`` (Vehtari et al. 2021, Bayesian Analysis 16, 667, Sec. 4-5) or any divergence.
+
+    Returns per-source ``{"r_hat", "ess_bulk", "ess_tail", "n_divergent", "ok"}`` lists.
+    """
+    import arviz as az
+
+    post = idata.posterior[list(var_names)]
+    rhat = az.rhat(post)
+    ess_b = az.ess(post, method="bulk")
+    ess_t = az.ess(post, method="tail")
+    src = list(idata.posterior["source"].values)
+    div = np.asarray(idata.sample_stats["diverging"].values)
+    out = {"source": src, "r_hat": [], "ess_bulk": [], "ess_tail": [], "n_divergent": [], "ok": []}
+    problems = []
+    for i, s in enumerate(src):
+        r = max(float(rhat[v].values[i]) for v in var_names)
+        eb = min(float(ess_b[v].values[i]) for v in var_names)
+        et = min(float(ess_t[v].values[i]) for v in var_names)
+        nd = int(div[..., i].sum()) if div.ndim == 3 else int(div.sum())
+        ok = (r <= rhat_max) and (eb >= ess_min) and (et >= ess_min) and nd == 0
+        for k, v in (("r_hat", r), ("ess_bulk", eb), ("ess_tail", et), ("n_divergent", nd), ("ok", ok)):
+            out[k].append(v)
+        if not ok:
+            problems.append(f"{s}: r_hat={r:.4f} (max {rhat_max}), ESS bulk={eb:.0f} tail={et:.0f} (min "
+                            f"{ess_min:.0f}), divergences={nd}")
+    if problems:
+        head = f"NUTS convergence problems in {len(problems)} of {len(src)} source(s); do not trust these posteriors " \
+               "before rerunning with more warmup/samples or a higher target_accept_prob:\n  "
+        msg = head + "\n  ".join(problems[:20]) + ("\n  ..." if len(problems) > 20 else "")
+        warnings.warn(ConvergenceWarning(msg), stacklevel=2)
+        log.warning(msg)
+    return out
+
+
+def summarize(idata) -> list[dict]:
+    """Per-source summary: posterior median and 68/95 % intervals of log10 M_HI [log10 Msun] and mu_HI,
+    and the posterior probability of each lens model (mean responsibility over the posterior draws).
+
+    Keys: ``source``, ``log_mhi_median``, ``log_mhi_lo68``, ``log_mhi_hi68``, ``log_mhi_lo95``,
+    ``log_mhi_hi95``, ``mu_median``, ``mu_lo68``, ``mu_hi68``, ``mu_lo95``, ``mu_hi95``,
+    ``model_probabilities`` {lens model: p}, ``r_hat``, ``ess_bulk``, ``n_divergent``.
+    """
+    import arviz as az
+
+    post = idata.posterior
+    x = np.asarray(post["log_mhi"].values)
+    mu = np.asarray(post["mu_hi"].values)
+    resp = np.asarray(post["model_resp"].values)
+    lms = [str(v) for v in post["lens_model"].values]
+    rhat = az.rhat(post[["log_mhi"]])["log_mhi"].values
+    essb = az.ess(post[["log_mhi"]], method="bulk")["log_mhi"].values
+    div = np.asarray(idata.sample_stats["diverging"].values)
+    out = []
+    qs = [50, 16, 84, 2.5, 97.5]
+    for i, s in enumerate(post["source"].values):
+        qx = np.percentile(x[..., i].ravel(), qs)
+        qm = np.percentile(mu[..., i].ravel(), qs)
+        p = resp[..., i, :].reshape(-1, resp.shape[-1]).mean(axis=0)
+        out.append({
+            "source": str(s), "log_mhi_median": float(qx[0]), "log_mhi_lo68": float(qx[1]),
+            "log_mhi_hi68": float(qx[2]), "log_mhi_lo95": float(qx[3]), "log_mhi_hi95": float(qx[4]),
+            "mu_median": float(qm[0]), "mu_lo68": float(qm[1]), "mu_hi68": float(qm[2]),
+            "mu_lo95": float(qm[3]), "mu_hi95": float(qm[4]),
+            "model_probabilities": {lm: float(v) for lm, v in zip(lms, p)},
+            "r_hat": float(rhat[i]), "ess_bulk": float(essb[i]),
+            "n_divergent": int(div[..., i].sum()) if div.ndim == 3 else int(div.sum()),
+        })
+    return out
+
+
+def _nc_engine() -> str:
+    if importlib.util.find_spec("netCDF4") is not None:
+        return "netcdf4"
+    return "h5netcdf"
+
+
+def save_posterior(idata, path) -> Path:
+    """Write the InferenceData (all groups) to the netCDF-4 file ``path``."""
+    path = Path(path)
+    idata.to_netcdf(str(path), engine=_nc_engine())
+    return path
+
+
+def load_posterior(path):
+    """Read an InferenceData written by :func:`save_posterior`."""
+    import arviz as az
+
+    return az.from_netcdf(str(path), engine=_nc_engine())
+
+
+def corner_plot(idata, path, source: int = 0) -> Path:
+    """Corner plot (``corner`` package) of log10 M_HI, log10 mu and the model flux [Jy Hz] for one source."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import corner
+    import matplotlib.pyplot as plt
+
+    post = idata.posterior
+    cols = [np.asarray(post[v].values)[..., source].ravel() for v in ("log_mhi", "log_mu", "flux_model")]
+    fig = corner.corner(np.column_stack(cols), labels=[r"$\log_{10} M_{\rm HI}$", r"$\log_{10}\mu_{\rm HI}$",
+                                                       r"$S_{\rm HI}$ [Jy Hz]"],
+                        quantiles=[0.16, 0.5, 0.84], show_titles=True)
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
