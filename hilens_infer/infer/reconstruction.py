@@ -1,0 +1,276 @@
+"""The reconstruction entry points: :func:`reconstruct` (one source) and :func:`reconstruct_many` (NUTS over
+many sources, with the "auto" parametrisation's reruns), and the assembly of their ArviZ InferenceData (merged
+draws and sample stats, constant data, the emulator-range check). May import every other submodule of this
+package except :mod:`.grid`, plus the emulator, cosmology and errors.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import warnings
+from typing import Sequence
+
+import jax
+import numpy as np
+
+from .. import __version__
+from ..cosmology import Cosmology
+from ..emulator import Emulator, EmulatorWarning
+from ..errors import InputError
+from .inputs import SourceInput
+from .priors import parse_prior
+from .sampler import _init_unconstrained, _prior_runner, _run_lanes, _to_source_axis
+from .stack import _Prepared, _flux_tables, _group, _prepare, _prior_dominated, _subset
+from .summary import check_convergence
+
+log = logging.getLogger(__name__)
+
+
+def reconstruct(emulators, flux_jyhz: float, sigma_jyhz: float, prior, *, upper_limit: bool = False,
+                weights=None, infer_weights: bool = False, z_source: float | None = None, name: str | None = None,
+                **kwargs):
+    """Posterior of log10 M_HI for one source from its lensed flux (METHOD.md "Inference").
+
+    ``emulators``: one Emulator per lens model of this source; ``flux_jyhz`` S0 [Jy Hz] (the
+    limit when ``upper_limit``); ``sigma_jyhz`` [Jy Hz]; ``prior``: :class:`LogUniformPrior`,
+    :class:`MstarPrior` or a :func:`parse_prior` string; ``weights``: fixed lens-model weights
+    (default equal); ``infer_weights``: Dirichlet prior on the weights instead. Other keywords go to
+    :func:`reconstruct_many`. Returns ArviZ InferenceData (dim ``source`` of length 1).
+    """
+    if isinstance(prior, str):
+        prior = parse_prior(prior)
+    if isinstance(emulators, Emulator):
+        emulators = [emulators]
+    if infer_weights and weights is not None:
+        raise InputError("give either fixed weights or infer_weights=True, not both")
+    src = SourceInput(list(emulators), flux_jyhz, sigma_jyhz, prior, upper_limit=upper_limit, weights=weights,
+                      name=name, z_source=z_source)
+    return reconstruct_many([src], infer_weights=infer_weights, **kwargs)
+
+
+def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = False, share_weights: bool = True,
+                     dirichlet_alpha: float = 1.0, num_chains: int = 4, num_warmup: int = 1000,
+                     num_samples: int = 1000, seed: int = 0, target_accept_prob: float = 0.85,
+                     max_tree_depth: int = 10, dense_mass: bool = True, parametrisation: str = "auto",
+                     num_prior_samples: int = 1000, quantile_iter: int = 20, table_shape=(48, 256), block_lanes: int | None = None,
+                     cosmology: Cosmology | None = None, check: bool = True):
+    """Posteriors of log10 M_HI for many sources at once (NUTS), as one ArviZ InferenceData.
+
+    Every source has its own chains (vectorised over sources) unless ``infer_weights`` and
+    ``share_weights`` (one set of lens-model weights for all sources, Dirichlet(``dirichlet_alpha``)
+    prior): then one joint NUTS runs over the plate of sources. ``parametrisation``: ``"flux"``
+    (:func:`hi_mass_model_flux`; ``table_shape`` = (n_e, n_y) of its tables), ``"mass"``
+    (:func:`hi_mass_model`, latents log M_HI and the local quantile deviate) or ``"auto"`` (default:
+    flux unless the likelihood hardly narrows the prior, see :func:`_prior_dominated`; sources whose chains
+    diverge are rerun in the other parametrisation and the run with fewer divergences is kept). ``block_lanes``: chains
+    stepped together (vectorised; default ``num_chains``, i.e. one source's chains); blocks run in
+    sequence, split over the local XLA devices. NUTS runs ``num_chains`` x ``num_samples`` draws after ``num_warmup`` adaptation steps. ``check``:
+    warn (:class:`ConvergenceWarning`) on r_hat > 1.01, bulk/tail ESS < 400 or divergences.
+
+    Groups: ``posterior`` (log_mhi [log10 Msun], log_mu, mu_hi, flux_model [Jy Hz], model_resp and
+    model_weights when inferred), ``sample_stats``, ``observed_data`` (flux_obs), ``constant_data``
+    (all inputs), ``prior`` and ``prior_predictive`` (from the generative model).
+    """
+    import arviz as az
+
+    for nm, v in (("num_chains", num_chains), ("num_warmup", num_warmup), ("num_samples", num_samples)):
+        if int(v) < 1:
+            raise InputError(f"{nm} must be >= 1, got {v}")
+    if not 0 < float(target_accept_prob) < 1:
+        raise InputError(f"target_accept_prob must lie in (0, 1), got {target_accept_prob}")
+    if float(dirichlet_alpha) <= 0:
+        raise InputError(f"dirichlet_alpha must be > 0, got {dirichlet_alpha}")
+    if parametrisation not in ("auto", "flux", "mass"):
+        raise InputError(f"parametrisation must be 'auto', 'flux' or 'mass', got {parametrisation!r}")
+    prep = _prepare(sources, cosmology)
+    n_src = len(prep.names)
+    n_mod = prep.weights.shape[1]
+    infer_weights = bool(infer_weights)
+    if infer_weights and share_weights and n_src > 1:
+        if any(lm != prep.lens_models[0] for lm in prep.lens_models):
+            raise InputError("shared inferred weights need the same lens models (names, order) for every source")
+        mode = "joint"
+    else:
+        mode = "independent"
+    tables = _flux_tables(prep, n_e=int(table_shape[0]), n_y=int(table_shape[1]))
+    if parametrisation == "auto":
+        use_flux = ~_prior_dominated(prep, tables)
+        if mode == "joint":
+            use_flux[:] = bool(use_flux.any())  # one model for the whole plate
+    else:
+        use_flux = np.full(n_src, parametrisation == "flux")
+    key = jax.random.PRNGKey(int(seed))
+    k_init, k_run, k_prior = jax.random.split(key, 3)
+    knots_t = tuple(float(v) for v in prep.knots)
+    n_c, n_s = int(num_chains), int(num_samples)
+    has_upper = bool(np.any(np.asarray(prep.data.upper)))
+    runner_args = (int(num_warmup), n_s, float(target_accept_prob), int(max_tree_depth), bool(dense_mass))
+
+    def run(param, idx, gi):
+        """NUTS for sources ``idx`` in one parametrisation: (idx, posterior sites, stats, divergences per group)."""
+        mkey = (param, prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
+                int(quantile_iter), has_upper)
+        args = (_subset(prep.data, idx), _subset(tables, idx)) if param == "flux" else (_subset(prep.data, idx),)
+        gargs = _group(args, mode)
+        n_groups = gargs[0].flux.shape[0]
+        init = _init_unconstrained(param, prep, idx, jax.random.fold_in(k_init, gi), n_c, mode, infer_weights, tables)
+        keys = jax.random.split(jax.random.fold_in(k_run, gi), n_groups * n_c).reshape(n_groups, n_c, -1)
+        sites, stats = _run_lanes((mkey,) + runner_args, keys, init, gargs, n_c if block_lanes is None else block_lanes)
+        sites = {k: v for k, v in sites.items() if k in _POSTERIOR_VARS}
+        n_div = np.asarray(stats[2]).sum(axis=(1, 2))  # (G,): per source (independent) or the plate (joint)
+        return [idx, _to_source_axis(sites, mode), stats, n_div]
+
+    parts = []
+    for gi, (param, idx) in enumerate((("flux", np.flatnonzero(use_flux)), ("mass", np.flatnonzero(~use_flux)))):
+        if idx.size:
+            parts.append(run(param, idx, gi))
+    if parametrisation == "auto":
+        # Divergences mean the geometry defeated the sampler in that parametrisation (flux: steep walls where
+        # the prior edges meet the flux coordinate; mass: a likelihood ridge): rerun those sources in the other
+        # one and keep, per source, the run with fewer divergences (constant_data.flux_parametrisation says which).
+        for gi, part in enumerate(list(parts)):
+            idx, _, _, n_div = part
+            bad = np.flatnonzero(n_div > 0)
+            if bad.size == 0:
+                continue
+            sub = idx if mode == "joint" else idx[bad]
+            was_flux = bool(use_flux[sub[0]])
+            redo = run("mass" if was_flux else "flux", sub, gi + 2)
+            better = redo[3] < n_div[bad]
+            if not better.any():
+                continue
+            keep = np.flatnonzero(better)
+            if mode == "independent":
+                redo = [sub[keep], {k: v[:, :, keep] for k, v in redo[1].items()},
+                        tuple(np.asarray(v)[keep] for v in redo[2]), redo[3][keep]]
+            parts.append(redo)
+            use_flux[redo[0]] = not was_flux
+            log.info("auto parametrisation: %d source(s) rerun as %s (fewer divergences)", len(redo[0]),
+                     "mass" if was_flux else "flux")
+    post_parts = {i: (pt[0], pt[1]) for i, pt in enumerate(parts)}  # later parts override earlier ones
+    stat_parts = {i: (pt[0], pt[2]) for i, pt in enumerate(parts)}
+    post = _merge_sources(post_parts, n_src, mode)
+    stats = _merge_stats(stat_parts, n_src, mode, n_c, n_s)
+    # prior and prior predictive from the generative model
+    pkey = ("mass", prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
+            int(quantile_iter), True, True)
+    gargs = _group((prep.data,), mode)
+    pr = _prior_runner(pkey, int(num_prior_samples))(jax.random.split(k_prior, gargs[0].flux.shape[0]), gargs)
+    pr = _to_source_axis({k: np.asarray(v)[:, None] for k, v in pr.items()}, mode)
+    prior_pred = {"flux_obs": pr.pop("flux_obs")}
+    prior_s = {k: v for k, v in pr.items() if k in _POSTERIOR_VARS}
+    src_coord = _unique(prep.names)
+    same_lm = all(lm == prep.lens_models[0] for lm in prep.lens_models)
+    coords = {"source": src_coord, "lens_model": prep.lens_models[0] if same_lm else [f"model{j}" for j in range(n_mod)]}
+    dims = {k: ["source"] for k in ("log_mhi", "log_mu", "mu_hi", "flux_model", "flux_obs")}
+    dims["model_resp"] = ["source", "lens_model"]
+    dims["model_weights"] = ["source", "lens_model"] if mode == "independent" else ["lens_model"]
+    if mode == "independent":
+        for k in stats:
+            dims[k] = ["source"]
+    const = _constant_data(prep)
+    const["flux_parametrisation"] = use_flux.astype(np.int8)
+    if not same_lm:
+        const["lens_model_name"] = np.asarray(prep.lens_models, dtype=str)
+    for k, v in const.items():
+        dims[k] = ["source", "lens_model"] if np.ndim(v) == 2 else ["source"]
+    attrs = {
+        "hilens_version": __version__, "inference_library": "numpyro", "sampler": "NUTS",
+        "sampling_mode": mode, "num_chains": n_c, "num_warmup": int(num_warmup), "num_samples": n_s,
+        "seed": int(seed), "infer_weights": int(infer_weights), "dirichlet_alpha": float(dirichlet_alpha),
+        "target_accept_prob": float(target_accept_prob), "dense_mass": int(bool(dense_mass)),
+        "parametrisation": parametrisation,
+        "prior_kind": prep.prior_kind, "priors": json.dumps([p.describe() for p in prep.priors]),
+        "lens_models": json.dumps(prep.lens_models),
+        "emulators": json.dumps([[{"source": e.source, "lens_model": e.lens_model, "z_source": e.z_source,
+                                   "mhi_range": list(e.mhi_range), "fit_loss": e.fit_info.get("loss"),
+                                   "simset_seed": str(e.provenance.get("seed")),
+                                   "n_draws": e.provenance.get("n_draws")} for e in emus]
+                                 for emus in prep.emulators], default=str),
+        "likelihood": "Normal(S0 | mu M_HI / (49.7 D_L^2), sigma_S); upper limits: Phi((S_lim - S_HI)/sigma_S)",
+    }
+    idata = az.from_dict(posterior=post, sample_stats=stats, observed_data={"flux_obs": np.asarray(prep.data.flux)},
+                         constant_data=const, prior=prior_s, prior_predictive=prior_pred, coords=coords, dims=dims,
+                         attrs=attrs, posterior_attrs=dict(attrs))
+    _check_posterior_range(idata, prep)
+    if check:
+        check_convergence(idata)
+    return idata
+
+
+_POSTERIOR_VARS = ("log_mhi", "log_mu", "mu_hi", "flux_model", "model_resp", "model_weights")
+
+
+def _merge_sources(parts: dict, n_src: int, mode: str) -> dict:
+    out = {}
+    for idx, d in parts.values():
+        for k, v in d.items():
+            if k == "model_weights" and mode == "joint":
+                out[k] = v
+                continue
+            if k not in out:
+                out[k] = np.zeros(v.shape[:2] + (n_src,) + v.shape[3:], dtype=v.dtype)
+            out[k][:, :, idx] = v
+    return out
+
+
+def _merge_stats(parts: dict, n_src: int, mode: str, n_c: int, n_s: int) -> dict:
+    names = ("lp", "energy", "diverging", "n_steps", "acceptance_rate", "step_size")
+    out = {}
+    for idx, st in parts.values():
+        for name, v in zip(names, st):
+            v = np.asarray(v)  # (G, C, N)
+            if name == "lp":
+                v = -v
+            if mode == "independent":
+                if name not in out:
+                    out[name] = np.zeros((n_c, n_s, n_src), dtype=v.dtype)
+                out[name][:, :, idx] = np.moveaxis(v, 0, -1)
+            else:
+                out[name] = v[0]
+    out["tree_depth"] = (np.floor(np.log2(np.maximum(out["n_steps"], 1))) + 1).astype(int)
+    return out
+
+
+def _unique(names):
+    out = []
+    for n in names:
+        nm = str(n)
+        i = 1
+        while nm in out:
+            nm = f"{n}#{i}"
+            i += 1
+        out.append(nm)
+    return out
+
+
+def _constant_data(prep: _Prepared) -> dict:
+    d = prep.data
+    out = {
+        "flux_jyhz": np.asarray(d.flux), "sigma_jyhz": np.asarray(d.sigma),
+        "upper_limit": np.asarray(d.upper).astype(np.int8), "z_source": prep.z_source,
+        "d_l_mpc": prep.d_l, "log10_flux_const": np.asarray(d.log_c), "weights": prep.weights,
+        "emulator_mhi_lo": np.asarray(d.emu.lo), "emulator_mhi_hi": np.asarray(d.emu.hi),
+    }
+    if prep.prior_kind == "loguniform":
+        out["prior_lo"] = np.asarray(d.prior_lo)
+        out["prior_hi"] = np.asarray(d.prior_hi)
+    else:
+        for nm in ("log_mstar_im", "err_log_mstar_im", "log_mu_im", "err_log_mu_im"):
+            out[f"prior_{nm}"] = np.asarray([float(getattr(p, nm)) for p in prep.priors])
+    return out
+
+
+def _check_posterior_range(idata, prep: _Prepared):
+    x = np.asarray(idata.posterior["log_mhi"].values)  # (C, N, S)
+    lo = np.asarray(prep.data.emu.lo).max(axis=1)
+    hi = np.asarray(prep.data.emu.hi).min(axis=1)
+    for i, name in enumerate(prep.names):
+        xi = x[..., i]
+        frac = float(np.mean((xi < lo[i]) | (xi > hi[i])))
+        if frac > 0.01:
+            msg = (f"source {name}: {100 * frac:.1f} % of the posterior of log10 M_HI lies outside the emulators' "
+                   f"common range [{lo[i]:g}, {hi[i]:g}] (furthest {max(lo[i] - xi.min(), xi.max() - hi[i]):.3f} dex "
+                   "beyond); extend the simulations")
+            warnings.warn(EmulatorWarning(msg), stacklevel=3)
+            log.warning(msg)
