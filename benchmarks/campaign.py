@@ -61,7 +61,7 @@ def run_one(src, spec, cfg, label, z_lens=None, repeat: int = 1):
         runs = sorted((run_one(src, spec, cfg, f"{label}-r{k}", z_lens) for k in range(repeat)),
                       key=lambda t: t["cpu_s"])
         return runs[len(runs) // 2]
-    from hilens_infer import raytrace as R
+    from hilens_infer.raytrace import tracer as R
     from hilens_infer import simulate as S
 
     R._COARSE.clear()

@@ -64,8 +64,9 @@ from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, InputError
 from .hi.scaling import MADDOX2015, MaddoxRelation
 from .hi.disk import Q_MIN
-from .raytrace import (HI_DISK, GridSettings, RayTable, _shooter, build_source_plane_grid, hi_disk_params,
+from .raytrace import (HI_DISK, GridSettings, RayTable, build_source_plane_grid, hi_disk_params,
                        hi_disk_radius_arcsec, warm_up)
+from .raytrace.tracer import _shooter
 from .simset import DRAW_DIM, open_simsets, validate_simset
 from .sources import Source, load_source
 

@@ -272,7 +272,7 @@ def test_single_plane_deflections_equal_direct_tracing():
     # single-plane path: beta = theta - eff * alpha(theta) with one compiled alpha per lens and the coarse
     # search lattice's deflections cached; must equal direct multi-step tracing, for one source and for a
     # second source at another redshift, which reuses the cached lattice (no new entry)
-    from hilens_infer import raytrace as R
+    from hilens_infer.raytrace import tracer as R
 
     kernels = ((P.sie_deflection, dict(x0=0.0, y0=0.0, theta_e=12.0, q=0.75, phi_rad=0.4, s_arcsec=0.5)),)
     direct = ZLens(kernels)

@@ -1,0 +1,49 @@
+"""HI disks through a lens: the traced radius of a disk (:func:`hi_disk_radius_arcsec`) and the
+:data:`~hilens_infer.raytrace.profiles.HI_DISK` parameters of physical quantities (:func:`hi_disk_params`).
+
+Imports ``cosmology`` and (lazily) ``hi.disk``; no other raytrace submodule.
+"""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..cosmology import Cosmology, default_cosmology
+
+
+def hi_disk_radius_arcsec(r_d_arcsec: float, tail_fraction: float = 1e-4) -> float:
+    """Radius (arcsec) outside which an exponential disk of scale r_d holds < ``tail_fraction`` of its mass.
+
+    Solves (1 + x) exp(-x) = tail_fraction (mass outside x r_d of an exponential disk, Freeman 1970, ApJ 160, 811). The Obreschkow
+    molecular term removes mass from the centre only, so the HI disk's fraction outside is at most
+    tail_fraction x 2 pi / N(R_c) (hi.disk.profile_norm): 1.3x for R_c = 3, 1.7x for R_c = 10.
+    """
+    from scipy.optimize import brentq
+
+    x = brentq(lambda t: np.log1p(t) - t - np.log(tail_fraction), 1.0, 100.0)
+    return float(x * r_d_arcsec)
+
+
+def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source: float,
+                   cosmology: Cosmology | None = None, log_dhi_offset=0.0) -> dict:
+    """Parameters of :data:`HI_DISK` (arrays allowed: one entry per draw) from physical quantities.
+
+    log_mhi: log10 M_HI/Msun; r_c: H2/HI pressure ratio R_c; inc_deg: inclination (0 face on);
+    pa_deg: position angle of the projected major axis, deg East of North; x0, y0: source-plane
+    centre (arcsec, lens frame). The mass unit of the result is Msun (so densities are Msun/arcsec^2).
+    """
+    from ..hi.disk import solve_rd_kpc
+
+    cosmo = cosmology or default_cosmology()
+    log_mhi = jnp.asarray(log_mhi, dtype=jnp.float64)
+    r_c = jnp.asarray(r_c, dtype=jnp.float64)
+    r_d_kpc = solve_rd_kpc(log_mhi, r_c, log_dhi_offset)
+    kpc_per_arcsec = float(cosmo.kpc_per_arcsec(z_source))
+    shape = jnp.broadcast_shapes(jnp.shape(log_mhi), jnp.shape(r_c), np.shape(inc_deg), np.shape(pa_deg))
+
+    def b(v):
+        return jnp.broadcast_to(jnp.asarray(v, dtype=jnp.float64), shape)
+
+    return {"x0": b(x0_arcsec), "y0": b(y0_arcsec), "r_d_arcsec": b(r_d_kpc / kpc_per_arcsec), "r_c": b(r_c),
+            "mass": b(10.0**log_mhi), "inc_rad": b(jnp.deg2rad(jnp.asarray(inc_deg, dtype=jnp.float64))),
+            "pa_rad": b(jnp.deg2rad(jnp.asarray(pa_deg, dtype=jnp.float64)))}

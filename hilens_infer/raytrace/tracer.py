@@ -1,0 +1,166 @@
+"""Tracing helpers: compiled ray shooters cached per lens (:func:`_jitted`, :class:`_Tracer`,
+:func:`_shooter`), chunked evaluation, :func:`warm_up_tracer`, and the cached coarse search lattice of the
+grid builder (:func:`_coarse_footprints`).
+
+Both module-level LRU caches (``_JITS``, ``_COARSE``) live here only. Imports ``cosmology`` and ``errors``,
+no other raytrace submodule.
+"""
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import jax
+import numpy as np
+
+from ..cosmology import Cosmology
+from ..errors import InputError
+
+#: number of rays traced per jitted call while building grids (bounds memory)
+_TRACE_CHUNK = 1 << 16
+
+
+#: jitted deflection / trace functions per lens (LRU): compiling one per grid cost ~0.1 s each
+_JITS: "OrderedDict[tuple, tuple]" = OrderedDict()
+_JIT_LIMIT = 16
+
+
+def _jitted(lens, z_source=None, cosmology=None):
+    """A jitted alpha(theta) of ``lens`` (``z_source`` None) or beta(theta) at ``z_source``, cached per lens."""
+    key = (id(lens), None if z_source is None else float(z_source), id(cosmology))
+    hit = _JITS.get(key)
+    if hit is not None and hit[0] is lens and hit[1] is cosmology:
+        _JITS.move_to_end(key)
+        return hit[2]
+    if z_source is None:
+        fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
+    else:
+        fn = jax.jit(lambda x, y: lens.source_positions(x, y, z_source, cosmology))
+    _JITS[key] = (lens, cosmology, fn)
+    while len(_JITS) > _JIT_LIMIT:
+        _JITS.popitem(last=False)
+    return fn
+
+
+def _shooter(lens, z_source: float, cosmology: Cosmology | None):
+    """beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out, arcsec; the returned
+    function takes ``finite=False`` to return non-finite positions instead of raising)."""
+    return _Tracer(lens, z_source, cosmology).points
+
+
+def _chunked(fn, x, y):
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    n = x.size
+    ox = np.empty(n)
+    oy = np.empty(n)
+    chunk = _TRACE_CHUNK if n > _TRACE_CHUNK // 4 else max(1024, 1 << int(np.ceil(np.log2(max(n, 1)))))
+    for start in range(0, n, chunk):
+        stop = min(start + chunk, n)
+        cx = np.zeros(chunk)
+        cy = np.zeros(chunk)
+        cx[: stop - start] = x[start:stop]
+        cy[: stop - start] = y[start:stop]
+        rx, ry = fn(cx, cy)
+        ox[start:stop] = np.asarray(rx)[: stop - start]
+        oy[start:stop] = np.asarray(ry)[: stop - start]
+    return ox, oy
+
+
+def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) -> float:
+    """Compile the ray shooter of ``lens`` at ``z_source`` for every chunk shape :func:`_chunked` uses
+    (seconds taken; once per process and lens, or per redshift for multi-plane lenses)."""
+    t0 = time.perf_counter()
+    tr = _Tracer(lens, z_source, cosmology)
+    c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
+    x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
+    small = 1024
+    while small <= _TRACE_CHUNK // 4:  # the shapes of _chunked: powers of two up to a quarter chunk, then a chunk
+        _chunked(tr._fn, np.full(small, x0), np.full(small, y0))
+        small *= 2
+    _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0))
+    return time.perf_counter() - t0
+
+
+class _Tracer:
+    """Source-plane positions beta (arcsec) for one (lens, z_source).
+
+    Single-plane lenses (``linear_efficiency``): beta = theta - (D_LS/D_S) alpha(theta) with one compiled
+    alpha per lens, shared by every source redshift (lens/base.py); otherwise one compiled multi-plane
+    trace per (lens, z_source).
+    """
+
+    def __init__(self, lens, z_source, cosmology):
+        self.lens = lens
+        self.z_source = float(z_source)
+        self.cosmology = cosmology
+        lin = getattr(lens, "linear_efficiency", None)
+        self.eff = None if lin is None else float(lin(z_source, cosmology))
+        self._fn = _jitted(lens) if self.eff is not None else _jitted(lens, z_source, cosmology)
+
+    def points(self, x, y, finite: bool = True):
+        """beta (arcsec) of arbitrary image-plane points (flattened NumPy arrays); ``finite``: raise a named
+        error if any is not finite (else return them as they are)."""
+        if self.eff is None:
+            bx, by = _chunked(self._fn, x, y)
+        else:
+            x = np.asarray(x, dtype=float).ravel()
+            y = np.asarray(y, dtype=float).ravel()
+            ax, ay = _chunked(self._fn, x, y)
+            bx, by = x - self.eff * ax, y - self.eff * ay
+        return _finite(bx, by) if finite else (bx, by)
+
+
+#: coarse-lattice footprints per (lens, z, cosmology, cell, box) (LRU): shared by every pixel level of one
+#: source, so a source's levels trace the search box once
+_COARSE: "OrderedDict[tuple, tuple]" = OrderedDict()
+_COARSE_LIMIT = 8
+
+
+def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: int, Jmax: int) -> np.ndarray:
+    """Source-plane bounding boxes (4, nI, nJ: x min, x max, y min, y max; arcsec) of the coarse cells
+    I in [Imin, Imax), J in [Jmin, Jmax) of size ``cp``, from the mapped corners and centre of each cell.
+
+    Cell (I, J) spans x in [-(I + 1) cp, -I cp], y in [J cp, (J + 1) cp] (x grows East, I West). The
+    fine pixels assigned to it are offset from this by half a fine pixel; the selection is dilated by a
+    cell and grown until converged, so the bounding boxes need not be exact. The traced lattice is
+    cached (deflections of single-plane lenses, shared by every redshift; else source positions).
+    """
+    ex = -np.arange(Imin, Imax + 1) * cp
+    ey = np.arange(Jmin, Jmax + 1) * cp
+    EX, EY = np.meshgrid(ex, ey, indexing="ij")
+    CX = 0.5 * (EX[:-1, :-1] + EX[1:, 1:])
+    CY = 0.5 * (EY[:-1, :-1] + EY[1:, 1:])
+    x = np.concatenate([EX.ravel(), CX.ravel()])
+    y = np.concatenate([EY.ravel(), CY.ravel()])
+    box = (round(cp, 12), Imin, Imax, Jmin, Jmax)
+    if tracer.eff is not None:
+        key = (id(tracer.lens), "alpha") + box
+    else:
+        key = (id(tracer.lens), tracer.z_source, id(tracer.cosmology)) + box
+    hit = _COARSE.get(key)
+    if hit is not None and hit[0] is tracer.lens and hit[1] is tracer.cosmology:
+        _COARSE.move_to_end(key)
+        a, b = hit[2]
+    else:
+        a, b = _chunked(tracer._fn, x, y)
+        _COARSE[key] = (tracer.lens, tracer.cosmology, (a, b))
+        while len(_COARSE) > _COARSE_LIMIT:
+            _COARSE.popitem(last=False)
+    bx, by = (x - tracer.eff * a, y - tracer.eff * b) if tracer.eff is not None else (a, b)
+    bx, by = _finite(bx, by)
+    nc = EX.size
+    bxc, byc = bx[:nc].reshape(EX.shape), by[:nc].reshape(EX.shape)
+    bxm, bym = bx[nc:].reshape(CX.shape), by[nc:].reshape(CX.shape)
+    out = np.empty((4,) + CX.shape)
+    for k, (c, mid) in enumerate(((bxc, bxm), (byc, bym))):
+        st = (c[:-1, :-1], c[1:, :-1], c[:-1, 1:], c[1:, 1:], mid)
+        out[2 * k] = np.minimum.reduce(st)
+        out[2 * k + 1] = np.maximum.reduce(st)
+    return out
+
+
+def _finite(bx, by):
+    if not (np.all(np.isfinite(bx)) and np.all(np.isfinite(by))):
+        raise InputError("the lens model returned non-finite deflections (rays outside its footprint?)")
+    return bx, by
