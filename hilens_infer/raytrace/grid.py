@@ -1,0 +1,412 @@
+"""The cached grid: :class:`SourcePlaneGrid` (image-plane rays and their source-plane positions for one
+lens and source redshift; magnifications, lensed images, source-plane mu maps) and its builder
+:func:`build_source_plane_grid`.
+
+Grid construction:
+
+1. a coarse lattice (``coarse_pixel_arcsec``) over the search box is ray-traced at its corners;
+   a coarse cell is kept when the source-plane bounding box of its mapped corners and centre
+   comes within the source radius of the source centre;
+2. the kept set is dilated by one cell, and then grown ring by ring until the outermost ring
+   adds less than ``converge_tol`` of the rays landing inside the source circle (the lensed flux
+   of a uniform disk of that radius has converged);
+3. every kept cell is split into fine pixels (``pixel_arcsec``), each traced with
+   ``supersample`` x ``supersample`` sub-rays; pixels none of whose sub-rays land in the circle are
+   dropped;
+4. adaptive refinement (the finer option for compact sources): pixels crossed by a critical curve
+   (the mapped sub-cells change orientation) or whose source-plane footprint exceeds
+   ``refine_size_arcsec`` get ``refine_factor`` times more sub-rays per axis.
+
+The source-plane magnification map is the 2-D histogram of ray positions on a source-plane grid
+times the ray/cell area ratio (METHOD.md).
+
+Imports ``cosmology``, ``errors``, ``validate`` and the raytrace submodules ``settings``, ``tracer``,
+``profiles`` and ``raytable``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import ndimage
+
+from ..cosmology import Cosmology
+from ..errors import FootprintError, InputError
+from ..validate import in_range
+from .profiles import HI_DISK, SourceProfile, _batched_mu
+from .raytable import RayTable
+from .settings import GridSettings
+from .tracer import _Tracer, _coarse_footprints
+
+
+@jax.tree_util.register_pytree_node_class
+@dataclass(frozen=True)
+class SourcePlaneGrid:
+    """Image-plane rays and their cached source-plane positions, for one lens and source redshift.
+
+    Pixel (i, j) of the fine lattice has its centre at x = -i * pixel, y = j * pixel (arcsec, frame
+    offsets), so i grows towards the West as FITS axis 1 of a North-up image.
+
+    Arrays: ``ij`` (n_pix, 2) lattice indices of the kept pixels; ``bx``, ``by`` (n_pix, s^2)
+    source-plane positions of their sub-rays; ``ref_rows`` indices of refined pixels (in ``ij``)
+    with ``rbx``, ``rby`` (n_ref, (s r)^2); those pixels use the refined values instead.
+    """
+
+    bx: np.ndarray
+    by: np.ndarray
+    rbx: np.ndarray
+    rby: np.ndarray
+    ref_rows: np.ndarray = field(metadata={"static": True})
+    ij: np.ndarray = field(metadata={"static": True})
+    pixel_arcsec: float = field(metadata={"static": True})
+    z_source: float = field(metadata={"static": True})
+    centre_arcsec: tuple = field(metadata={"static": True})
+    radius_arcsec: float = field(metadata={"static": True})
+    settings: GridSettings = field(metadata={"static": True})
+    lens_name: str = field(metadata={"static": True})
+    frame: object = field(metadata={"static": True})
+    info: dict = field(default_factory=dict, metadata={"static": True})
+
+    # pytree: arrays are leaves, everything else is static (hashed by id for jit caching)
+    def tree_flatten(self):
+        leaves = (self.bx, self.by, self.rbx, self.rby)
+        aux = (self.ref_rows, self.ij, self.pixel_arcsec, self.z_source, self.centre_arcsec, self.radius_arcsec,
+               self.settings, self.lens_name, self.frame, self.info)
+        return leaves, _Static(aux)
+
+    @classmethod
+    def tree_unflatten(cls, aux, leaves):
+        return cls(*leaves, *aux.value)
+
+    @property
+    def n_pixels(self) -> int:
+        """Number of image-plane pixels kept."""
+        return int(self.ij.shape[0])
+
+    @property
+    def n_rays(self) -> int:
+        """Number of rays evaluated per draw."""
+        return int(self.bx.size + self.rbx.size)
+
+    def _normal_mask(self) -> np.ndarray:
+        m = np.ones(self.n_pixels, dtype=bool)
+        m[self.ref_rows] = False
+        return m
+
+    def pixel_values(self, profile: SourceProfile, params) -> jax.Array:
+        """Mean source density over each kept pixel's sub-rays (per arcsec^2), shape (n_pix,)."""
+        v = jnp.mean(profile.density(self.bx, self.by, params), axis=-1)
+        if self.rbx.shape[0]:
+            vr = jnp.mean(profile.density(self.rbx, self.rby, params), axis=-1)
+            v = v.at[jnp.asarray(self.ref_rows)].set(vr)
+        return v
+
+    def ray_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(x, y, weight) of every ray that enters mu, NumPy (arcsec, arcsec, arcsec^2): plain sub-rays weighted
+        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped)."""
+        keep = self._normal_mask()
+        bx, by, rbx, rby = (np.asarray(a) for a in (self.bx, self.by, self.rbx, self.rby))
+        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
+        y = np.concatenate([by[keep].ravel(), rby.ravel()])
+        w = np.full(x.size, self.pixel_arcsec**2 / bx.shape[1])
+        w[int(keep.sum()) * bx.shape[1]:] = self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        return x, y, w
+
+    def ray_table(self):
+        """:meth:`ray_arrays` as device arrays, cached."""
+        t = getattr(self, "_ray_table_cache", None)
+        if t is None:
+            t = tuple(jax.device_put(a) for a in self.ray_arrays())
+            object.__setattr__(self, "_ray_table_cache", t)  # frozen dataclass: a private memo
+        return t
+
+    def magnification(self, profile: SourceProfile, params) -> jax.Array:
+        """Total magnification mu = lensed integral / source integral (METHOD.md) for one source."""
+        x, y, w = self.ray_table()
+        return jnp.sum(w * profile.density(x, y, params)) / profile.total(params)
+
+    def magnifications(self, profile: SourceProfile, params, batch: int | None = None,
+                       precision: str = "float32") -> np.ndarray:
+        """mu for many draws: ``params`` is a dict of arrays with a leading draw axis.
+
+        For :data:`HI_DISK` the draws go through the grid's :class:`RayTable` (each draw sums only the
+        rays within its own tail radius; ``precision`` "float32" by default, |d mu| / mu ~ 1e-8, or
+        "float64"; ``batch`` is not used). Other profiles are vmapped in batches of ``batch`` (default: sized
+        to ~2e7 ray evaluations) under one jitted function in float64; after the first call each draw costs one
+        density evaluation per ray.
+        """
+        n = int(np.shape(next(iter(params.values())))[0])
+        if profile is HI_DISK:
+            t = getattr(self, "_ray_table_sorted", None)
+            if t is None:
+                t = RayTable.from_grid(self)
+                object.__setattr__(self, "_ray_table_sorted", t)  # frozen dataclass: a private memo
+            return t.magnifications(params, precision=precision)
+        if batch is None:
+            batch = int(max(1, min(n, 2e7 // max(self.n_rays, 1))))
+        fn = _batched_mu(profile)
+        x, y, w = self.ray_table()
+        out = np.empty(n)
+        for start in range(0, n, batch):
+            stop = min(start + batch, n)
+            chunk = {k: jnp.asarray(np.asarray(v)[start:stop]) for k, v in params.items()}
+            if stop - start < batch:  # pad: one compiled shape
+                chunk = {k: jnp.concatenate([v, jnp.repeat(v[-1:], batch - (stop - start), axis=0)])
+                         for k, v in chunk.items()}
+            out[start:stop] = np.asarray(fn(x, y, w, chunk))[: stop - start]
+        return out
+
+    # ---- products --------------------------------------------------------------------------
+    def lattice_bounds(self):
+        """(i0, i1, j0, j1) inclusive lattice bounds of the kept pixels."""
+        return (int(self.ij[:, 0].min()), int(self.ij[:, 0].max()), int(self.ij[:, 1].min()),
+                int(self.ij[:, 1].max()))
+
+    def image(self, profile: SourceProfile, params, pad: int = 2):
+        """The lensed image on the bounding lattice: (array[ny, nx] per arcsec^2, centre_x, centre_y) in arcsec."""
+        i0, i1, j0, j1 = self.lattice_bounds()
+        i0 -= pad
+        j0 -= pad
+        i1 += pad
+        j1 += pad
+        img = np.zeros((j1 - j0 + 1, i1 - i0 + 1))
+        vals = np.asarray(self.pixel_values(profile, params))
+        img[self.ij[:, 1] - j0, self.ij[:, 0] - i0] = vals
+        p = self.pixel_arcsec
+        cx = -0.5 * (i0 + i1) * p
+        cy = 0.5 * (j0 + j1) * p
+        return img, cx, cy
+
+    def source_magnification_map(self, cell_arcsec: float | None = None, half_size_arcsec: float | None = None):
+        """Source-plane magnification map around the source: 2-D histogram of rays times area ratio.
+
+        Returns (mu_map[ny, nx], x_edges, y_edges) in the frame (x East: column 0 is the *West* edge
+        so the array displays North-up East-left like the image). Complete only within
+        ``radius_arcsec`` of the source centre (rays were kept only for that circle).
+        """
+        h = half_size_arcsec or self.radius_arcsec
+        c = cell_arcsec or max(h / 100.0, self.pixel_arcsec / 4)
+        n = int(np.ceil(2 * h / c))
+        x0, y0 = self.centre_arcsec
+        xe = x0 + h - np.arange(n + 1) * c  # decreasing: West to the right
+        ye = y0 - h + np.arange(n + 1) * c
+        bx, by, w = self.ray_arrays()
+        hist, _, _ = np.histogram2d(by, -bx, bins=[ye, -xe], weights=w)
+        return hist / c**2, xe, ye
+
+
+class _Static:
+    """Wraps static pytree aux data; equality by identity of the wrapped arrays keeps jit caching cheap."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __hash__(self):
+        return hash(tuple(id(v) for v in self.value))
+
+    def __eq__(self, other):
+        return isinstance(other, _Static) and all(a is b for a, b in zip(self.value, other.value))
+
+
+def _sub_offsets(s: int) -> np.ndarray:
+    """Offsets (units of the pixel) of an s x s sub-ray lattice centred in the pixel."""
+    return (np.arange(s) + 0.5) / s - 0.5
+
+
+def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec: float,
+                            settings: GridSettings | None = None, cosmology: Cosmology | None = None,
+                            progress: bool = False) -> SourcePlaneGrid:
+    """Trace rays for every image of the source-plane circle (centre, radius) and cache them.
+
+    ``centre_arcsec`` (x East, y North) and ``radius_arcsec`` are in the lens frame's source plane;
+    the radius must enclose the source (for an HI disk, several scale lengths of the largest disk
+    that will be drawn: :func:`hi_disk_radius_arcsec`). ``cosmology`` sets D_LS/D_S (None: the lens
+    model's default, Planck15 for analytic and map lenses).
+    """
+    st = settings or GridSettings()
+    in_range("radius_arcsec", radius_arcsec, 0, None, lo_open=True, unit="arcsec")
+    xs, ys = (float(v) for v in centre_arcsec)
+    p = st.pixel_arcsec
+    m = max(1, int(round(st.coarse_pixel_arcsec / p)))
+    cp = m * p
+    tracer = _Tracer(lens, z_source, cosmology)
+
+    # coarse lattice: cell (I, J) holds fine pixels i in [I m, I m + m), j likewise
+    cx0, cy0 = st.search_centre_arcsec
+    H = st.search_half_size_arcsec
+    bx0, bx1, by0, by1 = cx0 - H, cx0 + H, cy0 - H, cy0 + H
+    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    if fp is not None:
+        # a map is defined only inside its footprint: search there (one coarse cell inside its edge)
+        fx0, fx1, fy0, fy1 = (float(v) for v in fp)
+        if not (fx0 + cp <= xs <= fx1 - cp and fy0 + cp <= ys <= fy1 - cp):
+            raise FootprintError(f"source position ({xs:.3f}, {ys:.3f}) arcsec lies outside the footprint of lens "
+                                 f"model {getattr(lens, 'name', '?')}: x in [{fx0:.1f}, {fx1:.1f}], "
+                                 f"y in [{fy0:.1f}, {fy1:.1f}] arcsec")
+        bx0, bx1 = max(bx0, fx0 + cp), min(bx1, fx1 - cp)
+        by0, by1 = max(by0, fy0 + cp), min(by1, fy1 - cp)
+    Imin = int(np.ceil(-bx1 / cp))
+    Imax = int(np.floor(-bx0 / cp))
+    Jmin = int(np.ceil(by0 / cp))
+    Jmax = int(np.floor(by1 / cp))
+    nI, nJ = Imax - Imin, Jmax - Jmin
+    if nI * nJ > 4e6:
+        raise InputError(f"search region too large for coarse_pixel_arcsec={st.coarse_pixel_arcsec}: "
+                         f"{nI} x {nJ} cells; reduce search_half_size_arcsec or raise coarse_pixel_arcsec")
+    fx_lo, fx_hi, fy_lo, fy_hi = _coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
+    dx = np.maximum(np.maximum(fx_lo - xs, xs - fx_hi), 0.0)
+    dy = np.maximum(np.maximum(fy_lo - ys, ys - fy_hi), 0.0)
+    sel = dx**2 + dy**2 < radius_arcsec**2
+    if not sel.any():
+        raise InputError(f"no image of the source at ({xs:.3f}, {ys:.3f}) arcsec (radius {radius_arcsec:.3f}) "
+                         f"was found inside the search box of half-size {H} arcsec about {st.search_centre_arcsec}")
+    sel = ndimage.binary_dilation(sel, structure=np.ones((3, 3), bool))
+
+    s = st.supersample
+    off = _sub_offsets(s)
+    OX, OY = np.meshgrid(off, off, indexing="ij")
+    sub_dx = (-OX * p).ravel()  # i grows West: x decreases
+    sub_dy = (OY * p).ravel()
+    r2max = radius_arcsec**2
+    a_m = np.arange(m)
+
+    def pixel_indices(I, J):
+        """Fine-lattice indices (n_cells, m, m) of the pixels of coarse cells (I, J)."""
+        fi = np.broadcast_to((I[:, None] * m + a_m)[:, :, None], (I.size, m, m))
+        fj = np.broadcast_to((J[:, None] * m + a_m)[:, None, :], (J.size, m, m))
+        return fi, fj
+
+    def trace_cells(cells_mask):
+        """(I, J) of the cells, their sub-rays' beta (n_cells, m m, s^2) and which land in the circle."""
+        I, J = np.nonzero(cells_mask)
+        I = I + Imin
+        J = J + Jmin
+        fi, fj = pixel_indices(I, J)
+        rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (n, m, m, s^2)
+        rx = rx.reshape(I.size, m * m, s * s)
+        ry = ry.reshape(I.size, m * m, s * s)
+        return I, J, rx, ry, (rx - xs) ** 2 + (ry - ys) ** 2 < r2max
+
+    parts = [trace_cells(sel)]
+    total_in = int(parts[0][4].sum())
+    grown = 0
+    added = 0
+    for grown in range(1, st.max_grow + 1):
+        ring = ndimage.binary_dilation(sel, structure=np.ones((3, 3), bool)) & ~sel
+        if not ring.any():
+            break
+        parts.append(trace_cells(ring))
+        added = int(parts[-1][4].sum())
+        sel = sel | ring
+        total_in += added
+        if added <= st.converge_tol * max(total_in, 1):
+            break
+    else:
+        raise InputError(f"image region did not converge after {st.max_grow} rings (last ring added {added} of "
+                         f"{total_in} rays); increase search_half_size_arcsec or coarse_pixel_arcsec")
+    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) for k in range(5))
+    if sel[0, :].any() or sel[-1, :].any() or sel[:, 0].any() or sel[:, -1].any():
+        # rays in the outer coarse ring are allowed only if none lands in the circle
+        edge = np.isin(I, [Imin, Imax - 1]) | np.isin(J, [Jmin, Jmax - 1])
+        if int(inside[edge].sum()):
+            where = "the lens model's footprint" if fp is not None else f"the search box (half-size {H} arcsec)"
+            raise InputError(f"images of the source reach the edge of {where}: enlarge "
+                             f"GridSettings.search_half_size_arcsec or use a larger map")
+
+    keep = inside.any(axis=2)                                              # (n_cells, m m)
+    crit = None
+    if st.refine and st.refine_factor > 1 and keep.any():
+        crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).reshape(-1, m, m), (ry.mean(2) - ys).reshape(-1, m, m))
+        crit = crit.reshape(keep.shape)[keep]
+    fi, fj = (f.reshape(keep.shape) for f in pixel_indices(I, J))
+    ij = np.stack([fi[keep], fj[keep]], axis=1)
+    rx, ry = rx[keep], ry[keep]
+
+    # adaptive refinement: critical-curve crossings and large source-plane footprints
+    ref_rows = np.zeros(0, dtype=int)
+    rbx = np.zeros((0, (s * st.refine_factor) ** 2))
+    rby = np.zeros_like(rbx)
+    if crit is not None and ij.shape[0]:
+        size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
+        rsize = st.refine_size_arcsec if st.refine_size_arcsec is not None else np.inf
+        ref_rows = np.nonzero(crit | (size > rsize))[0]
+        if ref_rows.size:
+            sr = s * st.refine_factor
+            roff = _sub_offsets(sr)
+            ROX, ROY = np.meshgrid(roff, roff, indexing="ij")
+            xc = -ij[ref_rows, 0] * p
+            yc = ij[ref_rows, 1] * p
+            qx, qy = tracer.points((xc[:, None] - ROX.ravel()[None, :] * p).ravel(),
+                                   (yc[:, None] + ROY.ravel()[None, :] * p).ravel())
+            rbx = qx.reshape(-1, sr * sr)
+            rby = qy.reshape(-1, sr * sr)
+    info = {"n_coarse_cells": int(sel.sum()), "grow_rings": grown, "n_pixels": int(ij.shape[0]),
+            "n_refined": int(ref_rows.size), "coarse_pixel_arcsec": cp}
+    # NumPy arrays (jnp functions take them as they are): converting data-dependent shapes to device arrays
+    # compiled a staging function per grid
+    return SourcePlaneGrid(bx=rx, by=ry, rbx=rbx, rby=rby,
+                           ref_rows=ref_rows, ij=ij, pixel_arcsec=p, z_source=float(z_source),
+                           centre_arcsec=(xs, ys), radius_arcsec=float(radius_arcsec), settings=st,
+                           lens_name=getattr(lens, "name", type(lens).__name__), frame=getattr(lens, "frame", None),
+                           info=info)
+
+
+def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+    """True for pixels next to a critical curve: the lattice triangles of neighbouring pixel centres
+    around them map to the source plane with different orientations (det A changes sign).
+
+    The traced pixels come in coarse cells: ``bx``, ``by`` (n_cells, m, m) hold one representative source
+    position per pixel of cell (I, J) (pixel (a, b) is fine pixel (I m + a, J m + b)). Neighbours across a
+    cell edge are looked up in the adjacent cells; pixels at the rim of the traced region (where no flux
+    lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans.
+    """
+    n, m, _ = bx.shape
+    I0, J0 = int(I.min()) - 1, int(J.min()) - 1
+    look = np.full((int(I.max()) - I0 + 2, int(J.max()) - J0 + 2), -1)
+    look[I - I0, J - J0] = np.arange(n)
+
+    def nb(di, dj):
+        k = look[I - I0 + di, J - J0 + dj]
+        return np.nonzero(k >= 0)[0], k[k >= 0]
+
+    def pad_after(A):  # (n, m + 1, m + 1): row m from cell I + 1, column m from cell J + 1
+        P = np.full((n, m + 1, m + 1), np.nan, dtype=np.float32)
+        P[:, :m, :m] = A
+        r, k = nb(1, 0)
+        P[r, m, :m] = A[k, 0, :]
+        r, k = nb(0, 1)
+        P[r, :m, m] = A[k, :, 0]
+        r, k = nb(1, 1)
+        P[r, m, m] = A[k, 0, 0]
+        return P
+
+    # float32 (positions are offsets from the source centre): only orientation signs are needed, and a sign
+    # can flip by rounding only where |det A| is ~1e-6 of a pixel's area, on the curve itself (flagged anyway)
+    X, Y = pad_after(bx), pad_after(by)
+    # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
+    # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
+    # xa(a, b+1) yb(a+1, b) - xb(a+1, b) ya(a, b+1)
+    xa, ya = X[:, 1:, :] - X[:, :-1, :], Y[:, 1:, :] - Y[:, :-1, :]     # (n, m, m + 1)
+    xb, yb = X[:, :, 1:] - X[:, :, :-1], Y[:, :, 1:] - Y[:, :, :-1]     # (n, m + 1, m)
+    with np.errstate(invalid="ignore"):
+        t1 = xa[:, :, :m] * yb[:, :m, :] - xb[:, :m, :] * ya[:, :, :m]
+        t2 = xa[:, :, 1:] * yb[:, 1:, :] - xb[:, 1:, :] * ya[:, :, 1:]
+
+    def pad_before(S):  # (n, m + 1, m + 1): row 0 from cell I - 1, column 0 from cell J - 1
+        Q = np.zeros((n, m + 1, m + 1), dtype=bool)
+        Q[:, 1:, 1:] = S
+        r, k = nb(-1, 0)
+        Q[r, 0, 1:] = S[k, m - 1, :]
+        r, k = nb(0, -1)
+        Q[r, 1:, 0] = S[k, :, m - 1]
+        r, k = nb(-1, -1)
+        Q[r, 0, 0] = S[k, m - 1, m - 1]
+        return Q
+
+    out = []
+    for S in ((t1 > 0) | (t2 > 0), (t1 < 0) | (t2 < 0)):
+        Q = pad_before(S)  # every square touches its 4 corner pixels
+        out.append(Q[:, :-1, :-1] | Q[:, 1:, :-1] | Q[:, :-1, 1:] | Q[:, 1:, 1:])
+    return out[0] & out[1]
