@@ -62,7 +62,7 @@ def run_one(src, spec, cfg, label, z_lens=None, repeat: int = 1):
                       key=lambda t: t["cpu_s"])
         return runs[len(runs) // 2]
     from hilens_infer import raytrace as R
-    from hilens_infer import simulate as S
+    from hilens_infer.simulate import grids as S
 
     R._COARSE.clear()
     S._ALPHA_CACHE.clear()

@@ -9,6 +9,8 @@ import xarray as xr
 from scipy import stats
 
 from hilens_infer import simulate as S
+from hilens_infer.simulate import grids as S_grids
+from hilens_infer.simulate import lenses as S_lenses
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import InputError
 from hilens_infer.hi.disk import solve_rd_kpc
@@ -146,7 +148,7 @@ def test_reproducible_and_independent_of_chunk_history():
     again = S.simulate(SRC, SIS_SPEC, c)
     xr.testing.assert_identical(full, again)
     # chunk 2 alone, in a fresh process state (no cached grids), equals chunk 2 of the full run
-    S._GRID_CACHE.clear()
+    S_grids._GRID_CACHE.clear()
     plan = S.chunk_plan(c.n, c.chunk)
     lens = S.load_lens_cached(SIS_SPEC)
     one = S.simulate_chunk(SRC, lens, c, plan[2], lens_spec=SIS_SPEC)
@@ -180,7 +182,7 @@ class _FakeMCMC:
 
 def test_realisations_are_recorded_per_draw(monkeypatch):
     spec = "fake-mcmc.par"
-    monkeypatch.setitem(S._LENS_CACHE, (spec, None, None), _FakeMCMC())
+    monkeypatch.setitem(S_lenses._LENS_CACHE, (spec, None, None), _FakeMCMC())
     ds = S.simulate(SRC, spec, cfg(n=8, chunk=4, realisations=2, prior="uniform:7,7.5",
                                    settings=GridSettings(pixel_arcsec=0.2, supersample=2,
                                                                  search_half_size_arcsec=50)))

@@ -1,0 +1,91 @@
+"""One chunk of an ensemble, in memory: :func:`simulate_chunk` (draws, magnifications, provenance
+attributes) and :func:`config_hash` (what fixes a chunk's numbers). Imports config, lenses, draws and grids.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import jax
+import numpy as np
+import xarray as xr
+
+from .. import __version__
+from ..simset import DRAW_DIM
+from ..sources import Source
+from .config import ChunkSpec, SimulationConfig
+from .draws import draw_parameters
+from .grids import magnify_draws, source_q_min
+from .lenses import lens_label
+
+
+def _json(v) -> str:
+    return json.dumps(v, sort_keys=True, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+
+
+def config_hash(source: Source, lens_spec: str, z_lens, config: SimulationConfig, realisations) -> str:
+    """SHA-256 (16 hex digits) of everything that fixes the numbers of an ensemble's chunks."""
+    d = {"source": source.to_dict(), "lens": str(lens_spec).strip(), "z_lens": z_lens,
+         "prior": config.mass_prior(source).attr(), "n": int(config.n), "chunk": int(config.chunk),
+         "seed": int(config.seed), "realisations": list(realisations) if realisations else None,
+         "settings": config.settings.describe(),
+         "nuisance": dataclasses.asdict(config.nuisance), "position": config.position,
+         "cosmology": config.cosmo.describe()}
+    return hashlib.sha256(_json(d).encode()).hexdigest()[:16]
+
+
+def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSpec, *, lens_spec: str | None = None,
+                   n_chunks: int | None = None, chash: str = "", cache_key=None,
+                   timings: dict | None = None) -> xr.Dataset:
+    """The SimulationSet of one chunk (``spec`` from :func:`chunk_plan`) for ``source`` behind ``lens``.
+
+    ``lens`` is the LensModel of this chunk's realisation. Draws come from
+    ``fold_in(PRNGKey(config.seed), spec.index)``; the Dataset has one row per draw (coordinate
+    ``draw`` = global draw index) and the attributes listed in :mod:`hilens_infer.simset` plus the
+    provenance (source record, lens spec, priors, M*-M_HI relation, grids, seed, chunk).
+    """
+    cosmo = config.cosmo
+    prior = config.mass_prior(source)
+    key = jax.random.fold_in(jax.random.PRNGKey(int(config.seed)), int(spec.index))
+    draws = draw_parameters(key, spec.size, prior, source, config.nuisance)
+    centre = source.source_offsets(lens, cosmo, config.position)
+    res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
+                        cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
+                        q_min=source_q_min(source))
+    flux = cosmo.hi_flux_jyhz(draws["log_mhi"], res["mu"], source.z)
+    idx = np.arange(spec.start, spec.start + spec.size)
+    data = {
+        "log_mhi": (DRAW_DIM, draws["log_mhi"], {"units": "log10 Msun", "long_name": "intrinsic HI mass"}),
+        "r_c": (DRAW_DIM, draws["r_c"], {"units": "1", "long_name": "central H2/HI ratio R_c"}),
+        "inc_deg": (DRAW_DIM, draws["inc_deg"], {"units": "deg", "long_name": "inclination (0 = face on)"}),
+        "pa_deg": (DRAW_DIM, draws["pa_deg"], {"units": "deg", "long_name": "position angle East of North"}),
+        "r_d_kpc": (DRAW_DIM, res["r_d_kpc"], {"units": "kpc", "long_name": "HI scale length"}),
+        "mu": (DRAW_DIM, res["mu"], {"units": "1", "long_name": "HI magnification mu_HI"}),
+        "flux_jyhz": (DRAW_DIM, np.asarray(flux, float), {"units": "Jy Hz", "long_name": "lensed HI flux S_HI"}),
+    }
+    if spec.realisation is not None:
+        data["realisation"] = (DRAW_DIM, np.full(spec.size, int(spec.realisation), dtype=np.int64),
+                               {"long_name": "lens-model MCMC realisation (0-based row of bayes.dat)"})
+    if "log_mstar" in draws:
+        data["log_mstar"] = (DRAW_DIM, draws["log_mstar"], {"units": "log10 Msun",
+                                                            "long_name": "intrinsic stellar mass drawn"})
+    ra, dec = lens.frame.to_radec(centre[0], centre[1])
+    spec_str = str(lens_spec) if lens_spec is not None else str(getattr(lens, "name", "lens"))
+    attrs = {
+        "source": source.name, "z_source": float(source.z), "lens_model": lens_label(spec_str),
+        "prior": prior.attr(), "seed": int(config.seed), "hilens_version": __version__,
+        "lens_spec": spec_str, "lens_name": str(getattr(lens, "name", "")), "z_lens": float(lens.z_lens),
+        "realisation": -1 if spec.realisation is None else int(spec.realisation), "realisation_slot": int(spec.slot),
+        "chunk": int(spec.index), "n_chunks": int(n_chunks or 0), "chunk_size": int(config.chunk),
+        "draw_start": int(spec.start), "n_draws_total": int(config.n), "config_hash": chash,
+        "key_derivation": "jax.random.fold_in(jax.random.PRNGKey(seed), chunk), then split(4): mass, R_c, i, PA",
+        "source_json": source.to_json(), "source_x_arcsec": float(centre[0]), "source_y_arcsec": float(centre[1]),
+        "source_ra_deg": float(ra), "source_dec_deg": float(dec), "position_mode": config.position,
+        "prior_json": _json(prior.describe()), "nuisance_json": _json(config.nuisance.describe(source)),
+        "mhi_relation": _json(prior.relation.describe()),
+        "grid_settings": _json(config.settings.describe()),
+        "grids_json": _json(res["grids"]), "cosmology": _json(cosmo.describe()),
+        "flux_relation": "S_HI [Jy Hz] = mu M_HI / (49.7 D_L^2) (METHOD.md)",
+    }
+    return xr.Dataset(data, coords={DRAW_DIM: idx}, attrs=attrs)
