@@ -1,0 +1,265 @@
+"""Source-plane grids and the magnifications of many draws (:func:`magnify_draws`, :func:`source_q_min`).
+
+The ray-traced grid (:func:`~hilens_infer.raytrace.build_source_plane_grid`) must contain
+the largest disk drawn and resolve the smallest (``GridSettings.for_disk``). Each draw is put on the
+coarsest pixel level that resolves it (``GridSettings.pixel_levels``: level k has pixel ``pixel_arcsec / 2^k``;
+thin, nearly edge-on disks need finer levels), and each level has one grid, sized for the largest disk
+the configuration can put there: the prior's mass range with R_c within +-6 sigma and axis ratios down
+to :func:`source_q_min`. Which grids exist depends on the configuration only (the prior's mass range,
+redshift, orientation prior, settings), never on the draws, so results do not depend on chunking
+history or caches. A draw larger than its level's grid allows (R_c beyond 6 sigma, p ~ 2e-9, or an
+inclination beyond 4 sigma of a fixed orientation) is traced on an extra grid made for it. The levels
+of one source share one traced search lattice. A grid's rays become one flat table sorted by
+source-plane distance (:class:`~hilens_infer.raytrace.RayTable`): each draw sums only the rays within
+its own tail radius (:func:`~hilens_infer.raytrace.hi_disk_radius_arcsec`, < ``tail_fraction`` of its
+mass outside), with exactly the weights of :meth:`~hilens_infer.raytrace.SourcePlaneGrid.magnification`,
+one draw at a time in a jitted ``lax.map`` (on CPUs ~3.5x faster than vmapping the (draws, rays) block),
+in float32 with float64 block sums (|d mu| / mu ~ 1e-8, half the cost of float64). The image search
+box of a grid is centred on the source with half-size radius + max|alpha| (every image of a point at
+beta lies |alpha(theta)| from it).
+
+Holds the per-process caches ``_GRID_CACHE`` (built grids, LRU of ``_GRID_CACHE_SIZE``) and
+``_ALPHA_CACHE`` (max|alpha| per lens, z, box). Imports priors and raytrace; no higher simulate submodule.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..cosmology import Cosmology, default_cosmology
+from ..errors import InputError
+from ..hi.disk import Q_MIN
+from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
+from ..raytrace.tracer import _shooter
+from ..sources import Source
+from .priors import NuisancePriors
+
+#: sigma range of ln R_c a level's grid is sized for (draws beyond get their own grid)
+_RC_NSIGMA = 6.0
+#: sigma range of a fixed orientation's inclination scatter the level grids are sized for
+_INC_NSIGMA = 4.0
+#: grids kept per process (LRU), keyed by lens, redshift, centre, radius and settings (a task uses 3-6)
+_GRID_CACHE_SIZE = 8
+
+
+_GRID_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
+
+
+@functools.lru_cache(maxsize=None)
+def _solve_rd_jit():
+    from ..hi.disk import solve_rd_kpc
+
+    return jax.jit(solve_rd_kpc)
+
+
+@functools.lru_cache(maxsize=4096)
+def _rd_range_kpc(lo: float, hi: float, nuisance: NuisancePriors) -> tuple[float, float]:
+    """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c within +-6 sigma (dense 17 x 17 sample)."""
+    m = np.linspace(lo, hi, 17)
+    lr = nuisance.ln_rc_mean + nuisance.ln_rc_sd * np.linspace(-_RC_NSIGMA, _RC_NSIGMA, 17)
+    M, L = np.meshgrid(m, lr)
+    rd = np.asarray(_solve_rd_jit()(jnp.asarray(M.ravel()), jnp.asarray(np.exp(L.ravel()))))
+    rd = rd[np.isfinite(rd)]
+    if rd.size == 0:
+        raise InputError(f"no Obreschkow disk solution for log M_HI in [{lo}, {hi}]")
+    return float(rd.min()), float(rd.max())
+
+
+_ALPHA_CACHE: "OrderedDict[tuple, float]" = OrderedDict()
+
+
+def _alpha_max(lens, z, centre, reach, cosmo) -> float:
+    """Largest |theta - beta| [arcsec] on a 4" lattice within ``reach`` of ``centre`` (cached per lens, z, box)."""
+    key = (id(lens), float(z), round(float(centre[0]), 3), round(float(centre[1]), 3), round(float(reach), 3))
+    hit = _ALPHA_CACHE.get(key)
+    if hit is not None and hit[0] is lens:
+        return hit[1]
+    g = np.arange(-reach, reach + 1e-9, 4.0)
+    X, Y = np.meshgrid(centre[0] + g, centre[1] + g)
+    x, y = X.ravel(), Y.ravel()
+    bx, by = _shooter(lens, float(z), cosmo)(x, y, finite=False)
+    a = np.hypot(x - bx, y - by)
+    a = float(np.max(a[np.isfinite(a)])) if np.any(np.isfinite(a)) else 0.0
+    _ALPHA_CACHE[key] = (lens, a)
+    while len(_ALPHA_CACHE) > 64:
+        _ALPHA_CACHE.popitem(last=False)
+    return a
+
+
+def _search_settings(st: GridSettings, centre, radius: float, lens=None, z=None, cosmo=None) -> GridSettings:
+    """Settings whose search box surely holds every image of a disk of ``radius`` at ``centre`` (arcsec).
+
+    Every image theta of a source point beta satisfies |theta - beta| = |alpha(theta)|, so the images of
+    the disk lie within radius + max|alpha| of its centre: the box is centred on the source with that
+    half-size (max|alpha| sampled around it, +10 % + 10", rounded up to 50"), and its centre is rounded to
+    the coarse cell, so that the grids of one source share one traced search lattice; without a lens,
+    the configured box is enlarged to reach |centre| + 2 radius + 20".
+    """
+    if lens is not None:
+        fp = lens.footprint() if hasattr(lens, "footprint") else None
+        reach = radius + 150.0
+        if fp is not None:  # stay inside a map's footprint when sampling the deflection
+            reach = min(reach, max(10.0, min(abs(centre[0] - fp[0]), abs(fp[1] - centre[0]),
+                                             abs(centre[1] - fp[2]), abs(fp[3] - centre[1])) - 1.0))
+        a = _alpha_max(lens, z, (round(float(centre[0]), 3), round(float(centre[1]), 3)), 50.0 * math.ceil(reach / 50.0),
+                       cosmo)
+        half = float(math.ceil((radius + 1.1 * a + 10.0 + st.coarse_pixel_arcsec) / 50.0) * 50.0)
+        c = st.coarse_pixel_arcsec
+        return dataclasses.replace(st, search_centre_arcsec=(round(float(centre[0]) / c) * c,
+                                                             round(float(centre[1]) / c) * c),
+                                   search_half_size_arcsec=half)
+    need = max(abs(centre[0] - st.search_centre_arcsec[0]), abs(centre[1] - st.search_centre_arcsec[1])) \
+        + 2.0 * radius + 20.0
+    if need > st.search_half_size_arcsec:
+        st = dataclasses.replace(st, search_half_size_arcsec=float(math.ceil(need / 10.0) * 10.0))
+    return st
+
+
+@dataclass(frozen=True)
+class _GridSummary:
+    """What is kept of a built grid besides its ray table (the grid's own arrays are dropped to save memory)."""
+
+    pixel_arcsec: float
+    radius_arcsec: float
+    n_pixels: int
+    n_rays: int
+    settings: GridSettings
+
+
+def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
+    """(grid summary, ray table) of the images of the circle (centre, ``radius``) [arcsec] traced with the
+    settings ``st`` (pixel already chosen; search box sized here), cached when ``cache_key`` is given."""
+    ts, cs = time.perf_counter(), time.process_time()
+    st = _search_settings(st, centre, radius, lens, z, cosmo)
+    if timings is not None:  # sizing the search box (deflection sampled once per lens, z, box) counts as grid time
+        timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - ts
+        timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - cs
+    key = None
+    if cache_key is not None:
+        key = (cache_key, float(z), round(float(centre[0]), 9), round(float(centre[1]), 9), round(radius, 9), st,
+               cosmo.name)
+        hit = _GRID_CACHE.get(key)
+        if hit is not None:
+            _GRID_CACHE.move_to_end(key)
+            return hit
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
+    except InputError as exc:
+        if "edge of the search box" not in str(exc):
+            raise
+        st = dataclasses.replace(st, search_half_size_arcsec=2 * st.search_half_size_arcsec)
+        g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
+    hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings), RayTable.from_grid(g))
+    if timings is not None:
+        timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
+        timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
+        timings["n_grids"] = timings.get("n_grids", 0) + 1
+    if key is not None:
+        _GRID_CACHE[key] = hit
+        while len(_GRID_CACHE) > _GRID_CACHE_SIZE:
+            _GRID_CACHE.popitem(last=False)
+    return hit
+
+
+def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
+    """Largest r_d [arcsec] a disk at pixel level ``k`` can have when r_d <= rd_hi and q >= q_lo.
+
+    A disk is at level k above the coarsest when the next coarser pixel p_(k-1) = 2 p_k fails a rule of
+    :meth:`GridSettings.pixel_levels`: r_d < min_pixels_per_rd p_(k-1) or q r_d < min_pixels_per_thickness
+    p_(k-1); the bound is largest at q_lo. The coarsest level takes every disk up to rd_hi.
+    """
+    if k == st.coarsest_level:
+        return rd_hi
+    p_prev = st.pixel_arcsec / 2.0 ** (k - 1)
+    t = max(st.min_pixels_per_rd * p_prev, st.min_pixels_per_thickness * p_prev / max(q_lo, Q_MIN))
+    return min(rd_hi, t)
+
+
+def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
+                  cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None,
+                  cache_key=None, timings: dict | None = None, log_mhi_range=None,
+                  q_min: float | None = None) -> dict:
+    """mu_HI and r_d for many draws of one source (centre: source-plane x, y arcsec in the lens frame).
+
+    ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Each draw is traced at the coarsest
+    pixel level that resolves it (``GridSettings.pixel_levels``, the rules of ``for_disk``), on one
+    grid per level. A level's grid is sized for the largest disk the prior can put on it: the r_d range
+    of ``log_mhi_range`` (the prior's support; default the draws' range) with R_c within +-6 sigma, and
+    axis ratios down to ``q_min`` (default hi.disk.Q_MIN, i.e. any inclination); so which grids exist
+    depends on the configuration, never on the draws, and results do not depend on chunking history or
+    caches. Each draw sums only the rays within its own tail radius
+    (:class:`~hilens_infer.raytrace.RayTable`); draws larger than their level's grid allows (R_c beyond
+    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. Returns ``{"mu", "r_d_kpc",
+    "grids"}`` (``grids``: one dict per grid used: level, pixel, radius, rays, draws). Raises if any
+    magnification is not finite and > 0.
+    """
+    st = settings or GridSettings()
+    cosmo = cosmology or default_cosmology()
+    nz = nuisance or NuisancePriors()
+    p = hi_disk_params(draws["log_mhi"], draws["r_c"], draws["inc_deg"], draws["pa_deg"], centre[0], centre[1],
+                       z, cosmo)
+    p = {k: np.asarray(v, dtype=float) for k, v in p.items()}
+    rd = p["r_d_arcsec"]
+    if not np.all(np.isfinite(rd)):
+        bad = int(np.argmax(~np.isfinite(rd)))
+        raise InputError(f"no HI disk solution for draw {bad} (log M_HI = {draws['log_mhi'][bad]:.3f}, "
+                         f"R_c = {draws['r_c'][bad]:.3g})")
+    kpa = float(cosmo.kpc_per_arcsec(z))
+    n = rd.size
+    lm = np.asarray(draws["log_mhi"], float)
+    lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
+    rd_hi = _rd_range_kpc(float(lo), float(hi), nz)[1] / kpa
+    q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
+    mu = np.full(n, np.nan)
+    info = []
+    t0, c0 = time.perf_counter(), time.process_time()
+    g_before = (timings or {}).get("grid_s", 0.0)
+    gc_before = (timings or {}).get("grid_cpu_s", 0.0)
+    for k in np.unique(level):
+        sel = np.nonzero(level == k)[0]
+        st_k = st.at_level(int(k))
+        rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
+        jobs = [(sel[rd[sel] <= rd_max], rd_max, "level")]
+        over = sel[rd[sel] > rd_max]
+        if over.size:  # beyond what the prior puts on this level: a grid made for exactly these draws
+            jobs.append((over, float(rd[over].max()), "overflow"))
+        for ss, r_max, what in jobs:
+            if ss.size == 0:
+                continue
+            radius = hi_disk_radius_arcsec(r_max, st.tail_fraction)
+            g, table = _grid(lens, z, centre, radius, st_k, cosmo, cache_key if what == "level" else None, timings)
+            mu[ss] = table.magnifications({key: v[ss] for key, v in p.items()})
+            info.append({"level": int(k), "kind": what, "rd_max_arcsec": float(r_max), "pixel_arcsec": g.pixel_arcsec,
+                         "radius_arcsec": g.radius_arcsec, "n_pixels": g.n_pixels, "n_rays": g.n_rays,
+                         "n_draws": int(ss.size), "mean_rays_per_draw": float(np.mean(table.rays_within_tail(rd[ss]))),
+                         "search_half_size_arcsec": g.settings.search_half_size_arcsec})
+    if timings is not None:
+        total = time.perf_counter() - t0
+        timings["mu_s"] = timings.get("mu_s", 0.0) + total - (timings.get("grid_s", 0.0) - g_before)
+        timings["mu_cpu_s"] = timings.get("mu_cpu_s", 0.0) + time.process_time() - c0 - (
+            timings.get("grid_cpu_s", 0.0) - gc_before)
+        timings["n_draws"] = timings.get("n_draws", 0) + n
+    if not (np.all(np.isfinite(mu)) and np.all(mu > 0)):
+        bad = int(np.argmax(~(np.isfinite(mu) & (mu > 0))))
+        raise InputError(f"ray tracing gave mu = {mu[bad]!r} for draw {bad}: the disk left the traced region or "
+                         f"the lens model is not finite there")
+    return {"mu": mu, "r_d_kpc": rd * kpa, "grids": info}
+
+
+def source_q_min(source: Source | None) -> float:
+    """Smallest axis ratio cos i the inclination prior of ``source`` produces within 4 sigma (hi.disk.Q_MIN
+    for free orientations or when the range reaches edge-on); sizes the pixel-level grids."""
+    if source is None or source.inc_deg is None:
+        return Q_MIN
+    top = float(source.inc_deg) + _INC_NSIGMA * float(source.inc_sigma_deg)
+    return Q_MIN if top >= 90.0 else max(Q_MIN, math.cos(math.radians(top)))
