@@ -56,7 +56,7 @@ class EmulatorWarning(UserWarning):
 
 
 # ---------------------------------------------------------------------------------------------
-# pure JAX kernels (shared with infer.py)
+# pure JAX kernels (shared with infer/)
 # ---------------------------------------------------------------------------------------------
 
 def clamped_knots(n_interior: int, degree: int = 3) -> np.ndarray:

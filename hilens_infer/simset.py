@@ -17,7 +17,7 @@ with one dimension ``draw`` and one row per ray-traced draw of the nuisance para
 with attributes ``source``, ``z_source``, ``lens_model``, ``prior`` (e.g. ``"uniform:8,11"``),
 ``seed``, ``hilens_version`` (and the grid settings, free form).
 
-This module only knows the schema (the campaign that fills it lives in ``simulate.py``);
+This module only knows the schema (the simulations that fill it live in ``simulate/``);
 :func:`synthetic_simset` makes realistic *fake* ensembles so that the emulator and the
 inference can be exercised without ray tracing.
 """
