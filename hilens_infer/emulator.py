@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import hashlib
 import json
 import logging
 import math
@@ -36,6 +37,7 @@ from jax.scipy.special import logsumexp, ndtr
 
 from . import __version__
 from .errors import FileFormatError, InputError
+from .schema import check_keys
 from .simset import open_simsets, parse_prior_attr
 
 log = logging.getLogger(__name__)
@@ -379,8 +381,8 @@ class Emulator:
 
     # ---- persistence ----
     def to_dict(self) -> dict:
-        """A JSON-serialisable dict (format ``hilens-emulator`` v1)."""
-        return {
+        """A JSON-serialisable dict (format ``hilens-emulator`` v1) with its ``checksum``."""
+        d = {
             "format": FORMAT_NAME, "format_version": FORMAT_VERSION, "hilens_version": __version__,
             "model": {
                 "kind": "bspline-gaussian-mixture", "degree": int(self.degree),
@@ -393,6 +395,8 @@ class Emulator:
             "provenance": _jsonable(self.provenance),
             "fit": _jsonable(self.fit_info),
         }
+        d["checksum"] = _checksum(d)
+        return d
 
     def save(self, path) -> Path:
         """Write the emulator as JSON (numbers, provenance, fit settings and loss) to ``path``."""
@@ -406,9 +410,21 @@ class Emulator:
         where = path if path is not None else "<emulator dict>"
         if not isinstance(d, dict) or d.get("format") != FORMAT_NAME:
             raise FileFormatError(where, f"not a {FORMAT_NAME} file (missing 'format': '{FORMAT_NAME}')")
-        if int(d.get("format_version", -1)) != FORMAT_VERSION:
+        if not isinstance(d.get("format_version"), int) or d["format_version"] != FORMAT_VERSION:
             raise FileFormatError(where, f"unsupported format_version {d.get('format_version')!r} "
                                          f"(this hilens reads {FORMAT_VERSION})")
+        check_keys(where, None, d, _TOP_KEYS, required=("model",))
+        if not isinstance(d["model"], dict):
+            raise FileFormatError(where, "'model' must be an object")
+        check_keys(where, "model", d["model"], _MODEL_KEYS, required=_MODEL_KEYS)
+        for key in ("provenance", "fit"):
+            if key in d and not isinstance(d[key], dict):
+                raise FileFormatError(where, f"{key!r} must be an object")
+        if d["model"]["kind"] != "bspline-gaussian-mixture":
+            raise FileFormatError(where, f"model kind {d['model']['kind']!r} is not 'bspline-gaussian-mixture'")
+        if "checksum" in d and d["checksum"] != _checksum(d):
+            raise FileFormatError(where, "checksum mismatch: the file was changed after it was written (or is "
+                                         "truncated); refit the emulator or restore the file")
         try:
             m = d["model"]
             cl = np.asarray(m["coef_logit"], dtype=float)
@@ -430,6 +446,14 @@ class Emulator:
                 raise FileFormatError(where, f"{name} has non-finite values")
         if not hi > lo:
             raise FileFormatError(where, f"mhi_range must be increasing, got {(lo, hi)}")
+        if not (1 <= degree <= 5) or knots.ndim != 1 or np.any(np.diff(knots) < 0) or not np.all(np.isfinite(knots)):
+            raise FileFormatError(where, f"knots must be a finite non-decreasing vector and degree in 1..5, got "
+                                         f"degree {degree}")
+        for name, v in (("y_scale", float(m["y_scale"])), ("sd_floor_dex", float(m["sd_floor_dex"]))):
+            if not (math.isfinite(v) and v > 0):
+                raise FileFormatError(where, f"{name} must be finite and > 0, got {v!r}")
+        if not math.isfinite(float(m["y_loc"])):
+            raise FileFormatError(where, "y_loc must be finite")
         return emu
 
     @classmethod
@@ -443,6 +467,20 @@ class Emulator:
         except json.JSONDecodeError as exc:
             raise FileFormatError(path, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
         return cls.from_dict(d, path=path)
+
+
+#: the keys of an emulator file and of its "model" object (anything else is an error)
+_TOP_KEYS = {"format", "format_version", "hilens_version", "model", "provenance", "fit", "checksum"}
+_MODEL_KEYS = {"kind", "degree", "knots", "mhi_range", "y_loc", "y_scale", "sd_floor_dex", "coef_logit",
+               "coef_mean", "coef_logsd"}
+
+
+def _checksum(d: dict) -> str:
+    """SHA-256 of the file's content without its checksum (canonical JSON: sorted keys; floats as repr,
+    which JSON round-trips exactly)."""
+    body = {k: v for k, v in d.items() if k != "checksum"}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
 
 
 @lru_cache(maxsize=16)
@@ -747,6 +785,10 @@ def _bin_mixture_quantile(lw, m, s, levels):
     return q, dens
 
 
+#: fewest held-out draws per mass bin for which the KS test and the quantile comparison mean anything
+MIN_DRAWS_PER_BIN = 10
+
+
 def validate_emulator(emu: Emulator, heldout_ds, n_bins: int = 5, q_levels=(0.16, 0.5, 0.84),
                       figure=None) -> EmulatorValidation:
     """Check ``emu`` against held-out draws (a SimulationSet, path or chunks) in ``n_bins`` mass bins.
@@ -756,6 +798,7 @@ def validate_emulator(emu: Emulator, heldout_ds, n_bins: int = 5, q_levels=(0.16
     Gneiting et al. 2007, JRSS B 69, 243, Sec. 3.1), tested by Kolmogorov-Smirnov
     (``scipy.stats.kstest``); and the 16/50/84 % quantiles of log10 mu compared with the
     empirical ones [dex] (target <= 0.02 dex). ``figure``: a path for a PIT-histogram PNG.
+    A bin with fewer than :data:`MIN_DRAWS_PER_BIN` draws is an :class:`InputError` (not a NaN row).
     """
     from scipy import stats
 
@@ -775,6 +818,15 @@ def validate_emulator(emu: Emulator, heldout_ds, n_bins: int = 5, q_levels=(0.16
         raise InputError(f"held-out draws span [{x.min():.3f}, {x.max():.3f}], outside the emulator range "
                          f"{emu.mhi_range}")
     edges = np.linspace(lo, hi, n_bins + 1)
+    counts = np.histogram(x[(x >= lo) & (x <= hi)], bins=edges)[0]
+    if np.any(counts < MIN_DRAWS_PER_BIN):
+        k = int(np.argmin(counts))
+        fit_bins = max(1, int(np.count_nonzero((x >= lo) & (x <= hi)) // (2 * MIN_DRAWS_PER_BIN)))
+        raise InputError(
+            f"validation needs >= {MIN_DRAWS_PER_BIN} held-out draws in every one of the {n_bins} mass bins; bin "
+            f"{edges[k]:.3f}-{edges[k + 1]:.3f} holds {int(counts[k])} (counts per bin: "
+            f"{', '.join(str(int(c)) for c in counts)}): give more held-out draws or fewer bins "
+            f"(n_bins / --bins, e.g. {min(fit_bins, n_bins - 1) if n_bins > 1 else 1})")
     levels = np.asarray(q_levels, dtype=float)
     lw_all, m_all, s_all = (np.asarray(a) for a in emu.components(jnp.asarray(x)))
     pit_all = np.asarray(mixture_cdf(jnp.asarray(lw_all), jnp.asarray(m_all), jnp.asarray(s_all), jnp.asarray(y)))
@@ -784,14 +836,6 @@ def validate_emulator(emu: Emulator, heldout_ds, n_bins: int = 5, q_levels=(0.16
         m = (x >= edges[i]) & ((x < edges[i + 1]) if i < n_bins - 1 else (x <= edges[i + 1]))
         nb = int(np.count_nonzero(m))
         res["n"].append(nb)
-        if nb < 5:
-            res["ks_stat"].append(np.nan)
-            res["ks_pvalue"].append(np.nan)
-            res["q_model"].append(np.full(levels.shape, np.nan))
-            res["q_emp"].append(np.full(levels.shape, np.nan))
-            res["q_mc"].append(np.full(levels.shape, np.nan))
-            pits.append(np.array([]))
-            continue
         u = pit_all[m]
         pits.append(u)
         ks = stats.kstest(u, "uniform")

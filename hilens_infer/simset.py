@@ -23,6 +23,7 @@ inference can be exercised without ray tracing.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -47,7 +48,7 @@ DRAW_DIM = "draw"
 
 __all__ = [
     "VARIABLES", "OPTIONAL_VARIABLES", "ATTRIBUTES", "DRAW_DIM",
-    "validate_simset", "open_simsets", "parse_prior_attr", "SyntheticMuModel", "synthetic_simset",
+    "validate_simset", "open_simsets", "find_chunk_files", "expand_simset_paths", "CHUNK_NAME_RE", "parse_prior_attr", "SyntheticMuModel", "synthetic_simset",
 ]
 
 
@@ -117,6 +118,42 @@ def validate_simset(ds, path=None) -> xr.Dataset:
     return ds
 
 
+#: file names of SimulationSet chunks: ``<source>__<lens tag>__cNNNN.nc``
+CHUNK_NAME_RE = re.compile(r"^(?P<src>.+?)__(?P<tag>.+)__c(?P<k>\d+)\.nc$")
+
+
+def find_chunk_files(directory) -> dict:
+    """Chunk files in ``directory`` grouped by (source, lens tag): ``{(source, tag): [paths sorted by chunk]}``."""
+    out: dict = {}
+    for p in sorted(Path(directory).glob("*__*__c*.nc")):
+        m = CHUNK_NAME_RE.match(p.name)
+        if m:
+            out.setdefault((m["src"], m["tag"]), []).append((int(m["k"]), p))
+    return {k: [p for _, p in sorted(v)] for k, v in out.items()}
+
+
+def expand_simset_paths(paths) -> list:
+    """Paths with every folder replaced by its chunk files (one (source, lens model) per folder, else
+    :class:`InputError` listing what it holds); Datasets and files are kept as they are."""
+    if isinstance(paths, (str, Path, xr.Dataset)):
+        paths = [paths]
+    out = []
+    for p in paths:
+        if isinstance(p, (str, Path)) and Path(p).is_dir():
+            groups = find_chunk_files(p)
+            if not groups:
+                raise FileFormatError(p, "folder holds no SimulationSet chunk files (<source>__<lens>__cNNNN.nc)")
+            if len(groups) > 1:
+                names = ", ".join(f"{s}__{t}" for s, t in groups)
+                raise InputError(f"{p}: the folder holds the ensembles of {len(groups)} (source, lens model) pairs "
+                                 f"({names}); give one pair's files, e.g. {p}/{next(iter(groups))[0]}__"
+                                 f"{next(iter(groups))[1]}__c*.nc")
+            out.extend(next(iter(groups.values())))
+        else:
+            out.append(p)
+    return out
+
+
 def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
     """Open and validate SimulationSet chunks (netCDF paths or Datasets) and concatenate them along ``draw``.
 
@@ -126,9 +163,7 @@ def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
     all chunks when they differ, and ``n_chunks`` added. Chunks drawn with different ``prior``
     attributes are refused (the emulator needs one known design).
     """
-    if isinstance(paths, (str, Path, xr.Dataset)):
-        paths = [paths]
-    paths = list(paths)
+    paths = expand_simset_paths(paths)
     if not paths:
         raise InputError("open_simsets: no SimulationSet given")
     dsets = []

@@ -41,6 +41,14 @@ File format (``models/sources/<name>.toml``)::
     pa_deg = 140.0             # East of North
     pa_sigma_deg = 5.0
 
+Every key is checked against this layout: an unknown key or table (``[orientaton]``, ``redshift =``,
+``log_mstar_imag``) is a :class:`~hilens_infer.errors.FileFormatError` naming the file, the line and the
+nearest known key, and numbers must be numbers. Besides the values above, ``[position]`` may record its
+provenance (``lens_model``, ``catalogue``, ``system``, ``z_traced``, ``cosmology``, ``method``, ``x_arcsec``,
+``y_arcsec``, ``rms_arcsec``), ``[stellar_mass]`` a ``status``, ``[orientation]`` the published PA and its
+convention, every table ``reference``/``notes``, and a ``[catalogue]`` table the record ``hilens catalog
+select`` took the source from.
+
 Paths inside a file (``lens_model``, ``catalogue``) are relative to the shared data directory
 (``HILENS_SHARED_DATA``, else ``../shared/data`` beside the repository) unless absolute.
 
@@ -68,6 +76,7 @@ import numpy as np
 
 from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, FootprintError, InputError
+from .schema import check_keys, check_type, find_key_line, nearest_key_hint
 from .validate import finite, in_range
 
 __all__ = [
@@ -308,31 +317,83 @@ class Source:
                 "mu_image": self.mu_image, "inc_deg": self.inc_deg, "pa_deg": self.pa_deg}
 
 
-_TOP_KEYS = {"name", "z", "cluster", "notes", "position", "images", "stellar_mass", "orientation"}
+#: the keys each table of a source file may hold (anything else is an error naming the nearest key)
+_TOP_KEYS = {"name", "z", "cluster", "notes", "position", "images", "stellar_mass", "orientation", "catalogue"}
+_POS_VALUE_KEYS = {"ra_deg", "dec_deg"}
+#: provenance of a derived position (written by write_profiled_targets and hilens catalog select)
+_POS_META_KEYS = {"lens_model", "catalogue", "system", "z_traced", "cosmology", "method", "x_arcsec", "y_arcsec",
+                  "rms_arcsec", "reference", "notes"}
+_IMAGE_KEYS = {"id", "ra_deg", "dec_deg"}
 _SM_KEYS = {"log_mstar_image", "log_mstar_image_err", "mu_image", "mu_image_err"}
+_SM_META_KEYS = {"status", "reference", "notes"}
 _OR_KEYS = {"inc_deg", "inc_sigma_deg", "pa_deg", "pa_sigma_deg"}
+_OR_META_KEYS = {"pa_convention", "pa_published_deg", "pa_published_convention", "reference", "notes"}
+#: the catalogue record of a source selected by ``hilens catalog select`` (provenance only)
+_CAT_KEYS = {"file", "id", "merged_ids", "z_kind", "l68", "u68", "mu_source", "log_mhi_pred", "flux_pred_jyhz"}
+_NUMBER = (int, float)
 
 
-def _from_dict(d: dict, path: str | None) -> Source:
+def _table(where, d: dict, key: str, text: str | None) -> dict:
+    v = d.get(key, {})
+    if not isinstance(v, dict):
+        raise FileFormatError(where, f"{key} must be a table ([{key}]), got {type(v).__name__}",
+                              find_key_line(text, key))
+    return dict(v)
+
+
+def _numbers(where, table: str | None, d: dict, keys, text: str | None) -> None:
+    for k in keys:
+        if k in d:
+            check_type(where, table, k, d[k], _NUMBER, "a number", text=text)
+
+
+def _from_dict(d: dict, path: str | None, text: str | None = None) -> Source:
     where = path or "<dict>"
+    if not isinstance(d, dict):
+        raise FileFormatError(where, f"a source must be a table of keys, got {type(d).__name__}")
+    check_keys(where, None, d, _TOP_KEYS, text=text)
     for key in ("name", "z"):
         if key not in d:
             raise FileFormatError(where, f"missing top-level key {key!r} (a source needs name and z)")
-    pos = dict(d.get("position", {}))
-    if not isinstance(pos, dict):
-        raise FileFormatError(where, "[position] must be a table")
+    check_type(where, None, "name", d["name"], (str,), "a string", text=text)
+    _numbers(where, None, d, ("z",), text)
+    for k in ("cluster", "notes"):
+        if k in d:
+            check_type(where, None, k, d[k], (str,), "a string", text=text)
+    pos = _table(where, d, "position", text)
+    check_keys(where, "position", pos, _POS_VALUE_KEYS | _POS_META_KEYS, text=text)
+    _numbers(where, "position", pos, ("ra_deg", "dec_deg", "z_traced", "x_arcsec", "y_arcsec", "rms_arcsec"), text)
     ra = pos.pop("ra_deg", None)
     dec = pos.pop("dec_deg", None)
     images = d.get("images", [])
     if not isinstance(images, list) or not all(isinstance(i, dict) for i in images):
-        raise FileFormatError(where, "[[images]] must be an array of tables with id, ra_deg, dec_deg")
+        raise FileFormatError(where, "[[images]] must be an array of tables with id, ra_deg, dec_deg",
+                              find_key_line(text, "images"))
     for i, im in enumerate(images):
-        miss = {"id", "ra_deg", "dec_deg"} - set(im)
+        extra_keys = set(im) - _IMAGE_KEYS
+        if extra_keys:
+            k = sorted(extra_keys)[0]
+            raise FileFormatError(where, f"image {i}: unknown key {k!r}{nearest_key_hint(k, _IMAGE_KEYS)}")
+        miss = _IMAGE_KEYS - set(im)
         if miss:
             raise FileFormatError(where, f"image {i}: missing {', '.join(sorted(miss))}")
-    sm = dict(d.get("stellar_mass", {}))
-    ori = dict(d.get("orientation", {}))
-    extra = {k: v for k, v in d.items() if k not in _TOP_KEYS}
+        check_type(where, f"images {i}", "id", im["id"], (str, int), "a string or an integer")
+        _numbers(where, f"images {i}", im, ("ra_deg", "dec_deg"), None)
+    sm = _table(where, d, "stellar_mass", text)
+    check_keys(where, "stellar_mass", sm, _SM_KEYS | _SM_META_KEYS, text=text)
+    _numbers(where, "stellar_mass", sm, _SM_KEYS, text)
+    ori = _table(where, d, "orientation", text)
+    check_keys(where, "orientation", ori, _OR_KEYS | _OR_META_KEYS, text=text)
+    _numbers(where, "orientation", ori, _OR_KEYS | {"pa_published_deg"}, text)
+    for a, b in (("inc_sigma_deg", "inc_deg"), ("pa_sigma_deg", "pa_deg")):
+        if a in ori and b not in ori:
+            raise FileFormatError(where, f"[orientation] {a} given without {b}: the scatter belongs to a fixed "
+                                         f"{b}; give {b} or remove {a}", find_key_line(text, a, "orientation"))
+    extra = {}
+    if "catalogue" in d:
+        cat = _table(where, d, "catalogue", text)
+        check_keys(where, "catalogue", cat, _CAT_KEYS, text=text)
+        extra["catalogue"] = cat
     sm_extra = {k: v for k, v in sm.items() if k not in _SM_KEYS}
     or_extra = {k: v for k, v in ori.items() if k not in _OR_KEYS}
     if sm_extra:
@@ -372,7 +433,11 @@ def read_source(path: str | os.PathLike) -> Source:
         raise FileFormatError(p, f"cannot read the file: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise FileFormatError(p, f"not valid TOML: {exc}") from None
-    return _from_dict(d, str(p))
+    try:
+        text = p.read_text(encoding="utf-8", errors="replace")
+    except OSError:
+        text = None
+    return _from_dict(d, str(p), text)
 
 
 def load_source(spec: str | os.PathLike | Source) -> Source:

@@ -58,7 +58,7 @@ def test_bad_files_name_the_problem(tmp_path):
     p.write_text("name = 'b'\nz = [\n")
     with pytest.raises(FileFormatError, match="not valid TOML"):
         read_source(p)
-    p.write_text("name = 'b'\nz = 1.0\nra_deg=1\n[position]\nra_deg = 10.0\ndec_deg = 0\n[orientation]\ninc_deg = 95\n")
+    p.write_text("name = 'b'\nz = 1.0\n[position]\nra_deg = 10.0\ndec_deg = 0\n[orientation]\ninc_deg = 95\n")
     with pytest.raises(FileFormatError, match=r"inc_deg must lie in \[0, 90\]"):
         read_source(p)
     p.write_text("name = 'b'\nz = 1.0\n")
@@ -66,6 +66,40 @@ def test_bad_files_name_the_problem(tmp_path):
         read_source(p)
     with pytest.raises(InputError, match="no '__'"):
         Source(name="a__b", z=1.0, ra_deg=1.0, dec_deg=1.0)
+
+
+_GOOD = "name = 'b'\nz = 1.0\n[position]\nra_deg = 10.0\ndec_deg = 0.0\n"
+
+
+@pytest.mark.parametrize("text, pattern", [
+    # a misspelt table is not ignored (it used to draw random inclinations)
+    (_GOOD + "[orientaton]\ninc_deg = 80\n", r"bad.toml:6: unknown key 'orientaton' in the top level "
+                                             r"\(did you mean 'orientation'\?\)"),
+    # an unknown top-level key (it used to be carried along silently)
+    ("name = 'b'\nredshift = 1.0\nz = 1.0\n[position]\nra_deg = 10.0\ndec_deg = 0.0\n",
+     r"bad.toml:2: unknown key 'redshift' in the top level \(known keys: .*\bz\b"),
+    # a misspelt key inside a table names the key and the nearest known one
+    (_GOOD + "[stellar_mass]\nlog_mstar_imag = 10.0\nmu_image = 3.0\n",
+     r"bad.toml:7: unknown key 'log_mstar_imag' in \[stellar_mass\] \(did you mean 'log_mstar_image'\?\)"),
+    (_GOOD + "ra = 1.0\n", r"bad.toml:6: unknown key 'ra' in \[position\]"),
+    (_GOOD + "[[images]]\nid = '1'\nra_deg = 10.0\ndec = 0.0\n", r"image 0: unknown key 'dec'.*'dec_deg'"),
+    # types: a string or a boolean where a number belongs
+    ("name = 'b'\nz = '1.0'\n[position]\nra_deg = 10.0\ndec_deg = 0.0\n", r"bad.toml:2: z must be a number"),
+    (_GOOD + "[orientation]\ninc_deg = true\n", r"\[orientation\] inc_deg must be a number, got True"),
+    (_GOOD + "[orientation]\ninc_sigma_deg = 5.0\n", r"inc_sigma_deg given without inc_deg"),
+    ("name = 'b'\nz = 1.0\nposition = 3\n", r"position must be a table"),
+])
+def test_unknown_keys_and_wrong_types_are_errors(tmp_path, text, pattern):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(FileFormatError, match=pattern):
+        read_source(p)
+
+
+def test_every_shipped_source_file_passes_the_strict_reader():
+    for path in sorted(REPO_SOURCES.glob("*.toml")):
+        s = read_source(path)
+        assert read_source(path) == s and s.path == str(path)
 
 
 def test_intrinsic_stellar_mass_and_its_uncertainty():

@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
+from ._paths import output_dir, output_file
 
 
 def register(sub) -> None:
@@ -30,7 +31,7 @@ def register(sub) -> None:
     p.add_argument("--emulator", nargs="+", default=None, metavar="EMU.json",
                    help="fitted emulators, one per --lens model (one SOURCE only); default: simulate and fit")
     p.add_argument("--weights", default=None, help="lens-model weights W1,W2,... (default equal)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, type=output_dir(), help="output folder")
     p.add_argument("--studies", default="sbc,bias,curves", help="comma-separated: sbc, bias, curves (default all)")
     p.add_argument("--prior", default="loguniform:8,11",
                    help="reconstruction prior (truths of the SBC come from it): loguniform:LO,HI or "

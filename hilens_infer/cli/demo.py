@@ -6,6 +6,8 @@ MeerKAT observing time, and a report folder (figures, ``report.md``, ``summary.j
 """
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 
 def register(sub) -> None:
     """Add the ``demo`` command."""
@@ -16,7 +18,7 @@ def register(sub) -> None:
                     "ray-traced mocks and a bias experiment, compute the MeerKAT UHF observing time, and write "
                     "figures, report.md and summary.json to --out. Re-running with the same --out reuses steps "
                     "whose inputs are unchanged and recomputes (overwrites) the others.")
-    p.add_argument("--out", default="demo-report", help="report folder (default demo-report)")
+    p.add_argument("--out", default="demo-report", type=output_dir(), help="report folder (default demo-report)")
     p.add_argument("--quick", action="store_true", help="small sizes (1200 draws, 2 x 300 NUTS draws, 100 mocks)")
     p.add_argument("--fresh", action="store_true", help="recompute every step even if its inputs are unchanged")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -15,6 +15,8 @@ observation is S0 < flux, e.g. 3 sigma). ``register(subparsers)`` adds both comm
 """
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 import json
 import os
 import sys
@@ -34,14 +36,14 @@ def register(subparsers) -> None:
                     "[--figure PIT.png] (PIT KS p-values and 16/50/84 % quantile differences per mass bin).")
     p.add_argument("items", nargs="+", metavar="SIMS",
                    help="SimulationSet netCDF chunks of one source and lens model; or 'validate EMU SIMS...'")
-    p.add_argument("--out", help="emulator JSON to write (fit)")
+    p.add_argument("--out", type=output_file(".json"), help="emulator JSON to write (fit)")
     p.add_argument("--n-components", type=int, default=5, help="Gaussian mixture components (default 5)")
     p.add_argument("--n-knots", type=int, default=4, help="interior B-spline knots in log M_HI (default 4)")
     p.add_argument("--smooth", type=float, default=1e-3, help="second-difference penalty weight (default 1e-3)")
     p.add_argument("--adam-steps", type=int, default=1500)
     p.add_argument("--lbfgs-steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0, help="seed of the initial coefficients (fits are deterministic)")
-    p.add_argument("--figure", help="PIT histogram PNG (validate)")
+    p.add_argument("--figure", type=output_file(what="--figure"), help="PIT histogram PNG (validate)")
     p.add_argument("--bins", type=int, default=5, help="mass bins for validation (default 5)")
     p.add_argument("--tolerance", type=float, default=0.02, help="quantile tolerance in dex (validate; default 0.02)")
     p.add_argument("--json", action="store_true", help="print JSON instead of text")
@@ -62,9 +64,9 @@ def register(subparsers) -> None:
     r.add_argument("--upper-limit", action="store_true", help="non-detection: S0 < --flux (censored likelihood)")
     r.add_argument("--prior", required=True,
                    help="mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR (Maddox 2015 relation) or loguniform:LO,HI (log10 Msun)")
-    r.add_argument("--out", required=True, help="posterior netCDF to write")
+    r.add_argument("--out", required=True, type=output_file(".nc"), help="posterior netCDF to write")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
-    r.add_argument("--corner", help="corner plot PNG of log M_HI, log mu and flux")
+    r.add_argument("--corner", type=output_file(what="--corner"), help="corner plot PNG of log M_HI, log mu and flux")
     r.add_argument("--chains", type=int, default=4)
     r.add_argument("--warmup", type=int, default=1000)
     r.add_argument("--samples", type=int, default=1000)

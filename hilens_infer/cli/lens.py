@@ -25,6 +25,8 @@ sub-command stores its function in ``args.func`` (exit code 0).
 """
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 import argparse
 import json
 import math
@@ -89,7 +91,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     pe.add_argument("--pixel", type=float, required=True, metavar="ARCSEC", help="pixel size, arcsec")
     pe.add_argument("--size", required=True, metavar="ARCSEC[,ARCSEC]",
                     help="field size, arcsec (square, or 'x,y'); pixels = round(size / pixel)")
-    pe.add_argument("--out", required=True, metavar="DIR", help="output directory (created if needed)")
+    pe.add_argument("--out", required=True, metavar="DIR", type=output_dir(), help="output directory (created if needed)")
     pe.add_argument("--centre", "--center", default=None, metavar="RA,DEC",
                     help="grid centre (RA, Dec in deg; default: the model's reference point)")
     pe.add_argument("--z-magnif", default="1,2,4,9", metavar="Z[,Z...]",
@@ -125,7 +127,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                     "images of each such system's source-plane barycentre (crosses).")
     pp.add_argument("model", metavar="MODEL", help="Lenstool best.par or best.par#K, analytic spec, or X.fits,Y.fits")
     pp.add_argument("--z", type=float, required=True, help="source redshift of the critical curves")
-    pp.add_argument("--out", required=True, metavar="FILE", help="output figure (.png, .pdf, ...)")
+    pp.add_argument("--out", required=True, metavar="FILE", type=output_file(), help="output figure (.png, .pdf, ...)")
     pp.add_argument("--catalogue", "--catalog", default=None, metavar="CAT",
                     help="multiple-image catalogue (id RA Dec a b theta z mag)")
     pp.add_argument("--region", default=None, metavar="XMIN,XMAX,YMIN,YMAX",

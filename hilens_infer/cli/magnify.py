@@ -1,6 +1,8 @@
 """``hilens magnify``: the lensed image, mu_HI and flux of one HI disk behind a lens model."""
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 import json
 import math
 
@@ -26,7 +28,7 @@ def register(sub) -> None:
     p.add_argument("--pixel", type=float, default=None, help="image-plane pixel, arcsec (default 0.1)")
     p.add_argument("--supersample", type=int, default=None, help="sub-rays per pixel per axis (default 2)")
     p.add_argument("--search", type=float, default=None, help="half-size of the image search box, arcsec")
-    p.add_argument("--image", default=None, help="write the lensed image to this FITS file (Jy Hz/arcsec^2)")
+    p.add_argument("--image", default=None, type=output_file(".fits", ".fit", ".fts", what="--image"), help="write the lensed image to this FITS file (Jy Hz/arcsec^2)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 

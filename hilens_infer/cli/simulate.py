@@ -9,6 +9,8 @@
 """
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 import json
 import sys
 from pathlib import Path
@@ -32,7 +34,7 @@ def _ensemble_args(p) -> None:
     p.add_argument("--n", type=int, default=1000, help="draws per (source, lens model) (default 1000)")
     p.add_argument("--prior", default="uniform:8,11",
                    help="log M_HI prior: uniform:LO,HI | normal:MEAN,SD | mstar (Maddox+2015 from the source's M*)")
-    p.add_argument("--out", required=True, help="output folder for the chunk files")
+    p.add_argument("--out", required=True, type=output_dir(), help="output folder for the chunk files")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--chunk", type=int, default=250, help="draws per chunk file (default 250)")
     p.add_argument("--resume", action="store_true", help="skip chunk files that exist and are valid")
@@ -71,7 +73,7 @@ def register(sub) -> None:
                        description="mu_HI(M_HI) bands, p(S_HI), corr(mu_HI, M_HI), mean lensed image (FITS + PNG) "
                                    "and source-plane magnification map per (source, lens model).")
     s.add_argument("dir", metavar="DIR", help="folder with chunk files")
-    s.add_argument("--out", default=None, help="folder for table and figures (default DIR/summary)")
+    s.add_argument("--out", default=None, type=output_dir(), help="folder for table and figures (default DIR/summary)")
     s.add_argument("--no-images", action="store_true", help="skip figures that need ray tracing (images, maps, mu(PA))")
     s.add_argument("--n-image", type=int, default=48, help="draws averaged in the mean image (default 48)")
     s.add_argument("--json", action="store_true", help="print the table as JSON")
@@ -86,7 +88,7 @@ def register(sub) -> None:
     ks.add_argument("--cluster", required=True, help="cluster name (abell370, abell2744, abells1063, macs0416, ...)")
     ks.add_argument("--lens", required=True, help="lens model of the field")
     ks.add_argument("--z-lens", type=float, default=None, help="lens redshift (analytic specs, maps)")
-    ks.add_argument("--out", required=True, help="folder for the selected Source TOML files")
+    ks.add_argument("--out", required=True, type=output_dir(), help="folder for the selected Source TOML files")
     ks.add_argument("--zout", default=None, help="EAZY .zout (default: beside CAT)")
     ks.add_argument("--fout", default=None, help="FAST .fout (default: beside CAT)")
     ks.add_argument("--z-cluster", type=float, default=None, help="cluster redshift (default: the known value)")

@@ -9,6 +9,8 @@ emulator_<label>.json and the simulations (resumable chunk files).
 """
 from __future__ import annotations
 
+from ._paths import output_dir, output_file  # noqa: F401
+
 import json
 
 
@@ -24,7 +26,7 @@ def register(sub) -> None:
     p.add_argument("--lens", required=True, nargs="+", metavar="MODEL", help="two or more lens models")
     p.add_argument("--labels", nargs="+", default=None, help="names of the models (default from the specs)")
     p.add_argument("--z-lens", type=float, default=None, help="lens redshift (HFF maps, analytic specs)")
-    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--out", required=True, type=output_dir(), help="output folder")
     p.add_argument("--n", type=int, default=8000, help="draws per lens model (default 8000: on the CATS models 6000 "
                    "fitted draws pass the PIT/quantile validation, 1600 do not)")
     p.add_argument("--prior", default="uniform:8,11", help="simulation log M_HI prior (default uniform:8,11)")
