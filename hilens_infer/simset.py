@@ -23,6 +23,8 @@ inference can be exercised without ray tracing.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,7 +50,7 @@ DRAW_DIM = "draw"
 
 __all__ = [
     "VARIABLES", "OPTIONAL_VARIABLES", "ATTRIBUTES", "DRAW_DIM",
-    "validate_simset", "open_simsets", "find_chunk_files", "expand_simset_paths", "CHUNK_NAME_RE", "parse_prior_attr", "SyntheticMuModel", "synthetic_simset",
+    "validate_simset", "open_simsets", "find_chunk_files", "expand_simset_paths", "CHUNK_NAME_RE", "data_checksum", "CHECKSUM_ATTR", "parse_prior_attr", "SyntheticMuModel", "synthetic_simset",
 ]
 
 
@@ -78,7 +80,8 @@ def validate_simset(ds, path=None) -> xr.Dataset:
 
     Checks: an :class:`xarray.Dataset` with a ``draw`` dimension; every variable in
     :data:`VARIABLES` present, 1-D along ``draw`` and finite; ``mu > 0``; ``flux_jyhz >= 0``;
-    the attributes in :data:`ATTRIBUTES` present; ``z_source > 0``.
+    the attributes in :data:`ATTRIBUTES` present; ``z_source > 0``; inclinations in [0, 90] deg, R_c and
+    r_d > 0; and, for a file (``path`` given) that carries one, its checksum (:data:`CHECKSUM_ATTR`, :func:`data_checksum`).
 
     Raises :class:`~hilens_infer.errors.FileFormatError` naming ``path`` when given, else
     :class:`~hilens_infer.errors.InputError`; the message names the missing or bad variable.
@@ -115,7 +118,48 @@ def validate_simset(ds, path=None) -> xr.Dataset:
         raise _fail(path, f"attribute 'z_source' must be a number, got {ds.attrs['z_source']!r}") from None
     if not np.isfinite(zs) or zs <= 0:
         raise _fail(path, f"attribute 'z_source' must be finite and > 0, got {zs!r}")
+    for name, lo, hi in (("inc_deg", 0.0, 90.0), ("r_c", 0.0, None), ("r_d_kpc", 0.0, None)):
+        a = np.asarray(ds[name].values, dtype=float)
+        if np.any(a < lo) or (hi is not None and np.any(a > hi)) or (hi is None and np.any(a <= lo)):
+            rng = f"[{lo:g}, {hi:g}]" if hi is not None else f"> {lo:g}"
+            raise _fail(path, f"variable {name!r} must lie in {rng} everywhere")
+    # files only: an in-memory Dataset may be a legitimate subset (isel) of a checked chunk
+    if path is not None and CHECKSUM_ATTR in ds.attrs and str(ds.attrs[CHECKSUM_ATTR]) != data_checksum(ds):
+        raise _fail(path, f"checksum mismatch ({CHECKSUM_ATTR}): the chunk was changed after it was written, or is "
+                          f"damaged; delete it and rerun with --resume")
     return ds
+
+
+#: attribute holding the SHA-256 of a chunk's numbers and provenance (:func:`data_checksum`), written by
+#: ``simulate``'s chunk writer and checked by :func:`validate_simset` when present
+CHECKSUM_ATTR = "data_sha256"
+#: attributes left out of the checksum (added when chunks are combined)
+_UNHASHED_ATTRS = (CHECKSUM_ATTR, "n_chunks")
+
+
+def _canonical(v):
+    if isinstance(v, (str, bytes)):
+        return v.decode() if isinstance(v, bytes) else v
+    a = np.asarray(v)
+    if a.dtype.kind in "iub":
+        return [int(x) for x in a.ravel()]
+    if a.dtype.kind == "f":
+        return [repr(float(x)) for x in a.ravel()]
+    return str(v)
+
+
+def data_checksum(ds: xr.Dataset) -> str:
+    """SHA-256 over every data variable (as float64, in name order), the ``draw`` coordinate and every attribute
+    but the checksum itself: any change to a written chunk, in a number or its provenance, changes it."""
+    h = hashlib.sha256()
+    for name in sorted(ds.data_vars):
+        h.update(name.encode())
+        h.update(np.ascontiguousarray(np.asarray(ds[name].values, dtype=np.float64)).tobytes())
+    if DRAW_DIM in ds.coords:
+        h.update(np.ascontiguousarray(np.asarray(ds[DRAW_DIM].values, dtype=np.float64)).tobytes())
+    attrs = {str(k): _canonical(v) for k, v in ds.attrs.items() if k not in _UNHASHED_ATTRS}
+    h.update(json.dumps(attrs, sort_keys=True).encode())
+    return h.hexdigest()
 
 
 #: file names of SimulationSet chunks: ``<source>__<lens tag>__cNNNN.nc``
@@ -191,6 +235,7 @@ def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
                              f"{first.attrs['z_source']!r}")
     if len(dsets) == 1:
         out = first.copy()
+        out.attrs.pop(CHECKSUM_ATTR, None)          # verified; it describes the file, not what is made of it
         out.attrs["n_chunks"] = 1
         return out
     keep = [v for v in VARIABLES + OPTIONAL_VARIABLES if all(v in d.data_vars for d in dsets)]
@@ -201,6 +246,7 @@ def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
     if len(set(seeds)) > 1:
         attrs["seed"] = ",".join(seeds)
     attrs["n_chunks"] = len(dsets)
+    attrs.pop(CHECKSUM_ATTR, None)
     out.attrs = attrs
     return out
 

@@ -23,6 +23,9 @@ def _grid_args(p) -> None:
                              "automatically from the disk radius and the lens deflection)")
     g.add_argument("--pixel", type=float, default=None, help="image-plane pixel, arcsec (default 0.2)")
     g.add_argument("--supersample", type=int, default=None, help="sub-rays per pixel per axis (default 1)")
+    g.add_argument("--search-half-size", type=float, default=None, metavar="ARCSEC",
+                   help="half-size of the square searched for images around the source (default 100 arcsec); "
+                        "enlarge it when images of large disks reach the edge of the search box")
 
 
 def _ensemble_args(p) -> None:
@@ -114,6 +117,8 @@ def _config(args):
         kw["coarse_pixel_arcsec"] = max(1.0, args.pixel)
     if args.supersample is not None:
         kw["supersample"] = args.supersample
+    if args.search_half_size is not None:
+        kw["search_half_size_arcsec"] = args.search_half_size
     return SimulationConfig(n=args.n, prior=args.prior, chunk=args.chunk, seed=args.seed,
                             realisations=args.realisations, settings=GridSettings(**kw),
                             position=args.position)

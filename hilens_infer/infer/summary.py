@@ -1,12 +1,13 @@
 """Diagnostics, summaries and I/O of posteriors: :class:`ConvergenceWarning` and :func:`check_convergence`
 (r_hat, ESS, divergences), :func:`summarize` (medians, intervals, lens-model probabilities), netCDF
 :func:`save_posterior` / :func:`load_posterior` and :func:`corner_plot`. Works on ArviZ InferenceData only; may
-import no other module of this package.
+import no other module of this package but ``outputs`` (the path check).
 """
 from __future__ import annotations
 
 import importlib.util
 import logging
+import os
 import warnings
 from pathlib import Path
 
@@ -98,9 +99,18 @@ def _nc_engine() -> str:
 
 
 def save_posterior(idata, path) -> Path:
-    """Write the InferenceData (all groups) to the netCDF-4 file ``path``."""
-    path = Path(path)
-    idata.to_netcdf(str(path), engine=_nc_engine())
+    """Write the InferenceData (all groups) to the netCDF-4 file ``path`` (atomically: temp file + rename;
+    the folder is created if needed). Read it back with :func:`load_posterior` or ``az.from_netcdf(path)``."""
+    from ..outputs import check_output_file
+
+    path = check_output_file(path, "posterior path")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        idata.to_netcdf(str(tmp), engine=_nc_engine())
+        os.replace(tmp, path)                       # atomic: never a half-written posterior
+    finally:
+        if tmp.exists():
+            tmp.unlink()
     return path
 
 

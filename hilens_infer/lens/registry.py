@@ -16,9 +16,29 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..errors import FileFormatError, InputError
+from ..schema import check_keys, check_type
 
 #: built-in lens descriptors
 REPO_LENSES = Path(__file__).resolve().parents[2] / "models" / "lenses"
+
+
+#: the keys of a lens descriptor (anything else is an error naming the nearest one)
+_DESCRIPTOR_KEYS = {"name", "z_lens", "spec", "team", "version", "description"}
+_FITS_ENDINGS = (".fits", ".fits.gz", ".fit", ".fts")
+
+
+def _single_map_error(spec: str, parts: list) -> InputError:
+    """The error for a spec that names FITS files but not an x/y pair."""
+    from .deflection_map.read import _y_twin
+
+    given = [p for p in parts if p]
+    hint = ""
+    if len(given) == 1:
+        twin = _y_twin(given[0])
+        if twin != given[0] and Path(twin).is_file():
+            hint = f" (e.g. --lens {given[0]},{twin})"
+    return InputError(f"lens {spec!r}: HFF deflection maps come as a pair, the x map then the y map, separated by "
+                      f"a comma: X.fits,Y.fits{hint}; got {len(given)} file(s)")
 
 
 def builtin_lenses() -> list[str]:
@@ -34,14 +54,21 @@ def load_lens_descriptor(path, z_lens: float | None = None):
 
     path = Path(path)
     try:
-        d = tomllib.loads(path.read_text())
+        text = path.read_text()
+        d = tomllib.loads(text)
     except FileNotFoundError:
         raise InputError(f"lens descriptor {path} does not exist") from None
     except tomllib.TOMLDecodeError as exc:
         raise FileFormatError(path, f"not valid TOML: {exc}") from None
+    check_keys(path, None, d, _DESCRIPTOR_KEYS, text=text)
     for key in ("spec", "z_lens"):
         if key not in d:
             raise FileFormatError(path, f"missing key {key!r} (expected name, z_lens, spec)")
+    check_type(path, None, "spec", d["spec"], (str,), "a string", text=text)
+    check_type(path, None, "z_lens", d["z_lens"], (int, float), "a number", text=text)
+    for key in ("name", "team", "version", "description"):
+        if key in d:
+            check_type(path, None, key, d[key], (str,), "a string", text=text)
     spec = "".join(str(d["spec"]).split())
     z = float(d["z_lens"]) if z_lens is None else float(z_lens)
     lens = parse_lens_spec(spec, z_lens=z, name=str(d.get("name", path.stem)))
@@ -67,7 +94,10 @@ def load_lens(spec: str, z_lens: float | None = None):
             raise InputError(f"--z-lens {z_lens} disagrees with the Lenstool model's z_lens = {model.z_lens}")
         return model
     parts = [p.strip() for p in spec.split(",")]
-    if len(parts) == 2 and all(p.lower().endswith((".fits", ".fits.gz", ".fit")) for p in parts):
+    is_fits = [p.lower().endswith(_FITS_ENDINGS) for p in parts]
+    if any(is_fits) and not (len(parts) == 2 and all(is_fits)):
+        raise _single_map_error(spec, parts)
+    if len(parts) == 2 and all(is_fits):
         from .deflection_map import read_hff_maps
 
         if z_lens is None:

@@ -311,9 +311,15 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         # rays in the outer coarse ring are allowed only if none lands in the circle
         edge = np.isin(I, [Imin, Imax - 1]) | np.isin(J, [Jmin, Jmax - 1])
         if int(inside[edge].sum()):
-            where = "the lens model's footprint" if fp is not None else f"the search box (half-size {H} arcsec)"
-            raise InputError(f"images of the source reach the edge of {where}: enlarge "
-                             f"GridSettings.search_half_size_arcsec or use a larger map")
+            if fp is not None:
+                raise FootprintError(
+                    f"images of the source reach the edge of the lens model's footprint (disk radius "
+                    f"{radius_arcsec:.3g} arcsec in the source plane): the model cannot hold the whole lensed disk. Use a "
+                    f"map with a larger field, or a lower upper bound of the HI-mass prior (--prior uniform:LO,HI; "
+                    f"larger masses have larger disks)")
+            raise InputError(f"images of the source reach the edge of the search box (half-size {H} arcsec): "
+                             f"enlarge it (--search-half-size ARCSEC on the command line; "
+                             f"GridSettings(search_half_size_arcsec=...) in Python)")
 
     keep = inside.any(axis=2)                                              # (n_cells, m m)
     crit = None

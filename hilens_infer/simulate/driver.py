@@ -10,6 +10,7 @@ from typing import Sequence
 import xarray as xr
 
 from ..errors import InputError
+from ..outputs import check_output_dir
 from ..simset import DRAW_DIM
 from ..sources import load_source
 from .chunk import config_hash, simulate_chunk
@@ -79,6 +80,7 @@ def simulate_to_dir(source, lens_spec: str, config: SimulationConfig, out_dir, *
     campaign splits realisations into tasks). ``progress``: callable(k) after each chunk.
     """
     t_all = time.perf_counter()
+    check_output_dir(out_dir, "out_dir")           # before any work: a bad destination must not cost a run
     src = load_source(source)
     spec_str = str(lens_spec).strip()
     timings: dict = {}

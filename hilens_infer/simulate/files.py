@@ -7,7 +7,6 @@ interrupted run resumes without losing or duplicating draws. Imports config and 
 from __future__ import annotations
 
 import os
-import re
 import uuid
 from pathlib import Path
 
@@ -15,7 +14,7 @@ import numpy as np
 import xarray as xr
 
 from ..errors import FileFormatError, InputError
-from ..simset import DRAW_DIM, open_simsets, validate_simset
+from ..simset import CHECKSUM_ATTR, DRAW_DIM, data_checksum, find_chunk_files, open_simsets, validate_simset
 from .config import ChunkSpec
 from .lenses import lens_tag
 
@@ -26,10 +25,13 @@ def chunk_path(out_dir, source_name: str, lens_spec: str, k: int) -> Path:
 
 
 def write_chunk(ds: xr.Dataset, path) -> Path:
-    """Write ``ds`` to ``path`` atomically: a temporary name in the same folder, then ``os.replace``."""
+    """Write ``ds`` to ``path`` atomically (a temporary name in the same folder, then ``os.replace``), with its
+    checksum (:func:`hilens_infer.simset.data_checksum`) so that any later change to the file is detected."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     tmp = p.with_name(f".{p.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    ds = ds.copy()
+    ds.attrs[CHECKSUM_ATTR] = data_checksum(ds)
     try:
         ds.to_netcdf(tmp, engine="netcdf4")
         os.replace(tmp, p)
@@ -66,12 +68,7 @@ def chunk_is_valid(path, chash: str | None = None, spec: ChunkSpec | None = None
 
 def find_chunks(directory) -> dict:
     """Chunk files under ``directory`` grouped by (source, lens tag): ``{(source, tag): [paths sorted by chunk]}``."""
-    out: dict = {}
-    for p in sorted(Path(directory).glob("*__*__c*.nc")):
-        m = re.match(r"^(?P<src>.+?)__(?P<tag>.+)__c(?P<k>\d+)\.nc$", p.name)
-        if m:
-            out.setdefault((m["src"], m["tag"]), []).append((int(m["k"]), p))
-    return {k: [p for _, p in sorted(v)] for k, v in out.items()}
+    return find_chunk_files(directory)
 
 
 def open_ensemble(paths) -> xr.Dataset:

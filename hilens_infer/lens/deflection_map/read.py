@@ -11,6 +11,7 @@ North) arcsec with the ghost border (``_build``), :func:`read_hff_maps`, and loc
 from __future__ import annotations
 
 import glob
+import math
 import os
 import re
 import warnings
@@ -28,6 +29,62 @@ from .geometry import _check_equatorial, _frame_at_centre, _frame_at_reference, 
 from .model import _INTERPOLATIONS, _OUTSIDE, DeflectionMapLens, MapInfo
 
 _CHUNK_ROWS_READ = 512
+
+#: a deflection field is a gradient (alpha = grad psi), so its curl vanishes; the pair is refused when
+#: rms(curl) / rms(div) exceeds this. Measured: the Williams v4 maps give 3e-6 as read and 0.81-0.87 with x and
+#: y swapped; a flipped sign or a swapped pair turns the curl into a shear component, of the order of kappa.
+GRADIENT_TOLERANCE = 0.05
+#: the curl check samples the map on at most this many pixels per axis (cost and memory bounded for any map)
+_CURL_SAMPLES = 800
+
+
+def curl_to_divergence(alpha_east, alpha_north, jacobian) -> float:
+    """rms(curl alpha) / rms(div alpha) of a deflection map (dimensionless; 0 for a gradient field).
+
+    ``alpha_east``, ``alpha_north``: (ny, nx) deflections [arcsec] along the frame's East/North axes on the
+    map's pixel grid; ``jacobian``: d(x, y)/d(pixel axis 1, 2) [arcsec/pixel]. Derivatives by central
+    differences (``numpy.gradient``) on a strided sub-grid, 2-pixel border dropped; chain rule
+    grad f = J^-T df/dp. NaN when the map has no divergence and no curl (a constant field).
+    """
+    ae = np.asarray(alpha_east, dtype=float)
+    an = np.asarray(alpha_north, dtype=float)
+    k = max(1, int(math.ceil(max(ae.shape) / _CURL_SAMPLES)))
+    ae, an = ae[::k, ::k], an[::k, ::k]
+    if min(ae.shape) < 6:
+        return float("nan")
+    g = np.linalg.inv(np.asarray(jacobian, dtype=float) * k).T
+    dae_p2, dae_p1 = np.gradient(ae)
+    dan_p2, dan_p1 = np.gradient(an)
+    dae_x = g[0, 0] * dae_p1 + g[0, 1] * dae_p2
+    dae_y = g[1, 0] * dae_p1 + g[1, 1] * dae_p2
+    dan_x = g[0, 0] * dan_p1 + g[0, 1] * dan_p2
+    dan_y = g[1, 0] * dan_p1 + g[1, 1] * dan_p2
+    sl = (slice(2, -2), slice(2, -2))
+    curl = float(np.sqrt(np.mean((dan_x - dae_y)[sl] ** 2)))
+    div = float(np.sqrt(np.mean((dae_x + dan_y)[sl] ** 2)))
+    if div == 0.0:
+        return float("nan") if curl == 0.0 else float("inf")
+    return curl / div
+
+
+def _check_gradient(ae, an, jac, vm, px_path, py_path) -> None:
+    """Refuse a pair whose deflection is not a gradient field, saying when the swapped pair would be one."""
+    r = curl_to_divergence(ae, an, jac)
+    if not r > GRADIENT_TOLERANCE:
+        return
+    # the same files read the other way round: pixel-axis components (A1, A2) -> (A2, A1)
+    inv = np.linalg.inv(vm)
+    a1 = inv[0, 0] * ae + inv[0, 1] * an
+    a2 = inv[1, 0] * ae + inv[1, 1] * an
+    rs = curl_to_divergence(vm[0, 0] * a2 + vm[0, 1] * a1, vm[1, 0] * a2 + vm[1, 1] * a1, jac)
+    if rs <= GRADIENT_TOLERANCE:
+        raise FileFormatError(px_path, f"the x and y maps look swapped: as given, rms(curl)/rms(div) of the "
+                                       f"deflection = {r:.3g} (a deflection field is a gradient, so ~0 is expected), "
+                                       f"with the files the other way round {rs:.3g}; give the x map first: "
+                                       f"'{py_path},{px_path}'")
+    raise FileFormatError(px_path, f"the pair ({px_path}, {py_path}) is not a deflection field: rms(curl)/rms(div) = "
+                                   f"{r:.3g} (expected <= {GRADIENT_TOLERANCE}; a deflection is the gradient of the "
+                                   f"lensing potential); check the files, their units and signs")
 
 
 def _as_2d(data, path):
@@ -137,7 +194,8 @@ class _NonFinite:
                 f"{b[0]}..{b[1]} and y (axis 2) {b[2]}..{b[3]}; first at (x, y) = {pts}")
 
 
-def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, outside, paths, header_z_lens):
+def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, outside, paths, header_z_lens,
+           check_gradient: bool = True):
     """Validate, convert pixel-axis deflections to frame (East, North) arcsec, pad, wrap."""
     px_path, py_path = paths
     if data_x.shape != data_y.shape:
@@ -178,6 +236,8 @@ def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, out
         which, other, bad = (px_path, py_path, badx) if badx.n else (py_path, px_path, bady)
         extra = f" ({other} has {bady.n if badx.n else badx.n} too)" if (badx.n and bady.n) else ""
         raise FileFormatError(which, bad.message(nx * ny) + extra)
+    if check_gradient:
+        _check_gradient(ae[1:-1, 1:-1], an[1:-1, 1:-1], jac, vm, px_path, py_path)
     for a in (ae, an):
         _pad_keys(a)
     info = MapInfo(wx, px_path, py_path, unit, data_x.dtype, jac, vm, geo.fit_error_pix, geo.footprint,
@@ -204,7 +264,7 @@ def _default_name(x_path) -> str:
 
 def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, frame: SkyFrame | str | None = None,
                   unit: str = "auto", interpolation: str = "bilinear", outside: str = "raise",
-                  memmap: bool = True) -> DeflectionMapLens:
+                  memmap: bool = True, check_gradient: bool = True) -> DeflectionMapLens:
     """Read an HFF x/y deflection-map pair into a :class:`DeflectionMapLens`.
 
     Parameters
@@ -226,6 +286,10 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
         ``"auto"`` (from the file name, else BUNIT), ``"arcsec"`` or ``"pixels"``.
     interpolation, outside:
         See :class:`DeflectionMapLens`.
+    check_gradient:
+        Refuse a pair that is not a gradient field (rms(curl)/rms(div) > :data:`GRADIENT_TOLERANCE`): the x and
+        y files swapped, a component with the wrong sign, or not deflections at all. File names that say the
+        opposite axis (``y-...-deflect`` given as the x map) are refused too.
 
     Raises
     ------
@@ -235,6 +299,13 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
     """
     if z_lens is None:
         raise InputError("z_lens must be given (the HFF files do not reliably carry the lens redshift)")
+    ax_x, ax_y = _axis_from_name(x_path), _axis_from_name(y_path)
+    if ax_x == "y" or ax_y == "x":
+        raise FileFormatError(x_path, f"the file names say the maps are swapped ({Path(x_path).name} is given as the "
+                                      f"x map, {Path(y_path).name} as the y map); give the x map first: "
+                                      f"'{y_path},{x_path}'" if (ax_x, ax_y) == ("y", "x") else
+                                      f"the file names say both maps are the {ax_x or ax_y} deflection "
+                                      f"({Path(x_path).name}, {Path(y_path).name}); give an x and a y map")
     hx, dx, headx, _ = _open_map(x_path, memmap)
     try:
         hy, dy, heady, _ = _open_map(y_path, memmap)
@@ -255,7 +326,7 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
             warnings.warn(f"{x_path}: header ZLENS = {hz} differs from the given z_lens = {z_lens}; using {z_lens}",
                           stacklevel=2)
         lens = _build(dx, dy, wx, wy, z_lens, ux, name or _default_name(x_path), frame, interpolation, outside,
-                      (str(x_path), str(y_path)), hz)
+                      (str(x_path), str(y_path)), hz, check_gradient)
     finally:
         del dx, dy
         hx.close()
@@ -319,6 +390,12 @@ def _unit_from_name(path):
     if "pixels-deflect" in n:
         return "pixels"
     return None
+
+
+def _axis_from_name(path) -> str | None:
+    """'x' or 'y' when the file name carries an HFF product name (``x-arcsec-deflect`` ...), else None."""
+    m = re.search(r"(?<![a-z])([xy])-(arcsec|pixels?)-deflect", Path(path).name.lower())
+    return m.group(1) if m else None
 
 
 def _y_twin(x_path: str) -> str:

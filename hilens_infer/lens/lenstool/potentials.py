@@ -29,6 +29,11 @@ Conventions
   gamma exp(2 i theta) in Lenstool coordinates, images stretched along ``angle_pos``; scaled by
   D_LS/D_S like any potential. ``kappa`` is not a key Lenstool's ``r_potentiel.c`` reads: a
   non-zero value is refused here rather than silently dropped.
+* **Required and defaults**: every potential needs ``profil`` and ``z_lens`` (> 0); a dPIE (81) needs
+  ``v_disp`` (its mass normalisation: a block without it is an error, never a massless halo) and a cut
+  radius (``cut_radius`` or ``cut_radius_kpc``); an external shear (14) needs ``gamma``. The rest take
+  Lenstool's defaults: centre ``x_centre = y_centre = 0`` (the reference), ``ellipticite 0``,
+  ``angle_pos 0``, ``core_radius 0``, ``mag 0``.
 """
 from __future__ import annotations
 
@@ -198,6 +203,9 @@ def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPote
         emass = 2.0 * ep / (1.0 + ep * ep)      # set_lens.c: emass from epot
     theta = vals.get("theta", 0.0)
     if prof == 14:
+        if "emass" not in vals:
+            raise FileFormatError(path, f"{_fmt_loc(block)}: profil 14 (external shear) has no 'gamma' line: the "
+                                        f"shear strength has no default (expected e.g. 'gamma 0.1')", block.line)
         if vals.get("kappa", 0.0) != 0.0:
             raise FileFormatError(path, f"kappa = {vals['kappa']:g} in {_fmt_loc(block)}: Lenstool's profil 14 "
                                         f"has no convergence (r_potentiel.c does not read 'kappa'); expected 0",
@@ -223,7 +231,11 @@ def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPote
     if not (rc >= 0.0 and rcut > rc):
         raise FileFormatError(path, f"{_fmt_loc(block)}: expected 0 <= core radius < cut radius, got "
                                     f"{rc:g} and {rcut:g} arcsec", lines.get("rcut", lines.get("rcut_kpc", block.line)))
-    sigma = vals.get("sigma", 0.0)
+    if "sigma" not in vals:
+        # Lenstool's set_dynamics derives b0 from v_disp only; without it the potential would have no mass
+        raise FileFormatError(path, f"{_fmt_loc(block)}: profil 81 (dPIE) has no 'v_disp' line: its mass "
+                                    f"normalisation has no default (expected e.g. 'v_disp 1000.' in km/s)", block.line)
+    sigma = vals["sigma"]
     if sigma < 0:
         raise FileFormatError(path, f"v_disp = {sigma:g} in {_fmt_loc(block)}: expected >= 0 km/s", lines["sigma"])
     return LenstoolPotential(name=name, profil=81, z_lens=z, x_arcsec=x, y_arcsec=y, emass=emass,

@@ -106,12 +106,17 @@ def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
                 continue
             if t[0].startswith("#"):
                 continue
+            # set_potfile.c skips rows that do not scan 8 fields; a galaxy silently missing from the model is
+            # worse than a stop, so a short or non-numeric row is an error here
             if len(t) < 8:
-                continue            # set_potfile.c skips lines that do not scan 8 fields
+                raise FileFormatError(str(cat), f"potfile row has {len(t)} fields; expected 8 "
+                                                f"('id x y a b theta mag lum')", lineno)
             try:
                 x, y, a, b, th, mag = (float(v) for v in t[1:7])
+                float(t[7])
             except ValueError:
-                continue
+                raise FileFormatError(str(cat), "potfile row: expected numbers in fields 2-8 "
+                                                "('id x y a b theta mag lum')", lineno) from None
             if not all(math.isfinite(v) for v in (x, y, a, b, th, mag)):
                 raise FileFormatError(str(cat), "non-finite value in a potfile row", lineno)
             if cref is not None and cref[0] != "abs":
