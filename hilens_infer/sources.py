@@ -347,6 +347,12 @@ def _numbers(where, table: str | None, d: dict, keys, text: str | None) -> None:
             check_type(where, table, k, d[k], _NUMBER, "a number", text=text)
 
 
+def _strings(where, table: str | None, d: dict, keys, text: str | None) -> None:
+    for k in keys:
+        if k in d:
+            check_type(where, table, k, d[k], (str,), "a string", text=text)
+
+
 def _from_dict(d: dict, path: str | None, text: str | None = None) -> Source:
     where = path or "<dict>"
     if not isinstance(d, dict):
@@ -363,6 +369,8 @@ def _from_dict(d: dict, path: str | None, text: str | None = None) -> Source:
     pos = _table(where, d, "position", text)
     check_keys(where, "position", pos, _POS_VALUE_KEYS | _POS_META_KEYS, text=text)
     _numbers(where, "position", pos, ("ra_deg", "dec_deg", "z_traced", "x_arcsec", "y_arcsec", "rms_arcsec"), text)
+    _strings(where, "position", pos, ("lens_model", "catalogue", "system", "cosmology", "method", "reference",
+                                      "notes"), text)
     ra = pos.pop("ra_deg", None)
     dec = pos.pop("dec_deg", None)
     images = d.get("images", [])
@@ -382,9 +390,11 @@ def _from_dict(d: dict, path: str | None, text: str | None = None) -> Source:
     sm = _table(where, d, "stellar_mass", text)
     check_keys(where, "stellar_mass", sm, _SM_KEYS | _SM_META_KEYS, text=text)
     _numbers(where, "stellar_mass", sm, _SM_KEYS, text)
+    _strings(where, "stellar_mass", sm, _SM_META_KEYS, text)
     ori = _table(where, d, "orientation", text)
     check_keys(where, "orientation", ori, _OR_KEYS | _OR_META_KEYS, text=text)
     _numbers(where, "orientation", ori, _OR_KEYS | {"pa_published_deg"}, text)
+    _strings(where, "orientation", ori, _OR_META_KEYS - {"pa_published_deg"}, text)
     for a, b in (("inc_sigma_deg", "inc_deg"), ("pa_sigma_deg", "pa_deg")):
         if a in ori and b not in ori:
             raise FileFormatError(where, f"[orientation] {a} given without {b}: the scatter belongs to a fixed "

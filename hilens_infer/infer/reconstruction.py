@@ -62,7 +62,9 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     (:func:`hi_mass_model_flux`; ``table_shape`` = (n_e, n_y) of its tables), ``"mass"``
     (:func:`hi_mass_model`, latents log M_HI and the local quantile deviate) or ``"auto"`` (default:
     flux unless the likelihood hardly narrows the prior, see :func:`_prior_dominated`; sources whose chains
-    diverge are rerun in the other parametrisation and the run with fewer divergences is kept). ``block_lanes``: chains
+    diverge are rerun in the other parametrisation and the run with fewer divergences is kept; then sources
+    that still miss the r_hat / ESS / divergence thresholds are rerun once with twice the warmup and
+    ``target_accept_prob`` >= 0.95, keeping the better run: ``constant_data.convergence_rerun`` marks them). ``block_lanes``: chains
     stepped together (vectorised; default ``num_chains``, i.e. one source's chains); blocks run in
     sequence, split over the local XLA devices. NUTS runs ``num_chains`` x ``num_samples`` draws after ``num_warmup`` adaptation steps. ``check``:
     warn (:class:`ConvergenceWarning`) on r_hat > 1.01, bulk/tail ESS < 400 or divergences.
@@ -106,7 +108,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     has_upper = bool(np.any(np.asarray(prep.data.upper)))
     runner_args = (int(num_warmup), n_s, float(target_accept_prob), int(max_tree_depth), bool(dense_mass))
 
-    def run(param, idx, gi):
+    def run(param, idx, gi, rargs=runner_args):
         """NUTS for sources ``idx`` in one parametrisation: (idx, posterior sites, stats, divergences per group)."""
         mkey = (param, prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
                 int(quantile_iter), has_upper)
@@ -115,7 +117,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
         n_groups = gargs[0].flux.shape[0]
         init = _init_unconstrained(param, prep, idx, jax.random.fold_in(k_init, gi), n_c, mode, infer_weights, tables)
         keys = jax.random.split(jax.random.fold_in(k_run, gi), n_groups * n_c).reshape(n_groups, n_c, -1)
-        sites, stats = _run_lanes((mkey,) + runner_args, keys, init, gargs, n_c if block_lanes is None else block_lanes)
+        sites, stats = _run_lanes((mkey,) + rargs, keys, init, gargs, n_c if block_lanes is None else block_lanes)
         sites = {k: v for k, v in sites.items() if k in _POSTERIOR_VARS}
         n_div = np.asarray(stats[2]).sum(axis=(1, 2))  # (G,): per source (independent) or the plate (joint)
         return [idx, _to_source_axis(sites, mode), stats, n_div]
@@ -147,6 +149,42 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
             use_flux[redo[0]] = not was_flux
             log.info("auto parametrisation: %d source(s) rerun as %s (fewer divergences)", len(redo[0]),
                      "mass" if was_flux else "flux")
+    retried = np.zeros(n_src, dtype=np.int8)
+    if parametrisation == "auto" and check and n_c > 1:
+        # r_hat / ESS failures (and divergences left after the switch): rerun those sources once in the
+        # parametrisation kept, with twice the warmup and a higher acceptance target, and keep the better run.
+        # The draws per chain stay the same, so every source's posterior has one shape.
+        retry_args = (2 * int(num_warmup), n_s, max(float(target_accept_prob), 0.95), int(max_tree_depth),
+                      bool(dense_mass))
+        merged = _merge_sources({i: (pt[0], pt[1]) for i, pt in enumerate(parts)}, n_src, mode)
+        n_div_all = np.zeros(n_src)
+        for pt in parts:
+            n_div_all[pt[0]] = pt[3] if mode == "independent" else pt[3][0]
+        score = _convergence_score(merged, n_div_all, n_c)
+        bad = np.flatnonzero(score > 0)
+        for gi, flag in enumerate((True, False)):
+            sub = bad[use_flux[bad] == flag] if mode == "independent" else (np.arange(n_src) if bad.size else bad)
+            if mode == "joint" and gi > 0:
+                break
+            if sub.size == 0:
+                continue
+            param = "flux" if bool(use_flux[sub[0]]) else "mass"
+            redo = run(param, sub, gi + 4, retry_args)
+            n_div_new = redo[3] if mode == "independent" else np.full(sub.size, redo[3][0])
+            new_score = _convergence_score(redo[1], n_div_new, n_c)
+            better = new_score < score[sub]
+            if mode == "joint":
+                better[:] = bool(new_score.max() < score[sub].max())
+            if not better.any():
+                continue
+            keep = np.flatnonzero(better)
+            if mode == "independent":
+                redo = [sub[keep], {k: v[:, :, keep] for k, v in redo[1].items()},
+                        tuple(np.asarray(v)[keep] for v in redo[2]), redo[3][keep]]
+            parts.append(redo)
+            retried[redo[0]] = 1
+            log.info("auto parametrisation: %d source(s) rerun with %d warmup steps and target_accept_prob %.2f "
+                     "(r_hat/ESS/divergences)", len(redo[0]), retry_args[0], retry_args[2])
     post_parts = {i: (pt[0], pt[1]) for i, pt in enumerate(parts)}  # later parts override earlier ones
     stat_parts = {i: (pt[0], pt[2]) for i, pt in enumerate(parts)}
     post = _merge_sources(post_parts, n_src, mode)
@@ -170,6 +208,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
             dims[k] = ["source"]
     const = _constant_data(prep)
     const["flux_parametrisation"] = use_flux.astype(np.int8)
+    const["convergence_rerun"] = retried
     if not same_lm:
         const["lens_model_name"] = np.asarray(prep.lens_models, dtype=str)
     for k, v in const.items():
@@ -229,6 +268,26 @@ def _merge_stats(parts: dict, n_src: int, mode: str, n_c: int, n_s: int) -> dict
             else:
                 out[name] = v[0]
     out["tree_depth"] = (np.floor(np.log2(np.maximum(out["n_steps"], 1))) + 1).astype(int)
+    return out
+
+
+def _convergence_score(sites: dict, n_div, n_chains: int, rhat_max: float = 1.01, ess_min: float = 400.0):
+    """Per source, how far its chains are from the thresholds of :func:`check_convergence` (0: all met):
+    divergences + 100 (r_hat - rhat_max)_+ + (1 - ESS / ess_min)_+ over log_mhi and log_mu (bulk and tail ESS)."""
+    import arviz as az
+
+    if n_chains < 2:
+        return np.asarray(n_div, dtype=float)
+    ds = az.convert_to_dataset({k: np.asarray(sites[k]) for k in ("log_mhi", "log_mu")})  # (chain, draw, source)
+    rhat = az.rhat(ds)
+    eb = az.ess(ds, method="bulk")
+    et = az.ess(ds, method="tail")
+    out = np.asarray(n_div, dtype=float).copy()
+    for v in ("log_mhi", "log_mu"):
+        r = np.nan_to_num(np.asarray(rhat[v].values, dtype=float).reshape(-1), nan=np.inf)
+        e = np.minimum(np.asarray(eb[v].values, dtype=float), np.asarray(et[v].values, dtype=float)).reshape(-1)
+        e = np.nan_to_num(e, nan=0.0)
+        out += 100.0 * np.maximum(r - rhat_max, 0.0) + np.maximum(1.0 - e / ess_min, 0.0)
     return out
 
 

@@ -315,6 +315,8 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
     try:
         wx = celestial_wcs(headx, x_path)
         wy = celestial_wcs(heady, y_path)
+        _check_wcs_cards(headx, x_path)
+        _check_wcs_cards(heady, y_path)
         dx = _as_2d(dx, x_path)
         dy = _as_2d(dy, y_path)
         ux = _detect_unit(x_path, headx, unit)
@@ -390,6 +392,25 @@ def _unit_from_name(path):
     if "pixels-deflect" in n:
         return "pixels"
     return None
+
+
+def _check_wcs_cards(header, path) -> None:
+    """The WCS cards a map's geometry rests on must be in its header: a missing CRPIX or CDELT would otherwise
+    take a FITS default (0, 1 deg) and shift or rescale the whole map without a word."""
+    missing = [k for i in (1, 2) for k in (f"CTYPE{i}", f"CRPIX{i}", f"CRVAL{i}") if k not in header]
+    has_cd = any(f"CD{i}_{j}" in header for i in (1, 2) for j in (1, 2))
+    if has_cd:
+        missing += [k for k in ("CD1_1", "CD2_2") if k not in header and not ("CD1_2" in header and "CD2_1" in header)]
+    elif not all(f"CDELT{i}" in header for i in (1, 2)):
+        missing += [f"CDELT{i}" for i in (1, 2) if f"CDELT{i}" not in header] or ["CDi_j"]
+    if missing:
+        raise FileFormatError(path, f"incomplete WCS: missing {', '.join(missing)} (a deflection map needs CTYPEi, "
+                                    f"CRPIXi, CRVALi and CDi_j or CDELTi for both axes)")
+    for k in ("CRPIX1", "CRPIX2", "CRVAL1", "CRVAL2", "CDELT1", "CDELT2", "CD1_1", "CD1_2", "CD2_1", "CD2_2"):
+        if k in header:
+            v = header[k]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+                raise FileFormatError(path, f"WCS card {k} = {v!r}: expected a finite number")
 
 
 def _axis_from_name(path) -> str | None:

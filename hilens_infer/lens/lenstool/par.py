@@ -99,7 +99,7 @@ def read_par(path, text: str | None = None) -> ParFile:
     is ``keyword [label]``, key lines, ``end``; ``fini`` ends the file. Errors
     (:class:`FileFormatError` naming the file and line): an unknown word outside a block; a block
     still open at the end of the file (truncated) or when the next section starts (missing
-    ``end``). A stray ``end`` between blocks is harmless and noted in ``warnings``.
+    ``end``); no ``fini`` (truncated between blocks). A stray ``end`` between blocks is harmless and noted in ``warnings``.
     ``text`` parses a string instead of reading ``path`` (``path`` then only names it).
     """
     p = str(path)
@@ -113,6 +113,7 @@ def read_par(path, text: str | None = None) -> ParFile:
     header: list = []
     warnings: list = []
     cur: ParBlock | None = None
+    finished = False
     for lineno, raw in enumerate(text.splitlines(), start=1):
         stripped = raw.strip()
         if stripped.startswith("#"):
@@ -125,6 +126,7 @@ def read_par(path, text: str | None = None) -> ParFile:
         head = tokens[0]
         if cur is None:
             if head == "fini":
+                finished = True
                 break
             if head == "end":
                 warnings.append(f"line {lineno}: stray 'end' outside any block (ignored)")
@@ -152,6 +154,10 @@ def read_par(path, text: str | None = None) -> ParFile:
     if cur is not None:
         raise FileFormatError(p, f"the file ends inside block {_fmt_loc(cur)}: missing 'end' (truncated file?)",
                               cur.line)
+    if not finished:
+        # every Lenstool file ends with 'fini'; without it whole blocks may be missing (a truncated file)
+        raise FileFormatError(p, "the file ends without 'fini' (a truncated file? Lenstool files end with 'fini')",
+                              len(text.splitlines()) or None)
     return ParFile(path=p, blocks=blocks, header=header, warnings=warnings)
 
 
