@@ -731,3 +731,27 @@ def test_cli_lens_info_and_check_images(shared_data, a370):
     with redirect_stdout(out):
         assert main(["check-images", str(d / "best.par"), str(d / CATALOGUES[S1063G]), "--barycentre", "mean"]) == 0
     assert "rms_source_arcsec" in out.getvalue()
+
+
+@pytest.mark.slow
+@pytest.mark.data
+@pytest.mark.parametrize("key,catalogue,setup", [
+    ("hff_lenstool/abells1063/bergamini2019", "obs_arcs.dat", "bestopt.par"),
+    ("hff_lenstool/abells1063/caminha2016", "A1063_obs_arcs_v11.dat", "A1063_lenstool_Caminha2016.par")])
+def test_bergamini_and_caminha_chi2pos_is_reproduced(shared_data, key, catalogue, setup):
+    """chi2_pos (forme -10: sigma^2 = a b per image, plain-mean barycentre, Lenstool's triangle search)
+    vs best.par's '#Chi2pos': measured 69.90 vs 69.90 and 36.94 vs 36.99 (Caminha's 50.b, |mu| ~ 3500
+    on the critical line, is not reached by Lenstool's search and counts zero; 38.54 if it counted)."""
+    d = shared_data / key
+    m = L.read_lenstool(d / "best.par")
+    sig = L.par.image_position_errors(L.read_par(d / setup))
+    assert sig == "catalogue"
+    res = L.check_images(m, L.read_image_catalogue(d / catalogue), barycentre="mean", sigma_pos=sig)
+    header = L.read_par(d / "best.par").header
+    chi2pos = float(next(h for h in header if h.startswith("#Chi2pos")).split(":")[1])
+    assert res.chi2_pos == pytest.approx(chi2pos, rel=0.05)
+    assert res.chi2_pos == pytest.approx(chi2pos, rel=0.005)          # measured: 0.0 % and 0.15 %
+    assert res.skipped == [] and sum(s.n_images for s in res.systems) == (55 if "bergamini" in key else 60)
+    missed = [i for s in res.systems for i, f in zip(s.image_ids, s.found_lenstool) if not f]
+    assert missed == ([] if "bergamini" in key else ["50.b"])
+    assert res.chi2_pos == pytest.approx(sum(sum(s.chi2_pos_images) for s in res.systems))

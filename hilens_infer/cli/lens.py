@@ -70,6 +70,12 @@ def register(subparsers) -> argparse.ArgumentParser:
                     help="take system redshifts from Lenstool's chires.dat (includes optimised ones)")
     pc.add_argument("--barycentre", choices=("magnification", "mean"), default="magnification",
                     help="source-plane barycentre: |mu|-weighted (2017 CATS Lenstool builds, default) or plain mean")
+    pc.add_argument("--sigma-pos", metavar="ARCSEC|catalogue", default=None,
+                    help="positional error of chi2_pos (Lenstool's Chi2pos): ARCSEC for every image, or "
+                         "'catalogue' for sqrt(a b) of each image (forme -10); default: the image block "
+                         "(forme, sigposArcsec) of --setup, of the model, else of bestopt.par beside it")
+    pc.add_argument("--setup", metavar="PAR", default=None,
+                    help="Lenstool .par whose image block sets the positional errors (the optimisation set-up)")
     pc.add_argument("--json", action="store_true", help="print the result as JSON")
     pc.set_defaults(func=run_check_images)
 
@@ -550,24 +556,59 @@ def run_check_images(args) -> int:
     zs = None
     if args.z_from:
         zs = redshifts_from_chires(read_chires(args.z_from), cat, model)
-    res = check_images(model, cat, redshifts=zs, barycentre=args.barycentre)
+    sigma, sigma_from = _sigma_pos_source(args, model)
+    res = check_images(model, cat, redshifts=zs, barycentre=args.barycentre, sigma_pos=sigma)
     rows = [{"id": s.id, "z": s.z, "n_images": s.n_images, "rms_source_arcsec": s.rms_source_arcsec,
-             "rms_image_arcsec": s.rms_image_arcsec, "n_found": s.n_found} for s in res.systems]
+             "rms_image_arcsec": s.rms_image_arcsec, "n_found": s.n_found, "chi2_pos": s.chi2_pos,
+             "chi2_pos_not_reached": [i for i, f in zip(s.image_ids, s.found_lenstool) if not f]}
+            for s in res.systems]
     if args.json:
         json.dump({"model": res.model, "catalogue": res.catalogue, "barycentre": res.barycentre,
-                   "cosmology": res.cosmology, "systems": rows,
+                   "cosmology": res.cosmology, "chi2_pos": res.chi2_pos, "sigma_pos": res.sigma_pos,
+                   "sigma_pos_from": sigma_from, "systems": rows,
                    "skipped": [{"id": i, "reason": why} for i, why in res.skipped]}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
     print(f"# model {res.model}, catalogue {res.catalogue}, barycentre {res.barycentre}, cosmology {res.cosmology}")
-    print(f"{'id':>8} {'z':>8} {'n_images':>8} {'rms_source_arcsec':>18} {'rms_image_arcsec':>17}")
+    print(f"{'id':>8} {'z':>8} {'n_images':>8} {'rms_source_arcsec':>18} {'rms_image_arcsec':>17} {'chi2_pos':>9}")
     for r in rows:
         note = "" if r["n_found"] == r["n_images"] else f"  ({r['n_images'] - r['n_found']} image(s) not found)"
+        c2 = "n/a" if r["chi2_pos"] is None else f"{r['chi2_pos']:.2f}"
+        if r["chi2_pos_not_reached"]:
+            note += f"  (chi2_pos: {', '.join(r['chi2_pos_not_reached'])} not reached, counted 0)"
         print(f"{r['id']:>8} {r['z']:8.4f} {r['n_images']:8d} {r['rms_source_arcsec']:18.3f} "
-              f"{r['rms_image_arcsec']:17.3f}{note}")
+              f"{r['rms_image_arcsec']:17.3f} {c2:>9}{note}")
+    if res.chi2_pos is None:
+        print("# chi2_pos: n/a (no positional error: give --sigma-pos ARCSEC|catalogue or --setup PAR)")
+    else:
+        print(f"# chi2_pos {res.chi2_pos:.2f} (sigma: {res.sigma_pos}; from {sigma_from})")
     for i, why in res.skipped:
         print(f"# skipped {i}: {why}")
     return 0
+
+
+def _sigma_pos_source(args, model):
+    """(positional error for chi2_pos, where it came from): --sigma-pos, else the image block of
+    --setup, of the model's own .par, else of ``bestopt.par`` beside it; (None, None) if none has one."""
+    from ..lens.lenstool.par import image_position_errors, read_par
+
+    if args.sigma_pos is not None:
+        return args.sigma_pos, "--sigma-pos"
+    cands = []
+    if args.setup:
+        if not Path(args.setup).is_file():
+            raise InputError(f"--setup {args.setup}: not a file")
+        cands.append(Path(args.setup))
+    mpath = getattr(model, "path", None)
+    if mpath:
+        cands.append(Path(mpath))
+        cands.append(Path(mpath).with_name("bestopt.par"))
+    for c in cands:
+        if c.is_file():
+            v = image_position_errors(read_par(str(c)))
+            if v is not None:
+                return v, str(c)
+    return None, None
 
 
 def main(argv=None) -> int:

@@ -87,6 +87,8 @@ def _section_name(word: str) -> str | None:
     """The canonical section name of ``word`` (``potfile3`` -> ``potfile``), or None."""
     if word in _SECTIONS:
         return word
+    if word == "cosmology":          # Lenstool reads the section by its first 8 letters ("cosmolog")
+        return "cosmologie"
     if re.fullmatch(r"potfile\d*", word):
         return "potfile"
     return None
@@ -209,3 +211,26 @@ def _z_m_limits(par: ParFile) -> list:
                         "v1": _value(par.path, b, e, 3),
                         "v2": _value(par.path, b, e, 4) if len(e.values) > 4 else None, "line": e.line})
     return out
+
+
+def image_position_errors(par: ParFile):
+    """The positional error of the image-plane chi2 set by the ``image`` block, or None.
+
+    ``forme -10``: each image's sigma^2 = a b from the catalogue (returns ``"catalogue"``);
+    another ``forme`` with ``sigposArcsec``: that one error for every image (a float, arcsec);
+    no ``image`` block with either: None. ``forme -11`` (separate a^2, b^2) is not supported.
+    """
+    forme = sig = None
+    for b in par.blocks_of("image"):
+        e = b.find("forme")
+        if e is not None:
+            forme = _value(par.path, b, e, 0, int, "an integer forme")
+        e = b.find("sigposArcsec", "sigposarcsec")
+        if e is not None:
+            sig = _value(par.path, b, e, 0)
+    if forme == -11:
+        raise FileFormatError(par.path, "image/forme -11 (sigma_x = a, sigma_y = b) is not supported; "
+                                        "give the positional error explicitly")
+    if forme == -10:
+        return "catalogue"
+    return sig
