@@ -755,3 +755,17 @@ def test_bergamini_and_caminha_chi2pos_is_reproduced(shared_data, key, catalogue
     missed = [i for s in res.systems for i, f in zip(s.image_ids, s.found_lenstool) if not f]
     assert missed == ([] if "bergamini" in key else ["50.b"])
     assert res.chi2_pos == pytest.approx(sum(sum(s.chi2_pos_images) for s in res.systems))
+
+
+def test_image_position_errors_from_the_image_block():
+    base = MINI_PAR.replace("cosmologie\n", "cosmology\n")        # Lenstool also reads this spelling
+    assert _par(base).cosmology.describe() == _par(MINI_PAR).cosmology.describe()
+    pe = L.par.image_position_errors
+    assert pe(L.read_par("a.par", text=base)) is None
+    img = "image\n\tmultfile 1 arcs.dat\n\tforme {f}\n\tsigposArcsec 0.4\n\tend\n"
+    assert pe(L.read_par("a.par", text=img.format(f=-10) + base)) == "catalogue"
+    assert pe(L.read_par("a.par", text=img.format(f=-2) + base)) == 0.4
+    with pytest.raises(FileFormatError, match="forme -11"):
+        pe(L.read_par("a.par", text=img.format(f=-11) + base))
+    with pytest.raises(InputError, match="sigma_pos"):
+        L.check_images(_par(MINI_PAR), None, sigma_pos=-1)

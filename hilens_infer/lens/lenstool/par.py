@@ -139,7 +139,9 @@ def read_par(path, text: str | None = None) -> ParFile:
                                          f"image, source, champ, ...) or 'fini'", lineno)
             if len(tokens) > 2:
                 raise FileFormatError(p, f"section line {stripped!r}: expected '{head}' or '{head} LABEL'", lineno)
-            cur = ParBlock(keyword=head, label=tokens[1] if len(tokens) == 2 else None, line=lineno)
+            # 'cosmology' is stored as 'cosmologie' (the one Lenstool section it names)
+            cur = ParBlock(keyword="cosmologie" if head == "cosmology" else head,
+                           label=tokens[1] if len(tokens) == 2 else None, line=lineno)
             continue
         if head == "end":
             if len(tokens) > 1:
