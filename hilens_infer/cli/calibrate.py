@@ -26,7 +26,8 @@ def register(sub) -> None:
                     "for each source and lens model. Mocks are ray traced afresh (never drawn from the emulator).")
     p.add_argument("sources", nargs="+", metavar="SOURCE", help="source TOML file(s) or stem(s) (models/sources)")
     p.add_argument("--lens", required=True, nargs="+", metavar="MODEL",
-                   help="lens model(s): built-in name, Lenstool best.par, 'X.fits,Y.fits' HFF maps or an analytic spec")
+                   help="lens model(s): lens-catalogue name (hilens lens list), @CLUSTER for every model of a "
+                        "cluster, Lenstool best.par, 'X.fits,Y.fits' HFF maps or an analytic spec")
     p.add_argument("--z-lens", type=float, default=None, help="lens redshift (HFF maps, analytic specs)")
     p.add_argument("--emulator", nargs="+", default=None, metavar="EMU.json",
                    help="fitted emulators, one per --lens model (one SOURCE only); default: simulate and fit")
@@ -69,6 +70,9 @@ def run(args) -> int:
     from ..simulate import SimulationConfig, lens_tag
     from ..sources import load_source
 
+    from ..lens.registry import expand_lens_specs
+
+    args.lens = expand_lens_specs(args.lens)
     studies = {s.strip() for s in args.studies.split(",") if s.strip()}
     bad = studies - {"sbc", "bias", "curves"}
     if bad:

@@ -1,7 +1,9 @@
-"""``hilens lens``: inspect lens models, check them on their multiple images, export and plot them.
+"""``hilens lens``: list the lens catalogue; inspect, check (multiple images), export and plot lens models.
 
 Examples::
 
+    hilens lens list                                   # every descriptor of models/lenses, with its figures
+    hilens lens list --cluster abells1063 --json
     hilens lens info ../shared/data/hff_lenstool/abell370/cats_v4/best.par
     hilens lens info best.par#17                       # MCMC realisation 17 (0-based row of bayes.dat)
     hilens lens check-images best.par mul_a370_specMosaic.cat --z-from chires.dat --json
@@ -13,6 +15,12 @@ Examples::
 ``export`` writes any model (Lenstool ``best.par`` or ``best.par#K``, an analytic spec, an HFF
 map pair) as HFF-convention FITS maps (:func:`export_lens_maps`); ``plot`` draws critical curves
 and caustics with observed and predicted multiple images (:func:`lens_figure`).
+
+``list`` prints the lens catalogue (:func:`lens_list_rows`): one descriptor per model in
+``models/lenses`` (:mod:`hilens_infer.lens.registry`) with its cluster, team, method, version, z_lens,
+whether its data files are present under the shared data directory, its image catalogue, its MCMC
+realisations and its validation figures. Every ``MODEL`` argument also takes such a name
+(``abell370-cats-v4``, ``abell370-cats-v4#1``).
 
 ``check-images`` prints per system ``id``, ``z``, ``n_images``, ``rms_source_arcsec`` (rms distance
 of the images' sources to their barycentre) and ``rms_image_arcsec`` (rms distance between the
@@ -43,7 +51,7 @@ from ..lens.lenstool import load_lens_model, read_chires, redshifts_from_chires
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add ``lens info``, ``check-images``, ``export`` and ``plot`` to an argparse ``subparsers`` object.
+    """Add ``lens list``, ``info``, ``check-images``, ``export`` and ``plot`` to an argparse ``subparsers`` object.
 
     Returns the group parser.
     """
@@ -53,10 +61,21 @@ def register(subparsers) -> argparse.ArgumentParser:
                                           "maps and plot its critical curves.")
     sub = p.add_subparsers(dest="lens_command", metavar="SUBCOMMAND")
 
+    pl = sub.add_parser("list", help="the lens catalogue: every team's model (models/lenses), with its figures",
+                        description="List the lens descriptors of models/lenses: name (usable wherever a lens "
+                                    "model is accepted; @CLUSTER for all of a cluster), cluster, team, method, "
+                                    "version, z_lens, whether the data files are present under the shared data "
+                                    "directory (HILENS_SHARED_DATA, else ../shared/data), the image catalogue, "
+                                    "the MCMC realisations and the validation figures.")
+    pl.add_argument("--cluster", default=None, help="only the models of this cluster (e.g. abells1063)")
+    pl.add_argument("--json", action="store_true", help="print a JSON list of records")
+    pl.set_defaults(func=run_list)
+
     pi = sub.add_parser("info", help="cluster, reference point, potentials, cosmology, realisations",
                         description="Describe a Lenstool model: reference point, potentials by kind and lens "
                                     "plane, cosmology, optimised system redshifts, MCMC realisations available.")
-    pi.add_argument("model", metavar="MODEL", help="Lenstool best.par, or best.par#K for MCMC realisation K")
+    pi.add_argument("model", metavar="MODEL", help="Lenstool best.par, or best.par#K for MCMC realisation K, or a "
+                                                   "Lenstool lens-catalogue name (NAME or NAME#K)")
     pi.add_argument("--json", action="store_true", help="print the description as JSON")
     pi.set_defaults(func=run_info)
 
@@ -64,7 +83,8 @@ def register(subparsers) -> argparse.ArgumentParser:
                         description="Map each observed image to the source plane, take the barycentre of each "
                                     "system, solve for the images of that barycentre, and report the rms in "
                                     "both planes (Lenstool's chires.dat rmss/rmsi).")
-    pc.add_argument("model", metavar="MODEL", help="Lenstool best.par, or best.par#K for MCMC realisation K")
+    pc.add_argument("model", metavar="MODEL", help="Lenstool best.par, or best.par#K for MCMC realisation K, or a "
+                                                   "Lenstool lens-catalogue name (NAME or NAME#K)")
     pc.add_argument("catalogue", metavar="CATALOGUE", help="multiple-image catalogue (id RA Dec a b theta z mag)")
     pc.add_argument("--z-from", metavar="CHIRES", default=None,
                     help="take system redshifts from Lenstool's chires.dat (includes optimised ones)")
@@ -512,11 +532,79 @@ def run_plot(args) -> int:
     return 0
 
 
+def lens_list_rows(cluster: str | None = None) -> list[dict]:
+    """One record per lens descriptor of ``models/lenses`` (of ``cluster`` if given): the descriptor's
+    :meth:`~hilens_infer.lens.registry.LensDescriptor.record` plus ``files_present`` (bool),
+    ``missing_files`` (keys), ``images`` (path as written or None) and ``n_realisations`` (sample rows of the
+    realisations file, None without one)."""
+    from ..lens.registry import lens_catalogue, lens_clusters
+
+    descs = lens_catalogue(cluster)
+    if cluster is not None and not descs:
+        raise InputError(f"--cluster {cluster!r}: no lens descriptor of that cluster; known clusters: "
+                         f"{', '.join(lens_clusters()) or 'none'}")
+    rows = []
+    for d in descs:
+        r = d.record()
+        missing = d.missing_files()
+        r.update({"files_present": not missing, "missing_files": missing, "images": d.files.get("images"),
+                  "n_realisations": d.n_realisations() if "realisations" not in missing else None})
+        rows.append(r)
+    return rows
+
+
+def _figures(validation: dict) -> str:
+    return ", ".join(f"{k} {v:g}" if isinstance(v, (int, float)) else f"{k} {v}"
+                     for k, v in validation.items() if k not in ("source", "note")) or "-"
+
+
+def run_list(args) -> int:
+    """``hilens lens list [--cluster C] [--json]``."""
+    from ..sources import shared_data_dir
+
+    rows = lens_list_rows(args.cluster)
+    if args.json:
+        json.dump(rows, sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    cols = [("name", lambda r: r["name"]), ("cluster", lambda r: r["cluster"] or "-"),
+            ("team", lambda r: r["team"] or "-"), ("method", lambda r: r["method"] or "-"),
+            ("version", lambda r: r["version"] or "-"), ("z_lens", lambda r: f"{r['z_lens']:g}"),
+            ("files", lambda r: "yes" if r["files_present"] else "NO: " + ",".join(r["missing_files"])),
+            ("images", lambda r: Path(r["images"]).name if r["images"] else "-"),
+            ("realisations", lambda r: "-" if r["n_realisations"] is None else str(r["n_realisations"])),
+            ("validation", lambda r: _figures(r["validation"]))]
+    table = [[f(r) for _, f in cols] for r in rows]
+    widths = [max([len(h)] + [len(t[i]) for t in table]) for i, (h, _) in enumerate(cols)]
+    print(f"# lens catalogue: {len(rows)} model(s); data files under {shared_data_dir()} (HILENS_SHARED_DATA)")
+    print("  ".join(h.ljust(w) for (h, _), w in zip(cols, widths)).rstrip())
+    for t in table:
+        print("  ".join(v.ljust(w) for v, w in zip(t, widths)).rstrip())
+    return 0
+
+
+def _lenstool_model(spec: str):
+    """``best.par[#K]``, or a lens-catalogue name (``NAME[#K]``) of a Lenstool model."""
+    from ..lens.lenstool import LenstoolModel
+    from ..lens.registry import load_lens
+
+    if str(spec).split("#", 1)[0].strip().endswith(".par"):
+        return load_lens_model(spec)
+    model = load_lens(spec)
+    if not isinstance(model, LenstoolModel):
+        raise InputError(f"{spec!r} is a {type(model).__name__}, not a Lenstool model (this command reads Lenstool "
+                         f"models: best.par[#K] or a Lenstool lens-catalogue name)")
+    return model
+
+
 def run_info(args) -> int:
     """``hilens lens info MODEL``."""
-    model = load_lens_model(args.model)
+    from ..lens.registry import lens_descriptor_record
+
+    model = _lenstool_model(args.model)
     d = model.describe()
     d["realisation"] = model.metadata.get("realisation")
+    d["lens_descriptor"] = lens_descriptor_record(model)
     if args.json:
         json.dump(d, sys.stdout, indent=2, default=str)
         sys.stdout.write("\n")
@@ -530,6 +618,10 @@ def run_info(args) -> int:
         "lens planes      " + ", ".join(f"z = {pl['z']:g} ({pl['n_potentials']})" for pl in d["planes"]),
         f"cosmology        H0 = {c['H0']:g}, Om = {c['Om0']:g}, OL = {c['Ode0']:g} ({c.get('source', '')})",
     ]
+    rec = d["lens_descriptor"]
+    if rec:
+        lines.insert(1, f"catalogue        {rec['cluster']}, team {rec['team']}, {rec['method']}, version "
+                        f"{rec['version']}: {rec['reference']}")
     if d["system_redshifts"]:
         lines.append("system redshifts " + ", ".join(f"{k.rstrip('.')}: {v:.4f}" for k, v in d["system_redshifts"].items()))
     r = d["realisations"]
@@ -545,7 +637,7 @@ def run_info(args) -> int:
 
 def run_check_images(args) -> int:
     """``hilens lens check-images MODEL CATALOGUE``."""
-    model = load_lens_model(args.model)
+    model = _lenstool_model(args.model)
     cat = read_image_catalogue(args.catalogue)
     zs = None
     if args.z_from:

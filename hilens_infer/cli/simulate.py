@@ -30,7 +30,9 @@ def _grid_args(p) -> None:
 
 def _ensemble_args(p) -> None:
     p.add_argument("--lens", required=True, nargs="+", metavar="MODEL",
-                   help="lens model(s): Lenstool best.par, 'X.fits,Y.fits' HFF maps, or an analytic spec")
+                   help="lens model(s): a lens-catalogue name (hilens lens list; NAME#K for MCMC realisation K), "
+                        "@CLUSTER for every model of a cluster, Lenstool best.par, 'X.fits,Y.fits' HFF maps, "
+                        "or an analytic spec")
     p.add_argument("--z-lens", type=float, default=None, help="lens redshift (analytic specs without z=, HFF maps)")
     p.add_argument("--realisations", type=int, default=None,
                    help="draw over N MCMC realisations of a Lenstool model (spread evenly over bayes.dat)")
@@ -148,8 +150,12 @@ def run_simulate(args) -> int:
     from ..simulate import open_ensemble, simulate_to_dir, summarize_simset
     from ..sources import load_source
 
+    from ..lens.registry import expand_lens_specs
+
+    args.lens = expand_lens_specs(args.lens)
     if len(args.lens) != 1:
-        raise InputError("hilens simulate takes one --lens model (use hilens campaign for several)")
+        raise InputError(f"hilens simulate takes one --lens model, got {len(args.lens)} ({', '.join(args.lens)}); "
+                         f"use hilens campaign for several")
     src = load_source(args.source)
     if args.log_mstar is not None or args.mu_image is not None:
         if args.log_mstar is None and src.log_mstar_image is None:
@@ -197,7 +203,9 @@ def _expand_sources(items) -> list:
 def run_campaign_cmd(args) -> int:
     """Execute ``hilens campaign``."""
     from ..campaign import run_campaign
+    from ..lens.registry import expand_lens_specs
 
+    args.lens = expand_lens_specs(args.lens)
     cfg = _config(args)
     rep = run_campaign(_expand_sources(args.sources), args.lens, cfg, args.out, z_lens=args.z_lens,
                        scheduler=args.scheduler, n_workers=args.workers, resume=args.resume,

@@ -23,7 +23,9 @@ def register(sub) -> None:
                     "emulator each, draw mu_HI(M_HI) per model side by side, and reconstruct a mock detection "
                     "with each model alone and with their mixture (METHOD.md 'Inference').")
     p.add_argument("source", metavar="SOURCE", help="source TOML file or stem (models/sources)")
-    p.add_argument("--lens", required=True, nargs="+", metavar="MODEL", help="two or more lens models")
+    p.add_argument("--lens", required=True, nargs="+", metavar="MODEL",
+                   help="two or more lens models: lens-catalogue names (hilens lens list), @CLUSTER for every "
+                        "model of a cluster (e.g. @abells1063), best.par[#K], X.fits,Y.fits, analytic specs")
     p.add_argument("--labels", nargs="+", default=None, help="names of the models (default from the specs)")
     p.add_argument("--z-lens", type=float, default=None, help="lens redshift (HFF maps, analytic specs)")
     p.add_argument("--out", required=True, type=output_dir(), help="output folder")
@@ -46,9 +48,11 @@ def run(args) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
+    from ..lens.registry import expand_lens_specs
     from ..simulate import SimulationConfig
     from ..systematics import compare_lens_models
 
+    args.lens = expand_lens_specs(args.lens)
     cfg = None
     if args.fast_grids:
         from ..calibration import FAST_GRID_SETTINGS

@@ -16,9 +16,14 @@ from .config import SimulationConfig, realisation_indices
 
 
 def lens_label(spec: str) -> str:
-    """Readable name of a lens spec: a file's last three path parts (``abell370/cats_v4/best.par``), else the spec."""
+    """Readable name of a lens spec: a file's last three path parts (``abell370/cats_v4/best.par``), a lens
+    descriptor's name or path (``abell370-cats-v4``; like a file, without its ``#K``), else the spec."""
+    from ..lens.registry import builtin_lenses
+
     s = str(spec).strip()
     head = s.split("#", 1)[0]
+    if head.endswith(".toml") or head in builtin_lenses():
+        return head
     parts = [p.strip() for p in head.split(",")]
     if head.endswith(".par") or (len(parts) == 2 and all(p.lower().endswith((".fits", ".fit", ".fits.gz"))
                                                         for p in parts)):

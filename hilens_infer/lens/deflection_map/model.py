@@ -43,11 +43,12 @@ class MapInfo:
     'pixels', as read), ``dtype`` (file dtype), ``jacobian`` (2x2 d(x_east, y_north)/d(i, j) at the map
     centre, arcsec/pixel), ``pixel_scale_arcsec`` ((s_x, s_y), arcsec per pixel along the pixel axes),
     ``vector_matrix`` (2x2 M with alpha_frame = M @ (alpha_x, alpha_y) as stored in the file),
-    ``wcs_fit_error_pix`` (max residual of the projective pixel map), ``footprint``.
+    ``wcs_fit_error_pix`` (max residual of the projective pixel map), ``footprint``, ``lens_descriptor``
+    (the catalogue record of a model loaded from a lens descriptor, :mod:`hilens_infer.lens.registry`; else None).
     """
 
     def __init__(self, wcs, x_path, y_path, unit, dtype, jacobian, vector_matrix, wcs_fit_error_pix, footprint,
-                 header_z_lens=None):
+                 header_z_lens=None, lens_descriptor=None):
         self.wcs = wcs
         self.x_path = str(x_path)
         self.y_path = str(y_path)
@@ -59,6 +60,7 @@ class MapInfo:
         self.wcs_fit_error_pix = float(wcs_fit_error_pix)
         self.footprint = tuple(footprint)
         self.header_z_lens = header_z_lens
+        self.lens_descriptor = lens_descriptor
 
     def __repr__(self):
         return (f"MapInfo(x_path={self.x_path!r}, y_path={self.y_path!r}, unit={self.unit!r}, dtype={self.dtype!r}, "
@@ -270,6 +272,6 @@ class DeflectionMapLens:
         an = r[1, 0] * self.alpha_east + r[1, 1] * self.alpha_north
         vm = r @ m.vector_matrix
         info = MapInfo(m.wcs, m.x_path, m.y_path, m.unit, m.dtype, geo.jacobian, vm, geo.fit_error_pix,
-                       geo.footprint, m.header_z_lens)
+                       geo.footprint, m.header_z_lens, m.lens_descriptor)
         return dataclasses.replace(self, frame=frame, alpha_east=ae, alpha_north=an,
                                    pix_from_frame=_tuple33(geo.pix_from_frame), meta=info)
