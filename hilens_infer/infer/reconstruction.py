@@ -141,10 +141,8 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
             better = redo[3] < n_div[bad]
             if not better.any():
                 continue
-            keep = np.flatnonzero(better)
             if mode == "independent":
-                redo = [sub[keep], {k: v[:, :, keep] for k, v in redo[1].items()},
-                        tuple(np.asarray(v)[keep] for v in redo[2]), redo[3][keep]]
+                redo = _keep_sources(redo, sub, np.flatnonzero(better))
             parts.append(redo)
             use_flux[redo[0]] = not was_flux
             log.info("auto parametrisation: %d source(s) rerun as %s (fewer divergences)", len(redo[0]),
@@ -177,10 +175,8 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
                 better[:] = bool(new_score.max() < score[sub].max())
             if not better.any():
                 continue
-            keep = np.flatnonzero(better)
             if mode == "independent":
-                redo = [sub[keep], {k: v[:, :, keep] for k, v in redo[1].items()},
-                        tuple(np.asarray(v)[keep] for v in redo[2]), redo[3][keep]]
+                redo = _keep_sources(redo, sub, np.flatnonzero(better))
             parts.append(redo)
             retried[redo[0]] = 1
             log.info("auto parametrisation: %d source(s) rerun with %d warmup steps and target_accept_prob %.2f "
@@ -269,6 +265,12 @@ def _merge_stats(parts: dict, n_src: int, mode: str, n_c: int, n_s: int) -> dict
                 out[name] = v[0]
     out["tree_depth"] = (np.floor(np.log2(np.maximum(out["n_steps"], 1))) + 1).astype(int)
     return out
+
+
+def _keep_sources(part: list, sub, keep) -> list:
+    """The sources ``keep`` (positions in ``sub``) of one run's part [idx, sites, stats, n_div]."""
+    return [sub[keep], {k: v[:, :, keep] for k, v in part[1].items()},
+            tuple(np.asarray(v)[keep] for v in part[2]), part[3][keep]]
 
 
 def _convergence_score(sites: dict, n_div, n_chains: int, rhat_max: float = 1.01, ess_min: float = 400.0):
