@@ -8,6 +8,10 @@ import jax
 
 jax.config.update("jax_enable_x64", True)
 
+from ._testing import apply_seed_shift as _apply_seed_shift  # noqa: E402
+
+_apply_seed_shift()     # no-op unless HILENS_TEST_SEED is set (tests on other random numbers)
+
 __version__ = "0.1.0"
 
 __all__ = ["__version__"]

@@ -28,24 +28,5 @@ def shared_data() -> Path:
     return d
 
 
-def pytest_configure(config):
-    """``HILENS_TEST_SEED=K`` (K != 0) shifts every integer seed given to ``jax.random.PRNGKey`` / ``key`` and
-    ``numpy.random.default_rng`` by K, in the tests and the package alike: the whole suite then runs on other
-    random numbers, which shows the tests that hold for one set of numbers only (a release checks two seeds)."""
-    off = int(os.environ.get("HILENS_TEST_SEED", "0") or 0)
-    if not off:
-        return
-    import jax
-    import numpy as np
-
-    def shift(fn):
-        def wrapped(seed=None, *args, **kwargs):
-            if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-                seed = int(seed) + off
-            return fn(seed, *args, **kwargs)
-        wrapped.__wrapped__ = fn
-        return wrapped
-
-    jax.random.PRNGKey = shift(jax.random.PRNGKey)
-    jax.random.key = shift(jax.random.key)
-    np.random.default_rng = shift(np.random.default_rng)
+# HILENS_TEST_SEED=K (K != 0) shifts every integer seed by K in the tests, the package and its Dask workers:
+# it is applied when hilens_infer is imported (hilens_infer/_testing.py), above.

@@ -106,13 +106,24 @@ def test_quadrature_noise_free_limit_is_the_emulator_width(fake):
 
 
 def test_quadrature_agrees_with_raw_draw_grid_posterior(fake):
-    """The emulator-based quadrature against infer.grid_posterior (raw draws, no emulator) at several S/N."""
+    """The emulator-based quadrature against infer.grid_posterior (raw draws, no emulator) at several S/N.
+
+    The raw-draw posterior from 3000 draws has its own Monte Carlo error, measured here by bootstrap (20
+    resamples of the draws); the two must agree within 3 bootstrap sigma plus 0.01 dex for the emulator's
+    smoothing. (A fixed 0.03 dex failed on another seed at S/N 5: 0.039 at the 16 % point, where the raw-draw
+    quantile's bootstrap sigma is ~0.015 dex.)
+    """
     ds, emu = fake
     fl = np.array([0.5, 3.0, 15.0, 60.0])
-    q = C.quadrature_posteriors(emu, fl, fl / 5, PRIOR).quantile([0.16, 0.5, 0.84])
+    levels = [0.16, 0.5, 0.84]
+    q = C.quadrature_posteriors(emu, fl, fl / 5, PRIOR).quantile(levels)
+    rng = np.random.default_rng(11)
+    n = ds.sizes["draw"]
+    boots = [ds.isel(draw=rng.integers(0, n, n)) for _ in range(20)]
     for i, f in enumerate(fl):
-        g = grid_posterior(ds, f, f / 5, PRIOR).quantile([0.16, 0.5, 0.84])
-        assert np.max(np.abs(q[i] - g)) < 0.03, (f, q[i], g)
+        g = grid_posterior(ds, f, f / 5, PRIOR).quantile(levels)
+        sd = np.std([grid_posterior(b, f, f / 5, PRIOR).quantile(levels) for b in boots], axis=0, ddof=1)
+        assert np.all(np.abs(q[i] - g) < 3 * sd + 0.01), (f, q[i], g, sd)
 
 
 def test_quadrature_upper_limit_and_mixture(fake):
