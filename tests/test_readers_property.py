@@ -267,31 +267,20 @@ def _keys_on(line: str) -> set:
 
 
 @FAST
-@given(st.sampled_from(_SOURCE_FILES), st.data())
-def test_source_line_deletion_changes_only_what_the_line_set(tmp_path, path, data):
+@given(st.sampled_from(_SOURCE_FILES), st.data(), st.booleans())
+def test_source_line_removal_changes_only_what_the_removed_lines_set(tmp_path, path, data, cut):
+    """One line deleted, or the file cut at a line (``cut``): an error, or only those lines' fields change."""
     intact = read_source(path)
     lines = path.read_text().splitlines()
     i = data.draw(st.integers(0, len(lines) - 1))
+    removed = lines[i:] if cut else [lines[i]]
     p = tmp_path / path.name
-    p.write_text("\n".join(lines[:i] + lines[i + 1:]) + "\n")
+    p.write_text("\n".join(lines[:i] + ([] if cut else lines[i + 1:])) + "\n")
     s = _source_outcome(p)
     if s is not None:
         changed = _changed_fields(intact, s)
-        assert changed <= _keys_on(lines[i]), f"deleting {lines[i]!r} changed {changed}"
-
-
-@FAST
-@given(st.sampled_from(_SOURCE_FILES), st.data())
-def test_source_truncation_at_a_line_changes_only_dropped_fields(tmp_path, path, data):
-    intact = read_source(path)
-    lines = path.read_text().splitlines()
-    k = data.draw(st.integers(0, len(lines) - 1))
-    p = tmp_path / path.name
-    p.write_text("\n".join(lines[:k]) + "\n")
-    s = _source_outcome(p)
-    if s is not None:
-        dropped = set().union(*(_keys_on(line) for line in lines[k:]))
-        assert _changed_fields(intact, s) <= dropped
+        allowed = set().union(*(_keys_on(line) for line in removed))
+        assert changed <= allowed, f"removing {removed[:3]!r} changed {changed}"
 
 
 @FAST
