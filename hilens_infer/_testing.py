@@ -15,7 +15,11 @@ _APPLIED = False
 def apply_seed_shift() -> int:
     """Install the shift once when ``HILENS_TEST_SEED`` is a non-zero integer; returns the shift (0: none)."""
     global _APPLIED
-    off = int(os.environ.get("HILENS_TEST_SEED", "0") or 0)
+    raw = os.environ.get("HILENS_TEST_SEED", "0") or "0"
+    try:
+        off = int(raw)
+    except ValueError:
+        raise ValueError(f"HILENS_TEST_SEED must be an integer seed shift, got {raw!r}") from None
     if not off or _APPLIED:
         return off
     import jax

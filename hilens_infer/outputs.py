@@ -53,9 +53,8 @@ def check_output_file(path, what: str = "--out", *, overwrite: bool = True, suff
         raise InputError(f"{what}: {p} should end in {' or '.join(suffixes)}")
     if p.exists() and not overwrite:
         raise InputError(f"{what}: {p} exists; remove it or choose another path")
-    folder = p.parent if str(p.parent) else Path(".")
-    _make_dir(folder, what, p)
-    _probe_writable(folder, what, p)
+    _make_dir(p.parent, what, p)
+    _probe_writable(p.parent, what, p)
     return p
 
 

@@ -437,16 +437,15 @@ def read_source(path: str | os.PathLike) -> Source:
     """Read one source TOML file (errors name the file and what is wrong)."""
     p = Path(path)
     try:
-        with open(p, "rb") as fh:
-            d = tomllib.load(fh)
+        text = p.read_text(encoding="utf-8")      # once: parsed, and searched for the line of a bad key
     except OSError as exc:
         raise FileFormatError(p, f"cannot read the file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(p, f"not UTF-8 text (byte {exc.start}): TOML files are UTF-8") from None
+    try:
+        d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise FileFormatError(p, f"not valid TOML: {exc}") from None
-    try:
-        text = p.read_text(encoding="utf-8", errors="replace")
-    except OSError:
-        text = None
     return _from_dict(d, str(p), text)
 
 

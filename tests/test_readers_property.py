@@ -9,7 +9,6 @@ source TOML files, a SimulationSet chunk and an emulator JSON written by the pac
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import tomllib
 from pathlib import Path
@@ -22,12 +21,12 @@ from astropy.io import fits
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from hilens_infer.emulator import Emulator, fit_emulator, load_emulator
+from hilens_infer.emulator import fit_emulator, load_emulator
 from hilens_infer.errors import FileFormatError, HilensError
 from hilens_infer.lens.deflection_map import read_hff_maps
 from hilens_infer.lens.lenstool import read_par
 from hilens_infer.lens.lenstool.model import _model_from_par
-from hilens_infer.simset import CHECKSUM_ATTR, open_simsets, synthetic_simset, validate_simset
+from hilens_infer.simset import CHECKSUM_ATTR, open_simsets, synthetic_simset
 from hilens_infer.simulate.files import write_chunk
 from hilens_infer.sources import REPO_SOURCES, read_source
 

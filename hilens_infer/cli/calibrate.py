@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from ._paths import output_dir, output_file
+from ._paths import output_dir
 
 
 def register(sub) -> None:

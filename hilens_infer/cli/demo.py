@@ -6,7 +6,7 @@ MeerKAT observing time, and a report folder (figures, ``report.md``, ``summary.j
 """
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_dir
 
 
 def register(sub) -> None:

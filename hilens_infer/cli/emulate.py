@@ -15,7 +15,7 @@ observation is S0 < flux, e.g. 3 sigma). ``register(subparsers)`` adds both comm
 """
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_file
 
 import json
 import os

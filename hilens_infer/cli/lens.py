@@ -33,7 +33,7 @@ sub-command stores its function in ``args.func`` (exit code 0).
 """
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_dir, output_file
 
 import argparse
 import json

@@ -1,7 +1,7 @@
 """``hilens magnify``: the lensed image, mu_HI and flux of one HI disk behind a lens model."""
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_file
 
 import json
 import math

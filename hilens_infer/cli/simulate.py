@@ -9,7 +9,7 @@
 """
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_dir
 
 import json
 import sys

@@ -9,7 +9,7 @@ emulator_<label>.json and the simulations (resumable chunk files).
 """
 from __future__ import annotations
 
-from ._paths import output_dir, output_file  # noqa: F401
+from ._paths import output_dir
 
 import json
 

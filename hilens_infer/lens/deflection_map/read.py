@@ -30,9 +30,10 @@ from .model import _INTERPOLATIONS, _OUTSIDE, DeflectionMapLens, MapInfo
 
 _CHUNK_ROWS_READ = 512
 
-#: a deflection field is a gradient (alpha = grad psi), so its curl vanishes; the pair is refused when
-#: rms(curl) / rms(div) exceeds this. Measured: the Williams v4 maps give 3e-6 as read and 0.81-0.87 with x and
-#: y swapped; a flipped sign or a swapped pair turns the curl into a shear component, of the order of kappa.
+#: a deflection field is a gradient (alpha = grad psi of the lensing potential; Schneider, Ehlers & Falco 1992,
+#: Gravitational Lenses, ch. 5), so its curl vanishes; the pair is refused when rms(curl) / rms(div) exceeds this.
+#: Measured: the Williams v4 maps give 3e-6 as read and 0.81-0.87 with x and y swapped; a flipped sign or a
+#: swapped pair turns the curl into a shear component, of the order of kappa.
 GRADIENT_TOLERANCE = 0.05
 #: the curl check samples the map on at most this many pixels per axis (cost and memory bounded for any map)
 _CURL_SAMPLES = 800
