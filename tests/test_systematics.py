@@ -57,5 +57,12 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
     # files: figure, table, JSON with every number, one emulator per model
     assert res.figure.is_file() and (tmp_path / "comparison.txt").read_text().startswith("  model")
     d = json.loads((tmp_path / "comparison.json").read_text())
-    assert set(d["median_mu"]) == {"demo", "heavy"} and d["mock"]["lens_label"] == "demo"
+    assert [m["name"] for m in d["models"]] == ["demo", "heavy"] and d["mock"]["lens_label"] == "demo"
+    assert set(d["models"][0]["mu_median_at"]) == {"8.5", "9.0", "9.5", "10.0", "10.5"}
+    for m in d["models"]:  # the analytic models place the source where its stored position is (no images)
+        assert m["log_mhi_range"] == [8.0, 11.0] and not m["field_limited"]
+        assert m["mu_lo68_at"]["9.5"] < m["mu_median_at"]["9.5"] < m["mu_hi68_at"]["9.5"]
+    # the spread at 9.5 is the ratio of the two medians
+    r = d["models"][1]["mu_median_at"]["9.5"] / d["models"][0]["mu_median_at"]["9.5"]
+    assert d["across_models"]["spread"]["9.5"]["ratio_max_min"] == pytest.approx(max(r, 1 / r), rel=1e-9)
     assert len(list(tmp_path.glob("emulator_*.json"))) == 2

@@ -18,6 +18,7 @@ from .config import ChunkSpec, SimulationConfig
 from .draws import draw_parameters
 from .grids import magnify_draws, source_q_min
 from .lenses import lens_label
+from .support import mass_support
 
 
 def _json(v) -> str:
@@ -43,13 +44,19 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     ``lens`` is the LensModel of this chunk's realisation. Draws come from
     ``fold_in(PRNGKey(config.seed), spec.index)``; the Dataset has one row per draw (coordinate
     ``draw`` = global draw index) and the attributes listed in :mod:`hilens_infer.simset` plus the
-    provenance (source record, lens spec, priors, M*-M_HI relation, grids, seed, chunk).
+    provenance (source record, lens spec, priors, M*-M_HI relation, grids, seed, chunk). The prior is cut to
+    the mass range the lens model's field supports (:func:`~hilens_infer.simulate.support.mass_support`):
+    ``prior`` is the one drawn from, ``prior_requested`` the configured one, ``log_mhi_supported_max`` the
+    largest mass drawn (the prior's upper end when nothing was cut).
     """
     cosmo = config.cosmo
-    prior = config.mass_prior(source)
+    requested = config.mass_prior(source)
+    centre = source.source_offsets(lens, cosmo, config.position)
+    support = mass_support(lens, source.z, centre, requested, config.settings, config.nuisance, cosmo,
+                           what=f"source {source.name}")
+    prior = support.prior
     key = jax.random.fold_in(jax.random.PRNGKey(int(config.seed)), int(spec.index))
     draws = draw_parameters(key, spec.size, prior, source, config.nuisance)
-    centre = source.source_offsets(lens, cosmo, config.position)
     res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
                         cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
                         q_min=source_q_min(source))
@@ -74,7 +81,9 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     spec_str = str(lens_spec) if lens_spec is not None else str(getattr(lens, "name", "lens"))
     attrs = {
         "source": source.name, "z_source": float(source.z), "lens_model": lens_label(spec_str),
-        "prior": prior.attr(), "seed": int(config.seed), "hilens_version": __version__,
+        "prior": prior.attr(), "prior_requested": requested.attr(),
+        "log_mhi_supported_max": float(support.log_mhi_max) if support.truncated else float(prior.support()[1]),
+        "mass_support_json": support.to_json(), "seed": int(config.seed), "hilens_version": __version__,
         "lens_spec": spec_str, "lens_name": str(getattr(lens, "name", "")), "z_lens": float(lens.z_lens),
         "realisation": -1 if spec.realisation is None else int(spec.realisation), "realisation_slot": int(spec.slot),
         "chunk": int(spec.index), "n_chunks": int(n_chunks or 0), "chunk_size": int(config.chunk),

@@ -68,12 +68,15 @@ class MassPrior:
     then log M_HI ~ Normal(mu(M*), sigma(M*)) of ``relation``, Maddox et al. 2015: the M*_im and mu_im
     uncertainties (first order, :meth:`Source.intrinsic_log_mstar`) and the relation's scatter both
     enter, through the relation's shape). Normal and mstar draws are truncated to :data:`LOG_MHI_LIMITS`.
+    ``log_mhi_max``: a further upper truncation of normal and mstar draws [log10 Msun] (the largest mass a finite
+    lens model can hold for the source, :mod:`.support`; a uniform prior is narrowed instead, see :meth:`truncated`).
     """
 
     kind: str
     a: float
     b: float
     relation: MaddoxRelation = MADDOX2015
+    log_mhi_max: float | None = None
 
     def __post_init__(self):
         if self.kind not in ("uniform", "normal", "mstar"):
@@ -92,6 +95,26 @@ class MassPrior:
             raise InputError(f"normal log M_HI prior mean {a:g} must lie in ({lo:g}, {hi:g})")
         object.__setattr__(self, "a", a)
         object.__setattr__(self, "b", b)
+        if self.log_mhi_max is not None:
+            top = float(self.log_mhi_max)
+            if self.kind == "uniform" or not lo < top <= hi:
+                raise InputError(f"log_mhi_max={self.log_mhi_max!r}: an upper truncation needs a normal or mstar "
+                                 f"prior and a value in ({lo:g}, {hi:g}] (a uniform prior is narrowed instead)")
+            object.__setattr__(self, "log_mhi_max", top)
+
+    @property
+    def _hi_limit(self) -> float:
+        return LOG_MHI_LIMITS[1] if self.log_mhi_max is None else min(LOG_MHI_LIMITS[1], self.log_mhi_max)
+
+    def truncated(self, log_mhi_max: float) -> "MassPrior":
+        """This prior with no draw above ``log_mhi_max`` [log10 Msun]: a uniform range ends there, normal and
+        mstar draws are truncated there (renormalised). Returns ``self`` if the support already ends below."""
+        top = float(log_mhi_max)
+        if top >= self.support()[1]:
+            return self
+        if self.kind == "uniform":
+            return MassPrior("uniform", self.a, top, self.relation)
+        return MassPrior(self.kind, self.a, self.b, self.relation, top)
 
     @classmethod
     def parse(cls, spec: str, source: Source | None = None, relation: MaddoxRelation | None = None) -> "MassPrior":
@@ -139,12 +162,12 @@ class MassPrior:
         if self.kind == "uniform":
             return self.a, self.b
         m, sd = self.log_mhi_moments()
-        lo, hi = LOG_MHI_LIMITS
-        return max(lo, m - 5 * sd), min(hi, m + 5 * sd)
+        lo = LOG_MHI_LIMITS[0]
+        return max(lo, m - 5 * sd), min(self._hi_limit, m + 5 * sd)
 
     def sample(self, key, n: int) -> dict:
         """``n`` draws: ``{"log_mhi": ...}`` (plus ``"log_mstar"`` for mstar), NumPy float64."""
-        lo, hi = LOG_MHI_LIMITS
+        lo, hi = LOG_MHI_LIMITS[0], self._hi_limit
         if self.kind == "uniform":
             return {"log_mhi": np.asarray(jax.random.uniform(key, (n,), minval=self.a, maxval=self.b), float)}
         if self.kind == "normal":
@@ -168,5 +191,8 @@ class MassPrior:
             d["text"] = (f"log10 M* ~ Normal({self.a:.4g}, {self.b:.4g}) (intrinsic), log10 M_HI | M* ~ "
                          f"Normal(Maddox2015 mean, scatter); first-order log M_HI ~ {m:.3f} +- {s:.3f}")
             d["log_mhi_mean"], d["log_mhi_sd"] = m, s
+        if self.log_mhi_max is not None:
+            d["log_mhi_max"] = self.log_mhi_max
+            d["text"] += f", truncated above log10 M_HI = {self.log_mhi_max:g}"
         d["mhi_relation"] = self.relation.describe()
         return d
