@@ -1,11 +1,14 @@
 """``hilens systematics``: one source behind several lens models, side by side, and their mixture.
 
-    hilens systematics SOURCE --lens MODEL1 MODEL2 ... [--labels L1 L2 ...] --out DIR [--n 3000]
-                       [--z-lens Z] [--mock-log-mhi 9.8] [--mock-model 0] [--fast-grids] [--json]
+    hilens systematics SOURCE --lens MODEL1 MODEL2 ... | @CLUSTER [--labels L1 L2 ...] --out DIR [--n 8000]
+                       [--z-lens Z] [--mock-log-mhi 9.8] [--mock-model 0] [--weights W1 W2 ...]
+                       [--image-weights auto|none|CATALOGUE] [--fast-grids] [--json]
 
-Writes DIR/mu_mhi_models.png (one panel per model), comparison.txt / comparison.json (validation, median
-mu_HI per model, the mock's posterior with each model alone, the equal-weight mixture and inferred weights),
-emulator_<label>.json and the simulations (resumable chunk files).
+Writes DIR/mu_mhi_models.png (all models on shared axes, then a panel per model), comparison.txt /
+comparison.json (per model: team, method, source position and rms, supported mass range, mu_HI at log M_HI
+8.5 ... 10.5, validation; across models: spread, outliers; the mock's posterior with each model alone and with the
+mixture under equal, inferred, image-set and user weights), emulator_<label>.json and the simulations
+(resumable chunk files).
 """
 from __future__ import annotations
 
@@ -36,6 +39,12 @@ def register(sub) -> None:
     p.add_argument("--mock-log-mhi", type=float, default=9.8, help="true log10 M_HI of the mock (default 9.8)")
     p.add_argument("--mock-model", type=int, default=0, help="index of the lens model the mock is traced through")
     p.add_argument("--sigma-frac", type=float, default=0.2, help="sigma_S / S_HI of the mock (default 0.2: S/N 5)")
+    p.add_argument("--weights", type=float, nargs="+", default=None, metavar="W",
+                   help="user lens-model weights, one per model (normalised): an extra mixture beside equal and "
+                        "inferred weights")
+    p.add_argument("--image-weights", default="auto", metavar="auto|none|CATALOGUE",
+                   help="weights from each model's reproduction of one common image set (auto: the cluster's "
+                        "default set; a catalogue path; none: skip)")
     p.add_argument("--fast-grids", action="store_true",
                    help="relaxed thin-disk ray-tracer rule (calibration.FAST_GRID_SETTINGS)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
@@ -59,7 +68,14 @@ def run(args) -> int:
 
         cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
                                settings=FAST_GRID_SETTINGS)
+    image_w = None
+    if str(args.image_weights).lower() != "none":
+        from ..systematics.weights import weights_from_images
+
+        image_w = weights_from_images(args.lens, args.labels, args.source,
+                                      None if args.image_weights == "auto" else args.image_weights, progress=print)
     res = compare_lens_models(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
+                              weights=args.weights, image_weights=image_w,
                               recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,
                               mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,
                               sigma_frac=args.sigma_frac, seed=args.seed, progress=print)

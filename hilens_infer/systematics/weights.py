@@ -30,3 +30,41 @@ def normalise_weights(weights: Sequence[float], labels: Sequence[str], what: str
     if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
         raise InputError(f"{what} must be finite, >= 0 and not all 0, got {list(weights)}")
     return [float(v) for v in w / w.sum()]
+
+
+def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, source=None, images=None,
+                        method: str = "inverse-variance", progress=None) -> dict | None:
+    """{label: weight} from each model's reproduction of one common image set of the cluster, or None when there is
+    none (e.g. analytic models of no cluster).
+
+    ``specs``: the lens specs (as for :func:`~hilens_infer.systematics.compare_lens_models`), ``labels`` their names
+    (default the specs); ``source``: a Source or SOURCE spec whose ``cluster`` picks the default image set when the
+    models' descriptors do not; ``images``: an image catalogue or descriptor name
+    (:func:`hilens_infer.images.scoring.common_image_set`); ``method``: :func:`hilens_infer.images.scoring.image_weights`
+    (default inverse-variance in each model's image-plane rms, images not reproduced counted at the match radius).
+    The score table is printed through ``progress`` when given.
+    """
+    from ..images.scoring import image_weights, score_models
+    from ..lens.registry import lens_catalogue
+    from ..sources import load_source
+
+    say = progress or (lambda m: None)
+    labs = list(labels) if labels is not None else [str(s) for s in specs]
+    cluster = None
+    if images is None:
+        by_name = {d.name: d.cluster for d in lens_catalogue()}
+        clusters = {by_name.get(str(s).split("#", 1)[0].strip()) for s in specs}
+        clusters.discard(None)
+        if len(clusters) == 1:
+            cluster = clusters.pop()
+        elif source is not None:
+            cluster = getattr(load_source(source), "cluster", None) or None
+        if cluster is None:
+            say("[systematics] no common image set for these models (no single cluster in the lens catalogue): "
+                "no image-set weights")
+            return None
+    table = score_models(list(specs), images, cluster=cluster)
+    if hasattr(table, "table"):
+        say(table.table())
+    w = image_weights(table, method)
+    return {lab: float(v) for lab, v in zip(labs, w)}
