@@ -40,7 +40,7 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
 
     cfg = SimulationConfig(n=600, prior="uniform:8,11", chunk=1000, seed=1, settings=FAST_GRID_SETTINGS)
     res = compare_lens_models("demo-source", [DEMO, HEAVY], ["demo", "heavy"], config=cfg, out_dir=tmp_path,
-                              nuts={"num_warmup": 300, "num_samples": 500}, seed=2)
+                              nuts={"num_warmup": 300, "num_samples": 500}, seed=2, weights=[3, 1])
     print(res.table())
     a, b = res.posteriors["demo alone"], res.posteriors["heavy alone"]
     mix = res.posteriors["mixture (equal weights)"]
@@ -52,8 +52,21 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
     assert shift == pytest.approx(np.log10(mu_b / mu_a), abs=0.02)
     lo, hi = sorted((a["log_mhi_median"], b["log_mhi_median"]))
     assert lo - 0.01 <= mix["log_mhi_median"] <= hi + 0.01
-    inferred = res.posteriors["mixture (inferred weights)"]["model_probabilities"]
-    assert len(inferred) == 2 and sum(inferred.values()) == pytest.approx(1.0, abs=1e-6)
+    # user weights 3:1 pull the mixture towards "demo"; model probabilities are w_k Z_k / sum w_j Z_j
+    user = res.posteriors["mixture (user weights)"]
+    assert abs(user["log_mhi_median"] - a["log_mhi_median"]) < abs(mix["log_mhi_median"] - a["log_mhi_median"])
+    pe, pu = mix["model_probabilities"], user["model_probabilities"]
+    assert pu["demo"] / pu["heavy"] == pytest.approx(3 * pe["demo"] / pe["heavy"], rel=1e-9)
+    inferred = res.posteriors["mixture (inferred weights)"]
+    assert len(inferred["model_probabilities"]) == 2
+    assert sum(inferred["model_probabilities"].values()) == pytest.approx(1.0, abs=1e-6)
+    # one source: Dirichlet(1) weights give the equal-weight posterior of M_HI (likelihood linear in w), and
+    # E[w_k | S0] = (1 + P_k) / (K + 1); NUTS quantiles of 2000 draws carry ~0.01 dex, the weight means ~0.01
+    assert inferred["log_mhi_median"] == pytest.approx(mix["log_mhi_median"], abs=0.03)
+    for lab in ("demo", "heavy"):
+        assert inferred["weights_posterior_mean"][lab] == pytest.approx(
+            inferred["weights_posterior_mean_expected"][lab], abs=0.03)
+        assert inferred["model_probabilities"][lab] == pytest.approx(mix["model_probabilities"][lab], abs=0.05)
     # files: figure, table, JSON with every number, one emulator per model
     assert res.figure.is_file() and (tmp_path / "comparison.txt").read_text().startswith("  model")
     d = json.loads((tmp_path / "comparison.json").read_text())

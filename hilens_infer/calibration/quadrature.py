@@ -30,12 +30,15 @@ class QuadraturePosteriors:
     """Posteriors of log10 M_HI of many mocks on one grid (:func:`quadrature_posteriors`).
 
     ``log_mhi`` (n_x,) [log10 Msun]; ``pdf`` (n, n_x) [1/dex], normalised by the trapezoid rule;
-    ``cdf`` (n, n_x). Quantiles and draws invert the CDF by linear interpolation.
+    ``cdf`` (n, n_x). Quantiles and draws invert the CDF by linear interpolation. ``log_evidence`` (n,): ln of
+    the marginal likelihood p(S0) up to a constant that is the same for every lens model and weighting of the same
+    mock (ratios of evidences are model probabilities).
     """
 
     log_mhi: np.ndarray
     pdf: np.ndarray
     cdf: np.ndarray
+    log_evidence: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -183,8 +186,10 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
         raise InputError(f"mock {bad}: flux {f[bad]:g} +- {sg[bad]:g} Jy Hz has zero likelihood over the prior "
                          f"support [{lo:.2f}, {hi:.2f}]")
     p = np.exp(lp - mx)
-    p /= np.trapezoid(p, xg, axis=1)[:, None]
+    norm = np.trapezoid(p, xg, axis=1)
+    log_z = mx[:, 0] + np.log(norm)
+    p /= norm[:, None]
     dx = np.diff(xg)
     cdf = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(0.5 * (p[:, 1:] + p[:, :-1]) * dx, axis=1)], axis=1)
     cdf /= cdf[:, -1:]
-    return QuadraturePosteriors(xg, p, cdf)
+    return QuadraturePosteriors(xg, p, cdf, log_z)

@@ -69,7 +69,8 @@ class ModelComparison:
                         + "  ".join("      -" if v is None else f"{v:7.2f}" for v in mu))
         sp = self.across["spread"]
         rows.append("  " + "spread max/min".ljust(26 + 1 + 11 + 1 + 6 + 1 + 5 + 1 + 6 + 1 + 6 + 1) + "  ".join(
-            f"{sp[mass_key(m)].get('ratio_max_min', float('nan')):7.2f}" for m in TABLE_MASSES))
+            f"{sp[mass_key(m)]['ratio_max_min']:7.2f}" if sp[mass_key(m)].get("n_models", 0) > 1 else "      -"
+            for m in TABLE_MASSES))
         for m in TABLE_MASSES:
             out = self.across["outliers"][mass_key(m)]
             if out:
@@ -158,14 +159,16 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     a log-uniform one is narrowed to the mass range every model supports (and says so in ``recon_prior``).
     The mock: a fresh ray-traced disk of log10 M_HI = ``mock_log_mhi`` behind model ``mock_model``,
     S0 ~ Normal(S_HI, sigma_S) [Jy Hz] with sigma_S = ``sigma_frac`` S_HI. Its posterior is computed with each model
-    alone and with the mixture under equal weights, Dirichlet(1)-inferred weights, ``image_weights`` ({label:
-    weight}, e.g. :func:`hilens_infer.systematics.weights.weights_from_images`) and user ``weights`` (one per model),
-    with NUTS (``nuts`` overrides :func:`infer.reconstruct`'s settings). ``out_dir``: chunk files (resumable),
+    alone and with the mixture under equal weights, ``image_weights`` ({label: weight}, e.g.
+    :func:`hilens_infer.systematics.weights.weights_from_images`) and user ``weights`` (one per model), by quadrature
+    (:func:`hilens_infer.calibration.quadrature_posteriors`, exact up to its grid; model probabilities from the
+    single-model evidences), and with Dirichlet(1)-inferred weights by NUTS (``nuts`` overrides
+    :func:`infer.reconstruct`'s settings). ``out_dir``: chunk files (resumable),
     ``emulator_<label>.json``, ``mu_mhi_models.png``, ``comparison.json`` and ``comparison.txt``.
     """
     import jax
 
-    from ..calibration import ForwardModel, fresh_key, prepare_emulator
+    from ..calibration import ForwardModel, fresh_key, prepare_emulator, quadrature_posteriors
     from ..emulator import mu_of_mhi_bands
     from ..infer import LogUniformPrior, parse_prior, reconstruct, summarize
     from ..simulate import SimulationConfig, load_lens_cached
@@ -230,6 +233,13 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
         if out is not None:
             emu.save(out / f"emulator_{_slug(lab)}.json")
     across = cross_model_spread(dict(zip(labels, emus)))
+    # where the teams put the source: separations on the sky from the first model's position [arcsec]
+    ra0, dec0 = np.radians(models[0]["source_ra_deg"]), np.radians(models[0]["source_dec_deg"])
+    for rec in models:
+        ra, dec = np.radians(rec["source_ra_deg"]), np.radians(rec["source_dec_deg"])
+        h = np.sin(0.5 * (dec - dec0)) ** 2 + np.cos(dec0) * np.cos(dec) * np.sin(0.5 * (ra - ra0)) ** 2  # haversine
+        rec["source_offset_from_first_arcsec"] = float(np.degrees(2.0 * np.arcsin(np.sqrt(h))) * 3600.0)
+    across["source_offset_max_arcsec"] = max(r["source_offset_from_first_arcsec"] for r in models)
 
     # the reconstruction prior: a log-uniform range ends where the narrowest emulator does
     pr = parse_prior(recon_prior)
@@ -256,32 +266,51 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     kw = {"num_chains": 4, "num_warmup": 500, "num_samples": 1000, "seed": int(seed), **(nuts or {})}
     eq = [1.0 / len(emus)] * len(emus)
     weightings = {"equal": eq}
-    runs = [(f"{lab} alone", [e], {}) for lab, e in zip(labels, emus)]
-    runs += [("mixture (equal weights)", emus, {}), ("mixture (inferred weights)", emus, {"infer_weights": True})]
     if img_w is not None:
         weightings["images"] = img_w
-        runs.append(("mixture (image-set weights)", emus, {"weights": img_w}))
     if user_w is not None:
         weightings["user"] = user_w
-        runs.append(("mixture (user weights)", emus, {"weights": user_w}))
     posts = {}
     t0 = time.perf_counter()
-    for name, es, extra in runs:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            idata = reconstruct(es, s_obs, sigma, pr, **kw, **extra)
-        s = summarize(idata)[0]
-        keep = {k: s[k] for k in ("log_mhi_median", "log_mhi_lo68", "log_mhi_hi68", "log_mhi_lo95", "log_mhi_hi95",
-                                  "mu_median", "r_hat", "ess_bulk", "n_divergent") if k in s}
-        probs = list(s.get("model_probabilities", {}).values())  # in the order of the emulators given
-        keep["model_probabilities"] = ({lab: float(v) for lab, v in zip(labels, probs)} if len(es) > 1 else {})
-        if "model_weights" in idata.posterior:
-            wpost = np.asarray(idata.posterior["model_weights"].values).reshape(-1, len(es))
-            keep["weights_posterior_mean"] = {lab: float(v) for lab, v in zip(labels, wpost.mean(axis=0))}
-        keep["warnings"] = sorted({" ".join(str(w.message).split())[:300] for w in caught})
-        posts[name] = keep
-        say(f"[systematics] posterior with {name}: log M_HI = {keep['log_mhi_median']:.3f}")
+    # every fixed-weight posterior by quadrature (exact up to its grid: calibration.quadrature_posteriors), the
+    # model probabilities from the single-model evidences: P(k | S0) = w_k Z_k / sum_j w_j Z_j
+    log_z = []
+    for lab, e in zip(labels, emus):
+        q = quadrature_posteriors([e], s_obs, sigma, pr, z_source=src.z, cosmology=cfg.cosmo)
+        log_z.append(float(q.log_evidence[0]))
+        posts[f"{lab} alone"] = {**q.summary()[0], "engine": "quadrature", "model_probabilities": {}}
+    log_z = np.asarray(log_z)
+    names = {"equal": "mixture (equal weights)", "images": "mixture (image-set weights)",
+             "user": "mixture (user weights)"}
+    for key, w in weightings.items():
+        q = quadrature_posteriors(emus, s_obs, sigma, pr, weights=w, z_source=src.z, cosmology=cfg.cosmo)
+        lw = np.log(np.maximum(np.asarray(w), 1e-300)) + log_z
+        pk = np.exp(lw - lw.max())
+        pk /= pk.sum()
+        posts[names[key]] = {**q.summary()[0], "engine": "quadrature", "weights": dict(zip(labels, map(float, w))),
+                             "model_probabilities": {lab: float(v) for lab, v in zip(labels, pk)}}
+    # inferred weights: Dirichlet(1) sampled with the mass (NUTS, as infer.reconstruct does it); for one source the
+    # posterior mean weight is (1 + P_k) / (K + 1) with P_k the equal-weight model probability (stated beside it)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        idata = reconstruct(emus, s_obs, sigma, pr, infer_weights=True, **kw)
+    s = summarize(idata)[0]
+    keep = {k: s[k] for k in ("log_mhi_median", "log_mhi_lo68", "log_mhi_hi68", "log_mhi_lo95", "log_mhi_hi95",
+                              "mu_median", "r_hat", "ess_bulk", "n_divergent") if k in s}
+    keep["engine"] = "nuts"
+    keep["model_probabilities"] = {lab: float(v) for lab, v in zip(labels, s.get("model_probabilities", {}).values())}
+    if "model_weights" in idata.posterior:
+        wpost = np.asarray(idata.posterior["model_weights"].values).reshape(-1, len(emus))
+        keep["weights_posterior_mean"] = {lab: float(v) for lab, v in zip(labels, wpost.mean(axis=0))}
+    p_eq = posts["mixture (equal weights)"]["model_probabilities"]
+    keep["weights_posterior_mean_expected"] = {lab: (1.0 + p_eq[lab]) / (len(emus) + 1.0) for lab in labels}
+    keep["warnings"] = sorted({" ".join(str(w.message).split())[:300] for w in caught})
+    posts["mixture (inferred weights)"] = keep
+    for name, p in posts.items():
+        say(f"[systematics] posterior with {name}: log M_HI = {p['log_mhi_median']:.3f}")
     timings["reconstructions_s"] = round(time.perf_counter() - t0, 2)
+    for rec in models:
+        rec["mock_posterior"] = posts[f"{rec['name']} alone"]
     res = ModelComparison(src.name, labels, specs, models, emus, vals, bands, mock, posts, across,
                           {k: dict(zip(labels, v)) for k, v in weightings.items()}, recon_desc, timings)
     if out is not None:
