@@ -68,6 +68,10 @@ class LenstoolModel:
     See the module docstring for the conventions and the choice of cosmology.
     """
 
+    #: ``source_positions`` runs module-level compiled kernels with the potentials as arguments, so callers
+    #: need not wrap it in ``jax.jit`` (raytrace.imagefinding evaluates it directly: no per-redshift compile)
+    source_positions_compiled = True
+
     def __init__(self, potentials: Sequence[LenstoolPotential], frame: SkyFrame, cosmology: Cosmology,
                  name: str = "lenstool", path: str | None = None, metadata: dict | None = None,
                  system_redshifts: Mapping[str, float] | None = None, parfile: ParFile | None = None):
