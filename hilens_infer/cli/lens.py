@@ -79,23 +79,46 @@ def register(subparsers) -> argparse.ArgumentParser:
     pi.add_argument("--json", action="store_true", help="print the description as JSON")
     pi.set_defaults(func=run_info)
 
-    pc = sub.add_parser("check-images", help="source- and image-plane rms of each multiple-image system",
+    pc = sub.add_parser("check-images", help="source- and image-plane rms of each multiple-image system; "
+                                             "every model of a cluster on one common image set",
                         description="Map each observed image to the source plane, take the barycentre of each "
                                     "system, solve for the images of that barycentre, and report the rms in "
-                                    "both planes (Lenstool's chires.dat rmss/rmsi).")
-    pc.add_argument("model", metavar="MODEL", help="Lenstool best.par, or best.par#K for MCMC realisation K, or a "
-                                                   "Lenstool lens-catalogue name (NAME or NAME#K)")
-    pc.add_argument("catalogue", metavar="CATALOGUE", help="multiple-image catalogue (id RA Dec a b theta z mag)")
+                                    "both planes. A Lenstool MODEL with a CATALOGUE reproduces Lenstool's "
+                                    "chires.dat (rmss/rmsi) and Chi2pos. @CLUSTER (every lens descriptor of the "
+                                    "cluster), a deflection-map or analytic MODEL, --images, or no CATALOGUE "
+                                    "scores the model(s) on one common image set (the spectroscopic systems of "
+                                    "a named catalogue, inside every model's footprint; hilens_infer.images."
+                                    "scoring): one table with n systems/images, source- and image-plane rms, "
+                                    "images not reproduced, chi2_pos and the image-based team weights.")
+    pc.add_argument("model", metavar="MODEL", help="Lenstool best.par[#K], a lens-catalogue name (NAME or NAME#K), "
+                                                   "X.fits,Y.fits (with --z-lens), an analytic spec, or @CLUSTER")
+    pc.add_argument("catalogue", metavar="CATALOGUE", nargs="?", default=None,
+                    help="multiple-image catalogue (id RA Dec a b theta z mag); optional: default the common "
+                         "image set of the model's cluster")
+    pc.add_argument("--images", metavar="CAT", default=None,
+                    help="common image set: a lens-descriptor name (its image catalogue, e.g. "
+                         "abells1063-caminha2016) or a catalogue file; default per cluster: "
+                         + ", ".join(f"{k}: {v}" for k, v in sorted(_default_image_sets().items())))
     pc.add_argument("--z-from", metavar="CHIRES", default=None,
-                    help="take system redshifts from Lenstool's chires.dat (includes optimised ones)")
+                    help="take system redshifts from Lenstool's chires.dat (includes optimised ones; Lenstool mode)")
     pc.add_argument("--barycentre", choices=("magnification", "mean"), default="magnification",
                     help="source-plane barycentre: |mu|-weighted (2017 CATS Lenstool builds, default) or plain mean")
     pc.add_argument("--sigma-pos", metavar="ARCSEC|catalogue", default=None,
                     help="positional error of chi2_pos (Lenstool's Chi2pos): ARCSEC for every image, or "
                          "'catalogue' for sqrt(a b) of each image (forme -10); default: the image block "
-                         "(forme, sigposArcsec) of --setup, of the model, else of bestopt.par beside it")
+                         "(forme, sigposArcsec) of --setup, of the model, else of bestopt.par beside it; "
+                         "scoring a common set: ARCSEC, default 0.5")
     pc.add_argument("--setup", metavar="PAR", default=None,
                     help="Lenstool .par whose image block sets the positional errors (the optimisation set-up)")
+    pc.add_argument("--match-radius", type=float, default=None, metavar="ARCSEC",
+                    help="common set: an observed image is reproduced when a predicted image lies within this "
+                         "distance (default 3)")
+    pc.add_argument("--pixel", type=float, default=0.25, metavar="ARCSEC",
+                    help="common set: lattice step of the image search (default 0.25)")
+    pc.add_argument("--cosmology", choices=("model", "planck15"), default="model",
+                    help="common set: distances of each model's own cosmology (a Lenstool file's, else flat "
+                         "LCDM Om=0.3, H0=70 as the HFF map teams; default) or Planck 2015 for all")
+    pc.add_argument("--z-lens", type=float, default=None, metavar="Z", help="lens redshift (HFF map pairs)")
     pc.add_argument("--json", action="store_true", help="print the result as JSON")
     pc.set_defaults(func=run_check_images)
 
@@ -641,9 +664,25 @@ def run_info(args) -> int:
     return 0
 
 
+def _default_image_sets() -> dict:
+    from ..images.scoring import DEFAULT_IMAGE_SETS
+
+    return DEFAULT_IMAGE_SETS
+
+
 def run_check_images(args) -> int:
-    """``hilens lens check-images MODEL CATALOGUE``."""
-    model = _lenstool_model(args.model)
+    """``hilens lens check-images MODEL CATALOGUE`` (Lenstool's chires.dat), or the common-set score
+    (:func:`run_score_images`) for @CLUSTER, a non-Lenstool model, --images or no CATALOGUE."""
+    from ..lens.lenstool import LenstoolModel
+    from ..lens.registry import load_lens
+
+    spec = str(args.model).strip()
+    if spec.startswith("@") or args.images is not None or args.catalogue is None:
+        return run_score_images(args)
+    model = (load_lens_model(spec) if spec.split("#", 1)[0].strip().endswith(".par")
+             else load_lens(spec, args.z_lens))
+    if not isinstance(model, LenstoolModel):
+        return run_score_images(args, [model])
     cat = read_image_catalogue(args.catalogue)
     zs = None
     if args.z_from:
@@ -677,6 +716,73 @@ def run_check_images(args) -> int:
     for i, why in res.skipped:
         print(f"# skipped {i}: {why}")
     return 0
+
+
+def run_score_images(args, models=None) -> int:
+    """``hilens lens check-images @CLUSTER [--images CAT]``: every model on one common image set, one table."""
+    from ..images.scoring import (DEFAULT_MATCH_RADIUS_ARCSEC, DEFAULT_SIGMA_POS_ARCSEC, common_image_set,
+                                  score_models)
+    from ..lens.registry import expand_lens_specs, lens_descriptor_record, load_lens
+
+    for flag, val in (("--z-from", args.z_from), ("--setup", args.setup)):
+        if val is not None:
+            raise InputError(f"{flag} is for one Lenstool model on its own catalogue (chires.dat); scoring on a "
+                             f"common image set uses the catalogue's spectroscopic redshifts and --sigma-pos ARCSEC")
+    sigma = DEFAULT_SIGMA_POS_ARCSEC
+    if args.sigma_pos is not None:
+        try:
+            sigma = float(args.sigma_pos)
+        except ValueError:
+            raise InputError(f"--sigma-pos {args.sigma_pos!r}: scoring a common image set takes one positional "
+                             f"error in arcsec (per-image 'catalogue' errors belong to one team's catalogue)") from None
+    radius = DEFAULT_MATCH_RADIUS_ARCSEC if args.match_radius is None else args.match_radius
+    spec = str(args.model).strip()
+    cluster = spec[1:].strip() if spec.startswith("@") else None
+    if models is None:
+        models = [load_lens(s, None if len(expand_lens_specs([spec])) > 1 else args.z_lens)
+                  for s in expand_lens_specs([spec])]
+    if cluster is None:
+        cluster = next((r.get("cluster") for r in (lens_descriptor_record(m) or {} for m in models)
+                        if r.get("cluster")), None)
+    images = args.images if args.images is not None else args.catalogue
+    iset = common_image_set(cluster, images) if images is not None or cluster is not None else None
+    if iset is None:
+        raise InputError(f"{spec}: the model names no cluster (not a lens-catalogue model): give CATALOGUE or "
+                         f"--images CAT")
+    tab = score_models(models, iset, cluster=cluster, sigma_pos_arcsec=sigma, match_radius_arcsec=radius,
+                       barycentre=args.barycentre, pixel_arcsec=args.pixel, cosmology=args.cosmology)
+    if args.json:
+        json.dump(tab.to_dict(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+        return 0
+    print(format_score_table(tab))
+    return 0
+
+
+def format_score_table(tab) -> str:
+    """The text table of a :class:`~hilens_infer.images.scoring.ScoreTable` (``check-images @CLUSTER``)."""
+    iset = tab.image_set
+    wi, wt = tab.weights("inverse-variance"), tab.weights("tempered")
+    lines = [f"# cluster {iset.cluster or '-'}: image set {iset.source} ({iset.path}): {iset.n_systems} systems, "
+             f"{iset.n_images} images",
+             f"# selection: {iset.rule}",
+             f"# chi2_pos with sigma_pos = {tab.sigma_pos_arcsec:g}\" for every image; reproduced: a predicted image "
+             f"within {tab.match_radius_arcsec:g}\" (rms_img_all counts the others at {tab.match_radius_arcsec:g}\"); "
+             f"barycentre {tab.barycentre}; image search lattice {tab.pixel_arcsec:g}\""]
+    cols = ["model", "team", "n_sys", "n_img", "n_outside", "rms_src\"", "rms_img\"", "rms_img_all\"",
+            "not_reproduced", "chi2_pos", "w_inv_var", "w_tempered"]
+    table = [[r.model, r.team or "-", str(r.n_systems), str(r.n_images), str(r.n_outside_footprint),
+              f"{r.rms_source_arcsec:.3f}", f"{r.rms_image_arcsec:.3f}", f"{r.rms_image_all_arcsec:.3f}",
+              str(r.n_not_reproduced), f"{r.chi2_pos:.1f}", f"{wi[r.model]:.3f}", f"{wt[r.model]:.3f}"]
+             for r in tab.rows]
+    widths = [max([len(h)] + [len(t[i]) for t in table]) for i, h in enumerate(cols)]
+    lines.append("  ".join(h.ljust(w) for h, w in zip(cols, widths)).rstrip())
+    lines += ["  ".join(v.ljust(w) for v, w in zip(t, widths)).rstrip() for t in table]
+    lines.append("# w_inv_var = s^-2 / sum s^-2, w_tempered ~ exp(-s^2 / (2 s_min^2)), s = rms_img_all "
+                 "(hilens_infer.images.scoring.image_weights)")
+    for i, why in iset.excluded:
+        lines.append(f"# excluded {i}: {why}")
+    return "\n".join(lines)
 
 
 def _sigma_pos_source(args, model):
