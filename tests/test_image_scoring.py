@@ -59,7 +59,7 @@ def test_exact_images_score_zero_through_the_map_and_outside_images_are_reported
     ims = _exact_images(lens)
     # a fourth system with one image West of the map (x = -9"): it must be reported, not silently dropped
     ims += _exact_images(lens, (("4", 4.0, 9.0, 180.0),))
-    tab = score_models([lens, fmap], ImageCatalogue("<ci>", ims), cosmology=COSMO)
+    tab = score_models([lens, fmap], ImageCatalogue("<ci>", ims), cosmology=COSMO, pixel_arcsec=0.5)
     ana, mp = tab.row("ci-analytic"), tab.row("ci-map")
     assert (ana.n_outside_footprint, mp.n_outside_footprint) == (0, 1)
     excl = dict(tab.image_set.excluded)
@@ -144,6 +144,8 @@ def test_common_image_sets_keep_spectroscopic_systems_only(shared_data):
     assert not {"8", "11", "114", "122"} & set(a.redshifts)
     with pytest.raises(InputError, match="no default image set"):
         common_image_set("macs0416")
+    with pytest.raises(InputError, match="neither a catalogue file nor a lens descriptor"):
+        common_image_set("abells1063", images="no-such.cat")
 
 
 @pytest.mark.slow

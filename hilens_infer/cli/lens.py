@@ -7,6 +7,8 @@ Examples::
     hilens lens info ../shared/data/hff_lenstool/abell370/cats_v4/best.par
     hilens lens info best.par#17                       # MCMC realisation 17 (0-based row of bayes.dat)
     hilens lens check-images best.par mul_a370_specMosaic.cat --z-from chires.dat --json
+    hilens lens check-images @abells1063                # every model of the cluster on one common image set
+    hilens lens check-images abell370-williams-v4 --images abell370-cats-v4 --json
     hilens lens export abell2744/cats/best.par --pixel 0.2 --size 300 --out maps/ \
         --cluster abell2744 --team cats --version v4 --z-magnif 1,2,4,9
     hilens lens export abell370/cats_v4/best.par --z-source 2 --pixel 0.2 --size 300 --out maps/
@@ -26,7 +28,10 @@ realisations and its validation figures. Every ``MODEL`` argument also takes suc
 of the images' sources to their barycentre) and ``rms_image_arcsec`` (rms distance between the
 observed images and the predicted images of that barycentre), as Lenstool's ``chires.dat``
 (``rmss``, ``rmsi``; see :mod:`hilens_infer.lens.lenstool`). The model's own cosmology is used,
-to compare with Lenstool.
+to compare with Lenstool. Given ``@CLUSTER``, a model that is not a Lenstool model, ``--images`` or no
+catalogue, it scores the model(s) on one common image set instead (:mod:`hilens_infer.images.scoring`,
+:func:`run_score_images`): one table per cluster with n systems/images, images outside the footprint,
+source- and image-plane rms, images not reproduced, chi2_pos at a stated sigma and the image-based weights.
 
 Wiring: the main CLI calls :func:`register` with its ``add_subparsers()`` object; each
 sub-command stores its function in ``args.func`` (exit code 0).
