@@ -749,6 +749,8 @@ def run_score_images(args, models=None) -> int:
     if cluster is None:
         cluster = next((r.get("cluster") for r in (lens_descriptor_record(m) or {} for m in models)
                         if r.get("cluster")), None)
+    if args.images is not None and args.catalogue is not None:
+        raise InputError(f"give the image set once: CATALOGUE {args.catalogue} or --images {args.images}")
     images = args.images if args.images is not None else args.catalogue
     iset = common_image_set(cluster, images) if images is not None or cluster is not None else None
     if iset is None:

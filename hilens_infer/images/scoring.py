@@ -263,7 +263,7 @@ class ModelScore:
     n_images: int
     n_outside_footprint: int          # images of the input set outside this model's footprint
     rms_source_arcsec: float
-    rms_image_arcsec: float           # reproduced images only (NaN-free: 0 images -> inf)
+    rms_image_arcsec: float           # reproduced images only (none reproduced: inf; None in to_dict)
     rms_image_all_arcsec: float       # images not reproduced counted at the match radius
     n_not_reproduced: int
     chi2_pos: float
@@ -273,7 +273,8 @@ class ModelScore:
         return {"model": self.model, "team": self.team, "method": self.method, "cosmology": self.cosmology,
                 "n_systems": self.n_systems, "n_images": self.n_images,
                 "n_outside_footprint": self.n_outside_footprint, "rms_source_arcsec": self.rms_source_arcsec,
-                "rms_image_arcsec": self.rms_image_arcsec, "rms_image_all_arcsec": self.rms_image_all_arcsec,
+                "rms_image_arcsec": self.rms_image_arcsec if math.isfinite(self.rms_image_arcsec) else None,
+                "rms_image_all_arcsec": self.rms_image_all_arcsec,
                 "n_not_reproduced": self.n_not_reproduced, "chi2_pos": self.chi2_pos,
                 "systems": [s.to_dict() for s in self.systems]}
 
@@ -396,8 +397,9 @@ def _score_one(model, systems, redshifts, n_outside, cosmo, barycentre, sigma, r
     n_miss = n_img - int(d_rep.size)
     rms_i = float(np.sqrt(np.mean(d_rep ** 2))) if d_rep.size else math.inf
     rms_all = float(np.sqrt((np.sum(d_rep ** 2) + n_miss * radius ** 2) / n_img))
-    return ModelScore(model=model.name, team=_descriptor_field(model, "team"), method=_descriptor_field(model, "method"),
-                      cosmology=cosmo.name, n_systems=len(scores), n_images=n_img, n_outside_footprint=n_outside,
+    return ModelScore(model=model.name, team=_descriptor_field(model, "team"),
+                      method=_descriptor_field(model, "method"), cosmology=cosmo.name, n_systems=len(scores),
+                      n_images=n_img, n_outside_footprint=n_outside,
                       rms_source_arcsec=float(np.sqrt(np.mean(ds_all ** 2))), rms_image_arcsec=rms_i,
                       rms_image_all_arcsec=rms_all, n_not_reproduced=n_miss,
                       chi2_pos=float(np.sum(d_rep ** 2) / sigma ** 2), systems=scores)
