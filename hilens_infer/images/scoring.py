@@ -548,7 +548,9 @@ def image_weights(scores, method: str = "inverse-variance") -> np.ndarray:
 
     All but ``"likelihood"`` are invariant to the stated positional error, to the unit (a common
     factor on every s_k) and to the order of the models; their ordering follows s_k (smaller s_k,
-    larger weight).
+    larger weight). Caveat: a model is scored on images it was (partly) fitted to, so each team gains
+    on its own catalogue (S1063: Caminha 0.50 on Caminha's images, 0.14 on the CATS gold set;
+    docs/architecture.md): compare weights over several ``images`` choices.
     """
     if method not in WEIGHT_METHODS:
         raise InputError(f"method must be one of {', '.join(WEIGHT_METHODS)}, got {method!r}")
