@@ -95,18 +95,24 @@ def main(argv=None) -> int:
     from hilens_infer.systematics import compare_lens_models
 
     out = Path(args.out)
-    results, rows = {}, []
+    results, rows, scored = {}, [], {}
     t_all = time.perf_counter()
     for src in args.targets:
         specs = expand_lens_specs([TARGETS[src]])
-        image_w = None
+        image_w = image_scores = None
         t0 = time.perf_counter()
         if args.image_weights != "none":
             from hilens_infer.systematics.weights import weights_from_images
 
-            image_w = weights_from_images(specs, None, src, None, progress=print)
+            # one score table per cluster (the targets of a cluster share it)
+            cl = TARGETS[src]
+            if cl not in scored:
+                scored[cl] = weights_from_images(specs, None, src, None, progress=print)
+            got = scored[cl]
+            image_w, image_scores = got if got is not None else (None, None)
         t_img = time.perf_counter() - t0
-        res = compare_lens_models(src, specs, n=args.n, out_dir=out / src, image_weights=image_w, progress=print)
+        res = compare_lens_models(src, specs, n=args.n, out_dir=out / src, image_weights=image_w,
+                                  image_scores=image_scores, progress=print)
         d = res.to_dict()
         results[src] = d
         n_post = len(d["posteriors"])

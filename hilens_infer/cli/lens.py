@@ -762,34 +762,8 @@ def run_score_images(args, models=None) -> int:
         json.dump(tab.to_dict(), sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
-    print(format_score_table(tab))
+    print(tab.table())
     return 0
-
-
-def format_score_table(tab) -> str:
-    """The text table of a :class:`~hilens_infer.images.scoring.ScoreTable` (``check-images @CLUSTER``)."""
-    iset = tab.image_set
-    wi, wt = tab.weights("inverse-variance"), tab.weights("tempered")
-    lines = [f"# cluster {iset.cluster or '-'}: image set {iset.source} ({iset.path}): {iset.n_systems} systems, "
-             f"{iset.n_images} images",
-             f"# selection: {iset.rule}",
-             f"# chi2_pos with sigma_pos = {tab.sigma_pos_arcsec:g}\" for every image; reproduced: a predicted image "
-             f"within {tab.match_radius_arcsec:g}\" (rms_img_all counts the others at {tab.match_radius_arcsec:g}\"); "
-             f"barycentre {tab.barycentre}; image search lattice {tab.pixel_arcsec:g}\""]
-    cols = ["model", "team", "n_sys", "n_img", "n_outside", "rms_src\"", "rms_img\"", "rms_img_all\"",
-            "not_reproduced", "chi2_pos", "w_inv_var", "w_tempered"]
-    table = [[r.model, r.team or "-", str(r.n_systems), str(r.n_images), str(r.n_outside_footprint),
-              f"{r.rms_source_arcsec:.3f}", f"{r.rms_image_arcsec:.3f}", f"{r.rms_image_all_arcsec:.3f}",
-              str(r.n_not_reproduced), f"{r.chi2_pos:.1f}", f"{wi[r.model]:.3f}", f"{wt[r.model]:.3f}"]
-             for r in tab.rows]
-    widths = [max([len(h)] + [len(t[i]) for t in table]) for i, h in enumerate(cols)]
-    lines.append("  ".join(h.ljust(w) for h, w in zip(cols, widths)).rstrip())
-    lines += ["  ".join(v.ljust(w) for v, w in zip(t, widths)).rstrip() for t in table]
-    lines.append("# w_inv_var = s^-2 / sum s^-2, w_tempered ~ exp(-s^2 / (2 s_min^2)), s = rms_img_all "
-                 "(hilens_infer.images.scoring.image_weights)")
-    for i, why in iset.excluded:
-        lines.append(f"# excluded {i}: {why}")
-    return "\n".join(lines)
 
 
 def _sigma_pos_source(args, model):

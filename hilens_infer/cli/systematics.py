@@ -68,14 +68,15 @@ def run(args) -> int:
 
         cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
                                settings=FAST_GRID_SETTINGS)
-    image_w = None
+    image_w = image_scores = None
     if str(args.image_weights).lower() != "none":
         from ..systematics.weights import weights_from_images
 
-        image_w = weights_from_images(args.lens, args.labels, args.source,
-                                      None if args.image_weights == "auto" else args.image_weights, progress=print)
+        got = weights_from_images(args.lens, args.labels, args.source,
+                                  None if args.image_weights == "auto" else args.image_weights, progress=print)
+        image_w, image_scores = got if got is not None else (None, None)
     res = compare_lens_models(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
-                              weights=args.weights, image_weights=image_w,
+                              weights=args.weights, image_weights=image_w, image_scores=image_scores,
                               recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,
                               mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,
                               sigma_frac=args.sigma_frac, seed=args.seed, progress=print)

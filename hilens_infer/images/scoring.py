@@ -304,6 +304,31 @@ class ScoreTable:
                 return r
         raise InputError(f"model {model!r} is not in the table ({', '.join(self.models)})")
 
+    def table(self) -> str:
+        """The text table (``hilens lens check-images @CLUSTER``): one row per model, weights, exclusions."""
+        iset = self.image_set
+        wi, wt = self.weights("inverse-variance"), self.weights("tempered")
+        lines = [f"# cluster {iset.cluster or '-'}: image set {iset.source} ({iset.path}): {iset.n_systems} systems, "
+                 f"{iset.n_images} images",
+                 f"# selection: {iset.rule}",
+                 f"# chi2_pos with sigma_pos = {self.sigma_pos_arcsec:g}\" for every image; reproduced: a predicted image "
+                 f"within {self.match_radius_arcsec:g}\" (rms_img_all counts the others at {self.match_radius_arcsec:g}\"); "
+                 f"barycentre {self.barycentre}; image search lattice {self.pixel_arcsec:g}\""]
+        cols = ["model", "team", "n_sys", "n_img", "n_outside", "rms_src\"", "rms_img\"", "rms_img_all\"",
+                "not_reproduced", "chi2_pos", "w_inv_var", "w_tempered"]
+        table = [[r.model, r.team or "-", str(r.n_systems), str(r.n_images), str(r.n_outside_footprint),
+                  f"{r.rms_source_arcsec:.3f}", f"{r.rms_image_arcsec:.3f}", f"{r.rms_image_all_arcsec:.3f}",
+                  str(r.n_not_reproduced), f"{r.chi2_pos:.1f}", f"{wi[r.model]:.3f}", f"{wt[r.model]:.3f}"]
+                 for r in self.rows]
+        widths = [max([len(h)] + [len(t[i]) for t in table]) for i, h in enumerate(cols)]
+        lines.append("  ".join(h.ljust(w) for h, w in zip(cols, widths)).rstrip())
+        lines += ["  ".join(v.ljust(w) for v, w in zip(t, widths)).rstrip() for t in table]
+        lines.append("# w_inv_var = s^-2 / sum s^-2, w_tempered ~ exp(-s^2 / (2 s_min^2)), s = rms_img_all "
+                     "(hilens_infer.images.scoring.image_weights)")
+        for i, why in iset.excluded:
+            lines.append(f"# excluded {i}: {why}")
+        return "\n".join(lines)
+
     def to_dict(self) -> dict:
         return {"cluster": self.image_set.cluster, "image_set": self.image_set.to_dict(),
                 "sigma_pos_arcsec": self.sigma_pos_arcsec, "match_radius_arcsec": self.match_radius_arcsec,

@@ -55,6 +55,7 @@ class ModelComparison:
     recon_prior: str
     timings: dict
     figure: Path | None = None
+    image_scores: dict | None = None
 
     def table(self) -> str:
         """Plain-text table: per model, team, source rms, validation and median mu_HI at the table masses; then the
@@ -94,7 +95,8 @@ class ModelComparison:
             "table_masses": [mass_key(m) for m in TABLE_MASSES],
             "across_models": self.across, "weights": self.weights, "mock": self.mock,
             "reconstruction_prior": self.recon_prior, "posteriors": self.posteriors,
-            "mixture_shift": _mixture_shift(self.posteriors), "timings": self.timings,
+            "mixture_shift": _mixture_shift(self.posteriors), "image_scores": self.image_scores,
+            "timings": self.timings,
             "figure": str(self.figure) if self.figure else None,
         }
 
@@ -148,7 +150,8 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
                         prior: str = "uniform:8,11", recon_prior: str = "loguniform:8,11", z_lens: float | None = None,
                         out_dir=None, config=None, mock_log_mhi: float = 9.8, mock_model: int = 0,
                         sigma_frac: float = 0.2, seed: int = 0, weights: Sequence[float] | None = None,
-                        image_weights: Mapping[str, float] | None = None, nuts: dict | None = None,
+                        image_weights: Mapping[str, float] | None = None, image_scores: dict | None = None,
+                        nuts: dict | None = None,
                         progress: Callable | None = None) -> ModelComparison:
     """Simulate ``source`` behind every lens model, fit/validate one emulator each, and compare them (module docstring).
 
@@ -312,7 +315,8 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     for rec in models:
         rec["mock_posterior"] = posts[f"{rec['name']} alone"]
     res = ModelComparison(src.name, labels, specs, models, emus, vals, bands, mock, posts, across,
-                          {k: dict(zip(labels, v)) for k, v in weightings.items()}, recon_desc, timings)
+                          {k: dict(zip(labels, v)) for k, v in weightings.items()}, recon_desc, timings,
+                          image_scores=image_scores)
     if out is not None:
         teams = {m["name"]: m.get("team") for m in models}
         res.figure = plot_mu_mhi_models(bands, out / "mu_mhi_models.png", teams=teams,

@@ -33,9 +33,9 @@ def normalise_weights(weights: Sequence[float], labels: Sequence[str], what: str
 
 
 def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, source=None, images=None,
-                        method: str = "inverse-variance", progress=None) -> dict | None:
-    """{label: weight} from each model's reproduction of one common image set of the cluster, or None when there is
-    none (e.g. analytic models of no cluster).
+                        method: str = "inverse-variance", progress=None) -> tuple[dict, dict] | None:
+    """({label: weight}, the score table as a dict) from each model's reproduction of one common image set of the
+    cluster, or None when there is none (e.g. analytic models of no cluster).
 
     ``specs``: the lens specs (as for :func:`~hilens_infer.systematics.compare_lens_models`), ``labels`` their names
     (default the specs); ``source``: a Source or SOURCE spec whose ``cluster`` picks the default image set when the
@@ -44,12 +44,13 @@ def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, sour
     (default inverse-variance in each model's image-plane rms, images not reproduced counted at the match radius).
     The score table is printed through ``progress`` when given.
     """
-    from ..images.scoring import image_weights, score_models
+    from ..images.scoring import DEFAULT_IMAGE_SETS, image_weights, score_models
     from ..lens.registry import lens_catalogue
     from ..sources import load_source
+    from .compare import _label
 
     say = progress or (lambda m: None)
-    labs = list(labels) if labels is not None else [str(s) for s in specs]
+    labs = list(labels) if labels is not None else [_label(s) for s in specs]
     cluster = None
     if images is None:
         by_name = {d.name: d.cluster for d in lens_catalogue()}
@@ -59,12 +60,11 @@ def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, sour
             cluster = clusters.pop()
         elif source is not None:
             cluster = getattr(load_source(source), "cluster", None) or None
-        if cluster is None:
-            say("[systematics] no common image set for these models (no single cluster in the lens catalogue): "
-                "no image-set weights")
+        if cluster not in DEFAULT_IMAGE_SETS:
+            say(f"[systematics] no common image set for these models (cluster {cluster or 'unknown'}; sets exist for "
+                f"{', '.join(DEFAULT_IMAGE_SETS)}): no image-set weights")
             return None
     table = score_models(list(specs), images, cluster=cluster)
-    if hasattr(table, "table"):
-        say(table.table())
+    say(table.table())
     w = image_weights(table, method)
-    return {lab: float(v) for lab, v in zip(labs, w)}
+    return {lab: float(v) for lab, v in zip(labs, w)}, {"method": method, **table.to_dict()}
