@@ -7,7 +7,7 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 
 NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
-NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb"]
+NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb", "04_lens_systematics.ipynb"]
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -41,16 +41,20 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
                                      resources={"metadata": {"path": str(NB_DIR)}})
     client.execute()
     text = _output_text(nb)
-    if name.startswith("02"):
+    if name.startswith(("02", "04")):
         from hilens_infer.sources import shared_data_dir
 
-        have = (shared_data_dir() / "hff_lenstool" / "abell370" / "cats_v4" / "best.par").is_file()
-        if not have:
+        need = {"02": "hff_lenstool/abell370/cats_v4/best.par",
+                "04": "hff_williams_v4/hlsp_frontier_model_abell2744_williams_v4_x-arcsec-deflect.fits"}[name[:2]]
+        if not (shared_data_dir() / need).is_file():
             assert "SKIPPING this notebook" in text
             if os.environ.get("HILENS_REQUIRE_DATA") == "1":
-                pytest.fail("notebook 02 needs ../shared/data (HILENS_REQUIRE_DATA=1)")
-            pytest.skip("shared data absent: notebook 02 skipped itself")
+                pytest.fail(f"notebook {name[:2]} needs ../shared/data (HILENS_REQUIRE_DATA=1)")
+            pytest.skip(f"shared data absent: notebook {name[:2]} skipped itself")
+    if name.startswith("02"):
         assert "NUTS:" in text and "quadrature:" in text
+    if name.startswith("04"):
+        assert "image-set weights" in text and "max/min of the medians" in text and "width / equal" in text
     if name.startswith("01"):
         assert "NUTS:" in text and "h for S/N = 5" in text
     if name.startswith("03"):
