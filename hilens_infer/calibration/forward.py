@@ -93,7 +93,8 @@ class ForwardModel:
         d.pop("log_mstar", None)
         res = magnify_draws(self.lens, self.source.z, self.centre, d, self.config.settings, self.cosmo,
                             self.config.nuisance, cache_key=(self.lens_spec, self.z_lens, None),
-                            log_mhi_range=mp.support(), q_min=source_q_min(self.source))
+                            log_mhi_range=mp.support(), q_min=source_q_min(self.source),
+                            tabulation=self.config.tabulation)
         d["mu"] = res["mu"]
         d["r_d_kpc"] = res["r_d_kpc"]
         d["flux_jyhz"] = self.flux_jyhz(x, res["mu"])

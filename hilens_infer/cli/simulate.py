@@ -26,6 +26,11 @@ def _grid_args(p) -> None:
     g.add_argument("--search-half-size", type=float, default=None, metavar="ARCSEC",
                    help="half-size of the square searched for images around the source (default 100 arcsec); "
                         "enlarge it when images of large disks reach the edge of the search box")
+    g.add_argument("--direct", action="store_true",
+                   help="trace Lenstool / multi-plane models ray by ray (the reference) instead of through their "
+                        "cached deflection table (default; lens/tabulated.py)")
+    g.add_argument("--table-pixel", type=float, default=None, metavar="ARCSEC",
+                   help="node spacing of the deflection tables of slow lens models (default 0.1 arcsec)")
 
 
 def _ensemble_args(p) -> None:
@@ -110,9 +115,13 @@ def register(sub) -> None:
 
 # ---------------------------------------------------------------------------------------------
 def _config(args):
+    from ..lens.tabulated import LensTabulation
     from ..raytrace import GridSettings
     from ..simulate import SimulationConfig
 
+    tab = {"mode": "direct"} if args.direct else {}
+    if args.table_pixel is not None:
+        tab["pixel_arcsec"] = args.table_pixel
     kw = {}
     if args.pixel is not None:
         kw["pixel_arcsec"] = args.pixel
@@ -123,7 +132,7 @@ def _config(args):
         kw["search_half_size_arcsec"] = args.search_half_size
     return SimulationConfig(n=args.n, prior=args.prior, chunk=args.chunk, seed=args.seed,
                             realisations=args.realisations, settings=GridSettings(**kw),
-                            position=args.position)
+                            position=args.position, tabulation=LensTabulation(**tab))
 
 
 def _pair(text, name):

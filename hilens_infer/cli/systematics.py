@@ -38,6 +38,9 @@ def register(sub) -> None:
     p.add_argument("--sigma-frac", type=float, default=0.2, help="sigma_S / S_HI of the mock (default 0.2: S/N 5)")
     p.add_argument("--fast-grids", action="store_true",
                    help="relaxed thin-disk ray-tracer rule (calibration.FAST_GRID_SETTINGS)")
+    p.add_argument("--direct", action="store_true",
+                   help="trace Lenstool / multi-plane models ray by ray instead of through their cached deflection "
+                        "table (the default; lens/tabulated.py)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--json", action="store_true", help="print comparison.json instead of the table")
     p.set_defaults(func=run)
@@ -54,11 +57,14 @@ def run(args) -> int:
 
     args.lens = expand_lens_specs(args.lens)
     cfg = None
-    if args.fast_grids:
+    if args.fast_grids or args.direct:
         from ..calibration import FAST_GRID_SETTINGS
+        from ..lens.tabulated import LensTabulation
+        from ..raytrace import GridSettings
 
         cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
-                               settings=FAST_GRID_SETTINGS)
+                               settings=FAST_GRID_SETTINGS if args.fast_grids else GridSettings(),
+                               tabulation=LensTabulation(mode="direct" if args.direct else "auto"))
     res = compare_lens_models(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
                               recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,
                               mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,

@@ -32,7 +32,10 @@ def _jitted(lens, z_source=None, cosmology=None):
     if hit is not None and hit[0] is lens and hit[1] is cosmology:
         _JITS.move_to_end(key)
         return hit[2]
-    if z_source is None:
+    host = getattr(lens, "host_deflection", None)  # a tabulated lens dispatches point by point (lens/tabulated.py)
+    if z_source is None and host is not None:
+        fn = host
+    elif z_source is None:
         fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
     else:
         fn = jax.jit(lambda x, y: lens.source_positions(x, y, z_source, cosmology))

@@ -31,8 +31,17 @@ def config_hash(source: Source, lens_spec: str, z_lens, config: SimulationConfig
          "seed": int(config.seed), "realisations": list(realisations) if realisations else None,
          "settings": config.settings.describe(),
          "nuisance": dataclasses.asdict(config.nuisance), "position": config.position,
-         "cosmology": config.cosmo.describe()}
+         "cosmology": config.cosmo.describe(), "tabulation": config.tabulation.describe()}
     return hashlib.sha256(_json(d).encode()).hexdigest()[:16]
+
+
+def _table_record(rec, config: SimulationConfig) -> dict:
+    """What the chunk records of the lens table it was traced through (lens/tabulated.py): the settings, and
+    the table's box, pixel, interpolation, nodes and cache keys -- not the timing or cache hit (run-dependent)."""
+    out = {"settings": config.tabulation.describe()}
+    if rec is not None:
+        out["table"] = {k: v for k, v in rec.items() if k not in ("seconds", "hit", "n_evaluated")}
+    return out
 
 
 def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSpec, *, lens_spec: str | None = None,
@@ -52,7 +61,7 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     centre = source.source_offsets(lens, cosmo, config.position)
     res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
                         cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
-                        q_min=source_q_min(source))
+                        q_min=source_q_min(source), tabulation=config.tabulation)
     flux = cosmo.hi_flux_jyhz(draws["log_mhi"], res["mu"], source.z)
     idx = np.arange(spec.start, spec.start + spec.size)
     data = {
@@ -86,6 +95,8 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
         "mhi_relation": _json(prior.relation.describe()),
         "grid_settings": _json(config.settings.describe()),
         "grids_json": _json(res["grids"]), "cosmology": _json(cosmo.describe()),
+        "lens_tabulation": "direct" if res["tabulation"] is None else "tabulated",
+        "lens_tabulation_json": _json(_table_record(res["tabulation"], config)),
         "flux_relation": "S_HI [Jy Hz] = mu M_HI / (49.7 D_L^2) (METHOD.md)",
     }
     return xr.Dataset(data, coords={DRAW_DIM: idx}, attrs=attrs)

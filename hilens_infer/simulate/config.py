@@ -13,6 +13,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..lens.tabulated import LensTabulation
 from ..raytrace import GridSettings
 from ..sources import Source
 from .priors import MassPrior, NuisancePriors
@@ -26,7 +27,10 @@ class SimulationConfig:
     draws per file, ``prior`` (a :class:`MassPrior` spec), ``seed``, ``realisations`` (number of
     lens-model MCMC realisations, spread evenly over the available samples; None: the given model),
     ``settings`` (ray-tracer accuracy), ``nuisance``,
-    ``position`` (``Source.source_offsets`` mode), ``cosmology`` (default Planck 2015).
+    ``position`` (``Source.source_offsets`` mode), ``cosmology`` (default Planck 2015), ``tabulation``
+    (how slow lens models are traced: by default Lenstool and multi-plane models through a cached deflection
+    table, :class:`~hilens_infer.lens.tabulated.LensTabulation`; ``LensTabulation(mode="direct")`` traces them
+    ray by ray, the reference).
     """
 
     n: int = 1000
@@ -38,6 +42,7 @@ class SimulationConfig:
     nuisance: NuisancePriors = field(default_factory=NuisancePriors)
     position: str = "auto"
     cosmology: Cosmology | None = None
+    tabulation: LensTabulation = field(default_factory=LensTabulation)
 
     def __post_init__(self):
         for name in ("n", "chunk", "seed"):
@@ -48,6 +53,8 @@ class SimulationConfig:
         if self.realisations is not None and (not isinstance(self.realisations, (int, np.integer))
                                               or self.realisations < 1):
             raise InputError(f"realisations must be a positive integer or None, got {self.realisations!r}")
+        if not isinstance(self.tabulation, LensTabulation):
+            raise InputError(f"tabulation must be a LensTabulation, got {self.tabulation!r}")
         if self.position not in ("auto", "images", "stored"):
             raise InputError(f"position must be auto, images or stored, got {self.position!r}")
 

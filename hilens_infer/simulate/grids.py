@@ -37,6 +37,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..hi.disk import Q_MIN
+from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
 from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
 from ..raytrace.tracer import _shooter
 from ..sources import Source
@@ -184,10 +185,27 @@ def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
     return min(rd_hi, t)
 
 
+def _tabulated(lens, z, centre, radius, st, cosmo, tabulation, timings):
+    """(lens, record): the lens traced for this source -- its cached table over the image region of the
+    largest disk (``radius`` arcsec) in the search box the tracer will use, where ``tabulation`` asks for
+    one (:mod:`hilens_infer.lens.tabulated`), else ``(lens, None)``."""
+    if not should_tabulate(lens, tabulation):
+        return lens, None
+    t0, c0 = time.perf_counter(), time.process_time()
+    ss = _search_settings(st, centre, radius, lens, z, cosmo)
+    out = tabulated_for_source(lens, z, centre, radius, ss.search_centre_arcsec, ss.search_half_size_arcsec,
+                               tabulation, cosmo, outer_pixel_arcsec=0.5 * st.coarse_pixel_arcsec)
+    if timings is not None:  # tabulating (or reading the table from the disk cache) counts as grid time
+        timings["tabulate_s"] = timings.get("tabulate_s", 0.0) + time.perf_counter() - t0
+        timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
+        timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
+    return out
+
+
 def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
                   cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None,
                   cache_key=None, timings: dict | None = None, log_mhi_range=None,
-                  q_min: float | None = None) -> dict:
+                  q_min: float | None = None, tabulation: LensTabulation | None = None) -> dict:
     """mu_HI and r_d for many draws of one source (centre: source-plane x, y arcsec in the lens frame).
 
     ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Each draw is traced at the coarsest
@@ -198,8 +216,12 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     depends on the configuration, never on the draws, and results do not depend on chunking history or
     caches. Each draw sums only the rays within its own tail radius
     (:class:`~hilens_infer.raytrace.RayTable`); draws larger than their level's grid allows (R_c beyond
-    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. Returns ``{"mu", "r_d_kpc",
-    "grids"}`` (``grids``: one dict per grid used: level, pixel, radius, rays, draws). Raises if any
+    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. ``tabulation`` (default
+    ``LensTabulation()``, mode "auto"): slow models (Lenstool, several planes, many components) are traced
+    through their cached deflection table over the image region of the largest disk of the configuration
+    (:mod:`hilens_infer.lens.tabulated`; rays outside it are traced directly); ``LensTabulation("direct")``
+    traces the model itself. Returns ``{"mu", "r_d_kpc", "grids", "tabulation"}`` (``grids``: one dict per
+    grid used: level, pixel, radius, rays, draws; ``tabulation``: the table's record or None). Raises if any
     magnification is not finite and > 0.
     """
     st = settings or GridSettings()
@@ -219,6 +241,11 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
     rd_hi = _rd_range_kpc(float(lo), float(hi), nz)[1] / kpa
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    lens, tab = _tabulated(lens, z, centre, hi_disk_radius_arcsec(rd_hi, st.tail_fraction),
+                           st.at_level(st.coarsest_level), cosmo,
+                           LensTabulation() if tabulation is None else tabulation, timings)
+    if tab is not None and cache_key is not None:  # a traced table is not the model: grids apart
+        cache_key = (cache_key, "table", table_digest(lens))
     level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
     mu = np.full(n, np.nan)
     info = []
@@ -253,7 +280,7 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
         bad = int(np.argmax(~(np.isfinite(mu) & (mu > 0))))
         raise InputError(f"ray tracing gave mu = {mu[bad]!r} for draw {bad}: the disk left the traced region or "
                          f"the lens model is not finite there")
-    return {"mu": mu, "r_d_kpc": rd * kpa, "grids": info}
+    return {"mu": mu, "r_d_kpc": rd * kpa, "grids": info, "tabulation": tab}
 
 
 def source_q_min(source: Source | None) -> float:

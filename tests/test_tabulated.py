@@ -1,0 +1,126 @@
+"""Tabulated deflection of slow lens models (hilens_infer.lens.tabulated) and its use by simulations.
+
+The fast tests use a two-plane analytic lens (a cored SIE + shear cluster at z = 0.375 and a compact dPIE
+galaxy at z = 1.0), which ``mode="auto"`` tabulates like a Lenstool model; the slow test compares the four
+science targets behind their Lenstool models, tabulated against direct tracing.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from hilens_infer import simulate as S
+from hilens_infer.cosmology import PLANCK15
+from hilens_infer.errors import InputError
+from hilens_infer.lens.multiplane import MultiPlaneLens
+from hilens_infer.lens.parametric import parse_lens_spec
+from hilens_infer.lens.tabulated import (LensTabulation, TabulatedLens, should_tabulate, tabulate_lens,
+                                         tabulated_for_source)
+from hilens_infer.raytrace import GridSettings
+from hilens_infer.simulate.priors import NuisancePriors
+from hilens_infer.sources import Source
+
+RA, DEC = 39.97134, -1.58226
+MAIN = parse_lens_spec(f"sie:theta_e=25,q=0.7,pa=40,core=1.5,ra={RA},dec={DEC},z=0.375+shear:gamma=0.05,pa=10")
+GAL = parse_lens_spec(f"dpie:v_disp=180,e=0.2,pa=-20,core=0.05,cut=15,ra={RA + 12 / 3600},dec={DEC - 25 / 3600},"
+                      f"z=1.0", frame=MAIN.frame)
+TWO = MultiPlaneLens([MAIN, GAL], name="two-plane test lens", cosmology=PLANCK15)
+ZS = 2.0
+# source 4" from the cluster centre: several images, one near the galaxy
+CENTRE = (1.5, -3.5)
+FAST = GridSettings(pixel_arcsec=0.2, search_half_size_arcsec=60, min_pixels_per_thickness=0.125)
+
+
+def _draws(n, seed=0):
+    rng = np.random.default_rng(seed)
+    return {"log_mhi": rng.uniform(9.0, 10.0, n), "r_c": np.exp(rng.normal(-0.1, 0.3, n)),
+            "inc_deg": np.concatenate([[84.0, 88.0], rng.uniform(20, 80, n - 2)]), "pa_deg": rng.uniform(0, 180, n)}
+
+
+def test_auto_mode_picks_slow_models_only():
+    auto = LensTabulation()
+    assert should_tabulate(TWO, auto) and not should_tabulate(MAIN, auto)
+    assert should_tabulate(MAIN, LensTabulation(mode="always"))
+    assert not should_tabulate(TWO, LensTabulation(mode="direct")) and not should_tabulate(TWO, None)
+    with pytest.raises(InputError, match="mode"):
+        LensTabulation(mode="fast")
+    with pytest.raises(InputError, match="pixel_arcsec"):
+        LensTabulation(pixel_arcsec=0.0)
+
+
+def test_table_is_exact_at_nodes_falls_back_outside_and_refuses_other_redshifts(tmp_path):
+    t = tabulate_lens(TWO, (-10, 10, -12, 8), ZS, pixel_arcsec=0.1, cosmology=PLANCK15, cache_dir=tmp_path,
+                      outer_box=(-30, 30, -30, 30), outer_pixel_arcsec=0.5)
+    direct = lambda x, y: [np.asarray(a) for a in TWO.effective_deflection_arcsec(x, y, ZS, PLANCK15)]
+    rng = np.random.default_rng(1)
+    # off-node points inside the fine box: the Keys interpolation error, O(h^3) (h = 0.1") away from the
+    # galaxy core; the deflection itself is ~25"
+    x, y = rng.uniform(-9.5, 9.5, 2000), rng.uniform(-11.5, 7.5, 2000)
+    ax, ay = t.host_deflection(x, y)
+    ex, ey = direct(x, y)
+    err = np.hypot(ax - ex, ay - ey)
+    assert np.max(err) < 2e-3, np.max(err)
+    # the jit-able path: the table for a call entirely inside, the model for a call that leaves the box
+    pin, pout = (np.r_[0.05, 1.23], np.r_[0.05, -2.1]), (np.r_[0.05, 15.123], np.r_[0.05, 3.3])
+    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(*pin)[0]), t.host_deflection(*pin)[0], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(*pout)[0]), direct(*pout)[0], atol=1e-9)
+    # outside the fine box: outer nodes are exact table values, other points the model itself
+    xo = np.array([-20.0, 25.5, 13.0, -29.5])
+    yo = np.array([-20.0, 14.5, 22.0, 29.0])
+    xm, ym = np.array([15.123, -27.77]), np.array([3.3, -13.01])
+    for px, py in ((xo, yo), (xm, ym)):
+        ax, ay = t.host_deflection(px, py)
+        ex, ey = direct(px, py)
+        np.testing.assert_allclose(ax, ex, atol=1e-9)
+        np.testing.assert_allclose(ay, ey, atol=1e-9)
+    # two planes: the table is the effective deflection of one redshift and cosmology only
+    assert t.linear_efficiency(ZS, PLANCK15) == pytest.approx(float(PLANCK15.lens_efficiency(0.375, ZS)))
+    with pytest.raises(InputError, match="z_source = 2"):
+        t.source_positions(0.0, 0.0, 1.5, PLANCK15)
+    # the second request reads the disk cache
+    again = tabulate_lens(TWO, (-10, 10, -12, 8), ZS, pixel_arcsec=0.1, cosmology=PLANCK15, cache_dir=tmp_path)
+    assert again.info["hit"] and not t.info["hit"] and again.info["key"] == t.info["key"]
+
+
+def test_simulated_mu_through_table_matches_direct_tracing(tmp_path):
+    """mu_HI of disks traced through the table equals direct tracing to <= 1e-3 (the issue's budget), with
+    the grids like for like (same settings, search box and pixel levels, thin disks on fine levels)."""
+    d = _draws(6)
+    kw = dict(settings=FAST, cosmology=PLANCK15, nuisance=NuisancePriors(), log_mhi_range=(9.0, 10.0), q_min=0.05)
+    # nodes every 0.15" (coarser than the default 0.1"), incommensurate with the 0.2"/2^k pixel lattice: every
+    # ray but a few is interpolated
+    tab = LensTabulation(pixel_arcsec=0.15, cache_dir=str(tmp_path))
+    tm = {}
+    r_tab = S.magnify_draws(TWO, ZS, CENTRE, d, cache_key=("tab",), tabulation=tab, timings=tm, **kw)
+    r_dir = S.magnify_draws(TWO, ZS, CENTRE, d, cache_key=("direct",), tabulation=LensTabulation(mode="direct"),
+                            **kw)
+    assert r_dir["tabulation"] is None
+    rec = r_tab["tabulation"]
+    assert rec["pixel_arcsec"] == 0.15 and rec["interpolation"] == "bicubic" and rec["z_source"] == ZS
+    assert [g["pixel_arcsec"] for g in r_tab["grids"]] == [g["pixel_arcsec"] for g in r_dir["grids"]]
+    assert [g["n_rays"] for g in r_tab["grids"]] == pytest.approx([g["n_rays"] for g in r_dir["grids"]], rel=1e-2)
+    err = r_tab["mu"] / r_dir["mu"] - 1
+    assert np.max(np.abs(err)) <= 1e-3, err
+    assert tm["tabulate_s"] > 0
+    # every ray of the image region lies in the fine table: the box holds the images of the largest disk
+    lens, _ = tabulated_for_source(TWO, ZS, CENTRE, 1.0, (0.0, -4.0), 60.0, tab, PLANCK15)
+    assert isinstance(lens, TabulatedLens)
+    x0, x1, y0, y1 = rec["box_arcsec"]
+    assert x1 - x0 < 120 and y1 - y0 < 120          # smaller than the search box
+
+
+def test_simulation_set_records_the_table_and_direct_option():
+    src = Source(name="behind-two-planes", z=ZS, ra_deg=RA - CENTRE[0] / 3600 / np.cos(np.radians(DEC)),
+                 dec_deg=DEC + CENTRE[1] / 3600)
+    cfg = S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST, position="stored")
+    ds = S.simulate(src, "two-plane", cfg, lens=TWO)
+    assert ds.attrs["lens_tabulation"] == "tabulated"
+    rec = json.loads(ds.attrs["lens_tabulation_json"])
+    assert rec["settings"]["mode"] == "auto" and rec["table"]["pixel_arcsec"] == cfg.tabulation.pixel_arcsec
+    assert len(rec["table"]["cache_key"]) == 64
+    direct = S.simulate(src, "two-plane", S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST,
+                                                              position="stored",
+                                                              tabulation=LensTabulation(mode="direct")), lens=TWO)
+    assert direct.attrs["lens_tabulation"] == "direct"
+    assert direct.attrs["config_hash"] != ds.attrs["config_hash"]
+    np.testing.assert_allclose(ds["mu"], direct["mu"], rtol=1e-3)
