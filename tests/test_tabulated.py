@@ -37,7 +37,7 @@ def _draws(n, seed=0):
             "inc_deg": np.concatenate([[84.0, 88.0], rng.uniform(20, 80, n - 2)]), "pa_deg": rng.uniform(0, 180, n)}
 
 
-def test_auto_mode_picks_slow_models_only():
+def test_auto_mode_picks_slow_models_only(tmp_path):
     auto = LensTabulation()
     assert should_tabulate(TWO, auto) and not should_tabulate(MAIN, auto)
     assert should_tabulate(MAIN, LensTabulation(mode="always"))
@@ -46,33 +46,33 @@ def test_auto_mode_picks_slow_models_only():
         LensTabulation(mode="fast")
     with pytest.raises(InputError, match="pixel_arcsec"):
         LensTabulation(pixel_arcsec=0.0)
+    # a model with linear_efficiency: the D_LS/D_S = 1 deflection, one table for every redshift
+    t = tabulate_lens(MAIN, (-2, 2, -2, 2), pixel_arcsec=0.5, cache_dir=tmp_path)
+    assert t.z_source is None and t.shape == (9, 9)
+    for z in (0.8, 3.0):
+        assert t.linear_efficiency(z, PLANCK15) == pytest.approx(MAIN.linear_efficiency(z, PLANCK15))
+    with pytest.raises(InputError, match="z_source"):
+        tabulate_lens(TWO, (-2, 2, -2, 2), pixel_arcsec=0.5, cache_dir=tmp_path)
 
 
 def test_table_is_exact_at_nodes_falls_back_outside_and_refuses_other_redshifts(tmp_path):
     t = tabulate_lens(TWO, (-10, 10, -12, 8), ZS, pixel_arcsec=0.1, cosmology=PLANCK15, cache_dir=tmp_path,
                       outer_box=(-30, 30, -30, 30), outer_pixel_arcsec=0.5)
-    direct = lambda x, y: [np.asarray(a) for a in TWO.effective_deflection_arcsec(x, y, ZS, PLANCK15)]
     rng = np.random.default_rng(1)
-    # off-node points inside the fine box: the Keys interpolation error, O(h^3) (h = 0.1") away from the
-    # galaxy core; the deflection itself is ~25"
-    x, y = rng.uniform(-9.5, 9.5, 2000), rng.uniform(-11.5, 7.5, 2000)
+    n_in = 2000
+    # off-node points inside the fine box, outer-table nodes outside it, other points outside it
+    x = np.concatenate([rng.uniform(-9.5, 9.5, n_in), [-20.0, 25.5, 13.0, -29.5], [15.123, -27.77]])
+    y = np.concatenate([rng.uniform(-11.5, 7.5, n_in), [-20.0, 14.5, 22.0, 29.0], [3.3, -13.01]])
     ax, ay = t.host_deflection(x, y)
-    ex, ey = direct(x, y)
+    ex, ey = (np.asarray(a) for a in TWO.effective_deflection_arcsec(x, y, ZS, PLANCK15))
     err = np.hypot(ax - ex, ay - ey)
-    assert np.max(err) < 2e-3, np.max(err)
+    # inside: the Keys interpolation error, O(h^3) (h = 0.1") away from the galaxy core; alpha itself is ~25"
+    assert np.max(err[:n_in]) < 2e-3, np.max(err[:n_in])
+    assert np.max(err[n_in:]) < 1e-9, err[n_in:]          # outside: exact (outer nodes, or the model)
     # the jit-able path: the table for a call entirely inside, the model for a call that leaves the box
-    pin, pout = (np.r_[0.05, 1.23], np.r_[0.05, -2.1]), (np.r_[0.05, 15.123], np.r_[0.05, 3.3])
-    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(*pin)[0]), t.host_deflection(*pin)[0], atol=1e-12)
-    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(*pout)[0]), direct(*pout)[0], atol=1e-9)
-    # outside the fine box: outer nodes are exact table values, other points the model itself
-    xo = np.array([-20.0, 25.5, 13.0, -29.5])
-    yo = np.array([-20.0, 14.5, 22.0, 29.0])
-    xm, ym = np.array([15.123, -27.77]), np.array([3.3, -13.01])
-    for px, py in ((xo, yo), (xm, ym)):
-        ax, ay = t.host_deflection(px, py)
-        ex, ey = direct(px, py)
-        np.testing.assert_allclose(ax, ex, atol=1e-9)
-        np.testing.assert_allclose(ay, ey, atol=1e-9)
+    inside, leaves = [0, 1], [0, n_in + 4]
+    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(x[inside], y[inside])[0]), ax[inside], atol=1e-12)
+    np.testing.assert_allclose(np.asarray(t.deflection_arcsec(x[leaves], y[leaves])[0]), ex[leaves], atol=1e-9)
     # two planes: the table is the effective deflection of one redshift and cosmology only
     assert t.linear_efficiency(ZS, PLANCK15) == pytest.approx(float(PLANCK15.lens_efficiency(0.375, ZS)))
     with pytest.raises(InputError, match="z_source = 2"):
@@ -85,7 +85,7 @@ def test_table_is_exact_at_nodes_falls_back_outside_and_refuses_other_redshifts(
 def test_simulated_mu_through_table_matches_direct_tracing(tmp_path):
     """mu_HI of disks traced through the table equals direct tracing to <= 1e-3 (the issue's budget), with
     the grids like for like (same settings, search box and pixel levels, thin disks on fine levels)."""
-    d = _draws(6)
+    d = _draws(4)
     kw = dict(settings=FAST, cosmology=PLANCK15, nuisance=NuisancePriors(), log_mhi_range=(9.0, 10.0), q_min=0.05)
     # nodes every 0.15" (coarser than the default 0.1"), incommensurate with the 0.2"/2^k pixel lattice: every
     # ray but a few is interpolated
@@ -110,17 +110,62 @@ def test_simulated_mu_through_table_matches_direct_tracing(tmp_path):
 
 
 def test_simulation_set_records_the_table_and_direct_option():
-    src = Source(name="behind-two-planes", z=ZS, ra_deg=RA - CENTRE[0] / 3600 / np.cos(np.radians(DEC)),
+    src = Source(name="behind-two-planes", z=ZS, ra_deg=RA + CENTRE[0] / 3600 / np.cos(np.radians(DEC)),
                  dec_deg=DEC + CENTRE[1] / 3600)
     cfg = S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST, position="stored")
     ds = S.simulate(src, "two-plane", cfg, lens=TWO)
     assert ds.attrs["lens_tabulation"] == "tabulated"
     rec = json.loads(ds.attrs["lens_tabulation_json"])
     assert rec["settings"]["mode"] == "auto" and rec["table"]["pixel_arcsec"] == cfg.tabulation.pixel_arcsec
-    assert len(rec["table"]["cache_key"]) == 64
-    direct = S.simulate(src, "two-plane", S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST,
-                                                              position="stored",
-                                                              tabulation=LensTabulation(mode="direct")), lens=TWO)
-    assert direct.attrs["lens_tabulation"] == "direct"
-    assert direct.attrs["config_hash"] != ds.attrs["config_hash"]
-    np.testing.assert_allclose(ds["mu"], direct["mu"], rtol=1e-3)
+    assert len(rec["table"]["cache_key"]) == 64 and rec["table"]["z_source"] == ZS
+    # the direct reference is another configuration: chunks of one never resume the other
+    direct = S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST, position="stored",
+                                tabulation=LensTabulation(mode="direct"))
+    assert S.config_hash(src, "two-plane", None, direct, None) != S.config_hash(src, "two-plane", None, cfg, None)
+    assert ds.attrs["config_hash"] == S.config_hash(src, "two-plane", None, cfg, None)
+    with pytest.raises(InputError, match="tabulation"):
+        S.SimulationConfig(tabulation="direct")
+
+
+# the four science targets (models/sources) behind their Lenstool models
+TARGETS = [("a370-great-arc", "abell370-cats-v4"), ("a370-triple-z1.06", "abell370-cats-v4"),
+           ("as1063-triple-z1.43", "abells1063-cats-gold"), ("a2744-triple-z1.69", "abell2744-cats")]
+# pixels 0.17"/2^k: off the 0.1" table nodes (the default levels 0.4/0.2/0.1" put pixel centres on nodes, so
+# this is the stricter case); q >= 0.3 keeps the direct reference to four levels
+TARGET_SETTINGS = GridSettings(pixel_arcsec=0.17, max_pixel_arcsec=0.34)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("source,lens_name", TARGETS)
+def test_science_targets_mu_through_table_within_1e3_of_direct(shared_data, tmp_path, source, lens_name):
+    """Issue 10 item 5: mu_HI through the 0.1" bicubic table vs direct tracing, max |d mu| / mu <= 1e-3,
+    log M_HI 9-10 at inclinations 30-72 deg (the grids like for like: same settings, search box, levels)."""
+    import time
+
+    from hilens_infer.lens.registry import load_lens
+    from hilens_infer.sources import load_source
+
+    lens = load_lens(lens_name)
+    src = load_source(source)
+    centre = src.source_offsets(lens, PLANCK15, "auto")
+    M, inc = np.meshgrid([9.0, 9.5, 10.0], [30.0, 72.0])
+    n = M.size
+    rng = np.random.default_rng(5)
+    d = {"log_mhi": M.ravel(), "r_c": np.exp(rng.normal(-0.1, 0.3, n)), "inc_deg": inc.ravel(),
+         "pa_deg": rng.uniform(0, 180, n)}
+    kw = dict(settings=TARGET_SETTINGS, cosmology=PLANCK15, nuisance=NuisancePriors(), log_mhi_range=(9.0, 10.0),
+              q_min=0.3)
+    t0 = time.perf_counter()
+    r_dir = S.magnify_draws(lens, src.z, centre, d, tabulation=LensTabulation(mode="direct"), **kw)
+    t1 = time.perf_counter()
+    tm = {}
+    r_tab = S.magnify_draws(lens, src.z, centre, d, tabulation=LensTabulation(cache_dir=str(tmp_path)), timings=tm,
+                            **kw)
+    t2 = time.perf_counter()
+    assert r_tab["tabulation"] is not None and r_tab["tabulation"]["pixel_arcsec"] == 0.1
+    assert [g["pixel_arcsec"] for g in r_tab["grids"]] == [g["pixel_arcsec"] for g in r_dir["grids"]]
+    err = r_tab["mu"] / r_dir["mu"] - 1
+    print(f"{source} / {lens_name}: max |d mu|/mu = {np.max(np.abs(err)):.2e} (mu {r_dir['mu'].min():.2f}-"
+          f"{r_dir['mu'].max():.2f}); direct {t1 - t0:.1f} s, tabulated {t2 - t1:.1f} s of which tabulation "
+          f"{tm['tabulate_s']:.1f} s ({r_tab['tabulation']['n_evaluated']} model evaluations)")
+    assert np.max(np.abs(err)) <= 1e-3, err

@@ -2,33 +2,36 @@
 
 Why
 ---
-A Lenstool model (hundreds of dPIE potentials, Abell 370 on two lens planes) costs ~3 us per ray per core
-to trace directly, and one ensemble traces millions of rays. Its deflection is smooth on the scale of the
-fine pixels, so it is evaluated once on a regular lattice (``pixel_arcsec``, default 0.05") over the region
-where the images of one source can lie, kept in the disk cache (:func:`~hilens_infer.lens.cache.cached_deflection_grid`:
-key = model fingerprint, lattice, and for several planes z_source and cosmology), and interpolated
-(Keys bicubic, the kernels of :mod:`hilens_infer.lens.deflection_map`) while tracing.
+A Lenstool model (hundreds of dPIE potentials; Abell 370 on two lens planes) costs ~3.8 us per ray per core
+to trace directly, and an ensemble traces millions of rays. Its deflection is smooth on the scale of the
+fine pixels, so it is evaluated once on a regular lattice (``pixel_arcsec``, default
+:data:`DEFAULT_PIXEL_ARCSEC`) over the region where the images of one source can lie, kept in the disk
+cache (:func:`~hilens_infer.lens.cache.cached_deflection_grid`), and interpolated (Keys 1981 bicubic, the
+kernels of :mod:`hilens_infer.lens.deflection_map`) while tracing.
 
 What is tabulated
 -----------------
-Single-plane models: the D_LS/D_S = 1 deflection (one table serves every source redshift). Several planes:
-the effective deflection alpha_eff = (theta - beta(theta; z_s)) / (D_LS/D_S)(z_main, z_s)
-(``effective_deflection_arcsec``, as :class:`~hilens_infer.lens.deflection_map.EffectiveDeflectionLens`),
-exact only at that z_s and cosmology: :meth:`TabulatedLens.linear_efficiency` refuses any other. The
-lattice is in the model's own frame (x East, y North arcsec; node (i, j) at (i p, j p), anchored at the
-frame origin), so source positions and images line up with the direct model exactly.
+Models with ``linear_efficiency`` (parametric, maps): the D_LS/D_S = 1 deflection, one table for every source
+redshift. Others (several planes, and Lenstool models, whose positions pass through Lenstool's RA-linear
+coordinates): the effective deflection (theta - beta(theta; z_s)) / (D_LS/D_S)(z_lens, z_s)
+(``effective_deflection_arcsec``, as :class:`~hilens_infer.lens.deflection_map.EffectiveDeflectionLens`), so
+that theta - (D_LS/D_S) alpha reproduces the model's own source positions at z_s exactly; it holds only for
+that z_s and cosmology, and :meth:`TabulatedLens.linear_efficiency` refuses any other. The lattice is in the
+model's own frame (x East, y North arcsec; node (i, j) at (i p, j p), anchored at the frame origin), so
+source positions and images line up with the direct model.
 
 Outside the table
 -----------------
-The ray tracer evaluates points in chunks (one jitted call each). A chunk whose points all lie inside the
-table is interpolated; a chunk with any point outside is traced directly with the model (``lax.cond``:
-only one branch runs). So the table is a speed-up and never a source of wrong numbers outside it: the
-coarse search lattice over the whole search box, the max|alpha| sampling and any ray a too-small table
-misses are exact. The table box is the image region of the largest disk of the configuration, from
-a cheap 1" pass over the search box (:func:`image_region_box`).
+:meth:`TabulatedLens.host_deflection` (what the ray tracer calls, point by point): inside the fine box,
+interpolated; on a node of the outer table (a 0.5" lattice over the whole search box, holding the ray
+tracer's coarse search lattice: cell corners and centres), that node's value, exact; anywhere else the
+model itself. So the table can cost accuracy inside its box only and never gives a wrong number outside:
+the max|alpha| sampling, any ray a too-small box misses, a disk larger than the box was made for, are traced
+directly. The fine box is the image region of the largest disk of the configuration (:func:`image_region_box`).
+The jit-able :meth:`TabulatedLens.deflection_arcsec` (image finding, plots) falls back per call (``lax.cond``).
 
-Accuracy (measured, ``tests/test_tabulated.py`` and docs/architecture.md "Tabulated deflection"): see the
-module constant :data:`DEFAULT_PIXEL_ARCSEC`.
+Measured accuracy and cost: docs/architecture.md "Tabulated deflection of slow lens models" and
+``tests/test_tabulated.py``.
 
 Imports ``lens.cache``, ``lens.deflection_map`` (kernels, padding), ``cosmology``, ``errors``; nothing of
 raytrace or simulate (simulate calls in through :func:`tabulated_for_source`).
@@ -48,7 +51,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from .cache import (cached_deflection_grid, cosmology_fingerprint, is_multiplane, model_fingerprint, model_hash)
+from .cache import cached_deflection_grid, cosmology_fingerprint, model_fingerprint, model_hash
 from .deflection_map.kernels import _interp
 from .deflection_map.read import _pad_keys
 
@@ -112,16 +115,55 @@ def should_tabulate(lens, tabulation: LensTabulation | None) -> bool:
     from .lenstool.model import LenstoolModel
     from .multiplane import MultiPlaneLens
 
-    if isinstance(lens, (LenstoolModel, MultiPlaneLens)) or is_multiplane(lens):
+    if not (_is_linear(lens) or hasattr(lens, "effective_deflection_arcsec")):
+        return False
+    if isinstance(lens, (LenstoolModel, MultiPlaneLens)) or len(getattr(lens, "planes", ()) or ()) > 1:
         return True
     return len(getattr(lens, "components", ()) or ()) >= AUTO_MIN_COMPONENTS
 
 
-def _direct_alpha_fn(model, z_source, cosmology):
-    """alpha(theta) of the model as tabulated: D_LS/D_S = 1 deflection, or the effective one at z_source."""
-    if is_multiplane(model):
-        return lambda x, y: model.effective_deflection_arcsec(x, y, z_source, cosmology)
-    return model.deflection_arcsec
+def _is_linear(model) -> bool:
+    """True when source_positions = theta - (D_LS/D_S) deflection_arcsec exactly (``linear_efficiency``)."""
+    return callable(getattr(model, "linear_efficiency", None))
+
+
+class _Effective:
+    """What a z-specific table holds: (theta - beta(theta; z_source)) / (D_LS/D_S)(z_lens, z_source) [arcsec]
+    of a model without ``linear_efficiency`` -- several planes, or a Lenstool plane, whose positions pass
+    through Lenstool's own RA-linear coordinates (a 1e-4 relative, position-dependent departure from
+    theta - eff alpha on S1063 at Dec -44 deg). A fingerprinted single-plane view for the disk cache."""
+
+    def __init__(self, model, z_source, cosmology):
+        self.model = model
+        self.z_source = float(z_source)
+        self.cosmology = cosmology
+        self.name = getattr(model, "name", "lens")
+        self.z_lens = float(model.z_lens)
+        self.frame = model.frame
+
+    def deflection_arcsec(self, x_arcsec, y_arcsec):
+        """The effective deflection (East, North) [arcsec] at frame offsets [arcsec]."""
+        return self.model.effective_deflection_arcsec(x_arcsec, y_arcsec, self.z_source, self.cosmology)
+
+    def fingerprint(self) -> dict:
+        """The model's fingerprint, z_source and the cosmology of the distance ratios."""
+        return {"type": "effective deflection (theta - beta) / (D_LS/D_S)(z_lens, z_source)",
+                "model": model_fingerprint(self.model), "z_source": self.z_source,
+                "cosmology": cosmology_fingerprint(self.cosmology)}
+
+
+def _tabulated_quantity(model, z_source, cosmology):
+    """(object whose deflection_arcsec is tabulated, z_source or None, cosmology or None)."""
+    if _is_linear(model):
+        return model, None, None
+    if not hasattr(model, "effective_deflection_arcsec"):
+        raise InputError(f"cannot tabulate {getattr(model, 'name', model)!r}: it has neither linear_efficiency "
+                         f"nor effective_deflection_arcsec")
+    if z_source is None:
+        raise InputError(f"{getattr(model, 'name', 'model')} has no source-independent deflection (several "
+                         f"planes or Lenstool coordinates): its table needs z_source")
+    cosmo = cosmology or default_cosmology()
+    return _Effective(model, z_source, cosmo), float(z_source), cosmo
 
 
 #: points per jitted table interpolation / direct model call of :meth:`TabulatedLens.host_deflection`
@@ -160,7 +202,7 @@ class TabulatedLens:
     optionally an *outer* one (``outer``: axes and arrays on a coarser lattice over the whole search box)
     used only at its own nodes, where it is exact -- the ray tracer's coarse search lattice (cell corners
     and centres) lies on them. Attributes: ``model``, ``z_source`` (None for single-plane models),
-    ``cosmology`` (of the multi-plane distance ratios; None for one plane), ``box`` (xmin, xmax, ymin, ymax
+    ``cosmology`` (of the distance ratios of a z-specific table; None otherwise), ``box`` (xmin, xmax, ymin, ymax
     arcsec: the outermost fine nodes), ``pixel_arcsec``, ``interpolation``, ``info`` (cache keys, seconds, hit).
     """
 
@@ -173,13 +215,11 @@ class TabulatedLens:
         p = _spacing(x, y, ae, an)
         if interpolation not in _INTERP:
             raise InputError(f"interpolation must be one of {_INTERP}, got {interpolation!r}")
-        multi = is_multiplane(model)
-        if multi and z_source is None:
-            raise InputError(f"{getattr(model, 'name', 'model')} has several lens planes: its table needs z_source")
+        quantity, zs, cosmo = _tabulated_quantity(model, z_source, cosmology)
         self.model = model
-        self.z_source = float(z_source) if multi else None
-        self.cosmology = (cosmology or getattr(model, "cosmology", None) or default_cosmology()) if multi else None
-        self._cosmo_fp = cosmology_fingerprint(self.cosmology) if multi else None
+        self.z_source = zs
+        self.cosmology = cosmo
+        self._cosmo_fp = cosmology_fingerprint(cosmo) if zs is not None else None
         self.name = f"{getattr(model, 'name', 'lens')} (tabulated {p:g}\" {interpolation})"
         self.z_lens = float(model.z_lens)
         self.frame = model.frame
@@ -198,7 +238,7 @@ class TabulatedLens:
         self._an = jnp.asarray(pn)
         # frame (x East, y North) -> fractional node indices (column = x, row = y)
         self._h = jnp.asarray([[1.0 / p, 0.0, -x[0] / p], [0.0, 1.0 / p, -y[0] / p], [0.0, 0.0, 1.0]])
-        self._direct = _direct_alpha_fn(model, self.z_source, self.cosmology)
+        self._direct = quantity.deflection_arcsec
         self._direct_jit = None
         self.outer = None
         if outer is not None:
@@ -269,7 +309,7 @@ class TabulatedLens:
         cosmo = cosmology or getattr(self.model, "cosmology", None) or default_cosmology()
         if self.z_source is not None:
             if abs(float(z_source) - self.z_source) > 1e-9 or cosmology_fingerprint(cosmo) != self._cosmo_fp:
-                raise InputError(f"{self.name}: the table holds the effective multi-plane deflection for "
+                raise InputError(f"{self.name}: the table holds the effective deflection for "
                                  f"z_source = {self.z_source:g} and its cosmology only; asked for z_source = "
                                  f"{float(z_source):g} ({getattr(cosmo, 'name', cosmo)}): tabulate that redshift")
         if not float(z_source) > self.z_lens:
@@ -335,10 +375,9 @@ def _snap_axis(lo: float, hi: float, p: float) -> np.ndarray:
 
 
 def _grid(model, x, y, z_source, cosmology, cache_dir):
-    multi = is_multiplane(model)
+    quantity = _tabulated_quantity(model, z_source, cosmology)[0]
     # chunks of 65k points: 1.4x faster than the cache's default 262k for A370 (cache-sized temporaries)
-    return cached_deflection_grid(model, x, y, cache_dir=cache_dir, z_source=z_source if multi else None,
-                                  cosmology=cosmology if multi else None, chunk_points=1 << 16, return_info=True)
+    return cached_deflection_grid(quantity, x, y, cache_dir=cache_dir, chunk_points=1 << 16, return_info=True)
 
 
 def tabulate_lens(model, box, z_source: float | None = None, *, pixel_arcsec: float = DEFAULT_PIXEL_ARCSEC,
@@ -354,10 +393,7 @@ def tabulate_lens(model, box, z_source: float | None = None, *, pixel_arcsec: fl
     p = float(pixel_arcsec)
     if not (math.isfinite(p) and p > 0):
         raise InputError(f"pixel_arcsec must be a positive number of arcsec, got {pixel_arcsec!r}")
-    multi = is_multiplane(model)
-    if multi and z_source is None:
-        raise InputError(f"{getattr(model, 'name', 'model')} has several lens planes: give z_source")
-    cosmo = (cosmology or default_cosmology()) if multi else None
+    _, zs, cosmo = _tabulated_quantity(model, z_source, cosmology)     # checks z_source where it is needed
     x, y = (_snap_axis(*_check_box(box)[k:k + 2], p) for k in (0, 2))
     ax, ay, gi = _grid(model, x, y, z_source, cosmo, cache_dir)
     info = {"key": gi["key"], "hit": bool(gi["hit"]), "seconds": float(gi["seconds"]), "path": str(gi["path"]),
@@ -369,7 +405,7 @@ def tabulate_lens(model, box, z_source: float | None = None, *, pixel_arcsec: fl
         outer = (xo, yo, aox, aoy)
         info.update(outer_key=go["key"], outer_hit=bool(go["hit"]), seconds=info["seconds"] + float(go["seconds"]))
         info["n_evaluated"] += 0 if go["hit"] else int(xo.size * yo.size)
-    return TabulatedLens(model, x, y, ax, ay, z_source=z_source if multi else None, cosmology=cosmo,
+    return TabulatedLens(model, x, y, ax, ay, z_source=zs, cosmology=cosmo,
                          interpolation=interpolation, outer=outer, info=info)
 
 
@@ -445,8 +481,8 @@ def tabulated_for_source(model, z_source: float, centre, radius_arcsec: float, s
     if not should_tabulate(model, tabulation):
         return model, None
     cosmo = cosmology or default_cosmology()
-    multi = is_multiplane(model)
-    key = (id(model), float(z_source) if multi else None, cosmo.name if multi else None,
+    linear = _is_linear(model)
+    key = (id(model), None if linear else float(z_source), None if linear else cosmo.name,
            round(float(centre[0]), 9), round(float(centre[1]), 9), round(float(radius_arcsec), 9),
            round(float(search_centre[0]), 9), round(float(search_centre[1]), 9),
            round(float(search_half_size_arcsec), 9), float(outer_pixel_arcsec), tabulation)

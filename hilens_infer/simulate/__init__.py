@@ -28,6 +28,7 @@ This package's ``__init__`` only re-exports; submodules never import from it.
 """
 from __future__ import annotations
 
+from ..lens.tabulated import LensTabulation
 from ..raytrace import warm_up
 from .chunk import config_hash, simulate_chunk
 from .config import ChunkSpec, SimulationConfig, chunk_plan, realisation_indices
@@ -43,7 +44,7 @@ from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, 
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
     "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "magnify_draws",
-    "source_q_min",
+    "source_q_min", "LensTabulation",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",
