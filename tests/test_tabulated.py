@@ -109,7 +109,8 @@ def test_simulated_mu_through_table_matches_direct_tracing(tmp_path):
     assert x1 - x0 < 120 and y1 - y0 < 120          # smaller than the search box
 
 
-def test_simulation_set_records_the_table_and_direct_option():
+def test_simulation_set_records_the_table_and_direct_option(tmp_path, monkeypatch):
+    monkeypatch.setenv("HILENS_CACHE", str(tmp_path))      # the default cache directory of the tables
     src = Source(name="behind-two-planes", z=ZS, ra_deg=RA + CENTRE[0] / 3600 / np.cos(np.radians(DEC)),
                  dec_deg=DEC + CENTRE[1] / 3600)
     cfg = S.SimulationConfig(n=4, chunk=4, prior="uniform:9,9.5", settings=FAST, position="stored")

@@ -464,7 +464,7 @@ def image_region_box(model, z_source: float, centre, radius_arcsec: float, searc
 #: TabulatedLens objects of this process (LRU), so that the tracer's caches (keyed by lens identity) are
 #: shared by every chunk and level of one source
 _TABLES: "OrderedDict[tuple, tuple]" = OrderedDict()
-_TABLES_LIMIT = 8
+_TABLES_LIMIT = 4
 
 
 def tabulated_for_source(model, z_source: float, centre, radius_arcsec: float, search_centre,

@@ -18,8 +18,13 @@ in float32 with float64 block sums (|d mu| / mu ~ 1e-8, half the cost of float64
 box of a grid is centred on the source with half-size radius + max|alpha| (every image of a point at
 beta lies |alpha(theta)| from it).
 
+Slow lens models (Lenstool, several planes) are traced through their cached deflection table over the
+image region of the configuration's largest disk (:mod:`hilens_infer.lens.tabulated`, the ``tabulation``
+argument; :func:`_tabulated` is the one hook).
+
 Holds the per-process caches ``_GRID_CACHE`` (built grids, LRU of ``_GRID_CACHE_SIZE``) and
-``_ALPHA_CACHE`` (max|alpha| per lens, z, box). Imports priors and raytrace; no higher simulate submodule.
+``_ALPHA_CACHE`` (max|alpha| per lens, z, box). Imports priors, raytrace and lens.tabulated; no higher
+simulate submodule.
 """
 from __future__ import annotations
 
