@@ -128,6 +128,17 @@ def test_simulation_set_records_the_table_and_direct_option(tmp_path, monkeypatc
         S.SimulationConfig(tabulation="direct")
 
 
+def test_cli_direct_and_table_pixel_reach_the_configuration(tmp_path):
+    from hilens_infer.cli import build_parser
+    from hilens_infer.cli.simulate import _config
+
+    base = ["simulate", "demo-source", "--lens", "abell370-cats-v4", "--out", str(tmp_path / "o")]
+    assert _config(build_parser().parse_args(base)).tabulation == LensTabulation()
+    cfg = _config(build_parser().parse_args(base + ["--direct"]))
+    assert cfg.tabulation.mode == "direct"
+    assert _config(build_parser().parse_args(base + ["--table-pixel", "0.05"])).tabulation.pixel_arcsec == 0.05
+
+
 # the four science targets (models/sources) behind their Lenstool models
 TARGETS = [("a370-great-arc", "abell370-cats-v4"), ("a370-triple-z1.06", "abell370-cats-v4"),
            ("as1063-triple-z1.43", "abells1063-cats-gold"), ("a2744-triple-z1.69", "abell2744-cats")]
