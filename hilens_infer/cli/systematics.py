@@ -47,6 +47,9 @@ def register(sub) -> None:
                         "default set; a catalogue path; none: skip)")
     p.add_argument("--fast-grids", action="store_true",
                    help="relaxed thin-disk ray-tracer rule (calibration.FAST_GRID_SETTINGS)")
+    p.add_argument("--direct", action="store_true",
+                   help="trace Lenstool / multi-plane models ray by ray instead of through their cached deflection "
+                        "table (the default; lens/tabulated.py)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--json", action="store_true", help="print comparison.json instead of the table")
     p.set_defaults(func=run)
@@ -63,11 +66,14 @@ def run(args) -> int:
 
     args.lens = expand_lens_specs(args.lens)
     cfg = None
-    if args.fast_grids:
+    if args.fast_grids or args.direct:
         from ..calibration import FAST_GRID_SETTINGS
+        from ..lens.tabulated import LensTabulation
+        from ..raytrace import GridSettings
 
         cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
-                               settings=FAST_GRID_SETTINGS)
+                               settings=FAST_GRID_SETTINGS if args.fast_grids else GridSettings(),
+                               tabulation=LensTabulation(mode="direct" if args.direct else "auto"))
     image_w = image_scores = None
     if str(args.image_weights).lower() != "none":
         from ..systematics.weights import weights_from_images
