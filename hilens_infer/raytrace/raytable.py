@@ -1,7 +1,7 @@
 """Many draws of one HI disk: :class:`RayTable`, a grid's rays sorted by source-plane distance so that each
 draw sums only the rays within its tail radius, its float32/float64 evaluators and :func:`warm_up`.
 
-Imports ``errors``, ``hi.disk`` (lazily) and the raytrace submodules ``profiles`` and ``hidisk``; the grid
+Imports ``errors``, ``hi.disk`` (lazily) and the raytrace submodule ``hidisk``; the grid
 module imports this one (``SourcePlaneGrid`` appears here only as a type).
 """
 from __future__ import annotations
@@ -15,25 +15,25 @@ import numpy as np
 
 from ..errors import InputError
 from .hidisk import hi_disk_radius_arcsec
-from .profiles import HI_DISK, _batched_mu
 
 if TYPE_CHECKING:
     from .grid import SourcePlaneGrid
 
 
-def _pow2_at_least(n: int) -> int:
-    return 1 << max(0, int(np.ceil(np.log2(max(n, 1)))))
-
-
-#: ray-count buckets of the evaluation: multiples of 1024 near 1024 x 2^(j/2), shared by every table so
-#: compiled shapes are reused
+#: ray-count buckets of a draw's prefix: multiples of 1024 near 1024 x 2^(j/2). A draw sums the rays of its bucket
+#: (the rays within its tail radius rounded up), so which rays enter a draw's sum does not depend on the table
 _BUCKETS = np.unique(1024 * np.ceil(2.0 ** (np.arange(0, 48) / 2.0)).astype(np.int64))
-#: draws per evaluator call: compiled shapes are (bucket size,) x (1, 2, 4, ..., 64 draws)
+#: draws per evaluator call (fewer are padded with copies whose prefix is empty: they cost nothing)
 _EVAL_BATCH = 64
 #: the HI_DISK parameters in the column order of the evaluators' (draws, 7) input
 _DISK_KEYS = ("x0", "y0", "r_d_arcsec", "r_c", "mass", "inc_rad", "pa_rad")
 #: rays summed in float32 before the partial sums are added in float64 (bounds float32 rounding to 1024 eps)
 _BLOCK = 1024
+#: blocks evaluated per step of a draw's loop (the step's rays past the draw's prefix are masked to 0)
+_STEP_BLOCKS = 8
+#: rays per device chunk of a table: every table is cut into chunks of this one shape, so one compiled
+#: evaluator serves every table, pixel level, prefix and number of draws
+_CHUNK = 1 << 17
 
 
 class RayTable:
@@ -43,17 +43,22 @@ class RayTable:
     pixel^2 / (s r)^2 for the sub-rays of a refined pixel (whose plain sub-rays are dropped), so
     sum_i w_i Sigma(beta_i) is exactly what :meth:`SourcePlaneGrid.magnification` sums (METHOD.md:
     mu = lensed integral / source integral). Sorting by distance lets a draw evaluate only the
-    rays within its own tail radius (:func:`hi_disk_radius_arcsec`): the rest carry less than
-    ~``tail_fraction`` of its mass. The table is padded to a size of :data:`_BUCKETS` (weight 0,
-    far away) so that compiled evaluators are shared between tables.
+    rays within its own tail radius (:func:`hi_disk_radius_arcsec`), rounded up to a size of
+    :data:`_BUCKETS`: the rest carry less than ~``tail_fraction`` of its mass.
+
+    On the device the table is cut into chunks of :data:`_CHUNK` rays (the last one padded with weight-0 rays
+    far away), and the evaluator takes, per draw, the number of blocks of each chunk it sums as data: one
+    compiled kernel (per precision) serves every table, prefix and number of draws.
 
     ``precision="float32"`` (default) evaluates the disk on float32 offsets from the grid centre and
     sums blocks of 1024 rays in float32, the block sums in float64: measured |d mu| / mu ~ 1e-8 (the
     accuracy budget of the ray tracer is 2e-3), at about half the cost of float64 on CPUs (twice the
-    SIMD lanes). ``"float64"`` sums exactly what :meth:`SourcePlaneGrid.magnification` sums.
+    SIMD lanes). ``"float64"`` sums exactly what :meth:`SourcePlaneGrid.magnification` sums; it needs
+    the float64 rays, which a table made with ``keep_float64=False`` (simulations: 24 bytes per ray saved) drops.
     """
 
-    def __init__(self, bx, by, w, centre_arcsec, radius_arcsec: float, tail_fraction: float):
+    def __init__(self, bx, by, w, centre_arcsec, radius_arcsec: float, tail_fraction: float,
+                 keep_float64: bool = True):
         cx, cy = (float(v) for v in centre_arcsec)
         dx, dy, w = np.asarray(bx, float) - cx, np.asarray(by, float) - cy, np.asarray(w, float)
         d = np.hypot(dx, dy)
@@ -62,33 +67,51 @@ class RayTable:
         # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535)
         shell = float(d.max()) / 65535.0 if d.size and d.max() > 0 else 1.0
         key = np.minimum(d / shell, 65535).astype(np.uint16)
+        del d
         order = np.argsort(key, kind="stable")
-        self.n = int(d.size)
-        self.size = int(_BUCKETS[np.searchsorted(_BUCKETS, self.n)])
+        self.n = int(key.size)
+        self.n_chunks = max(1, -(-self.n // _CHUNK))
+        self.size = self.n_chunks * _CHUNK
         self._shell = shell
-        self._key = key[order].astype(np.int32)  # sorted shell indices: a shell's inner edge is key * shell
-        self.dx, self.dy, self.w = (np.empty(self.size) for _ in range(3))
-        for src, dst, fill in ((dx, self.dx, 1e6), (dy, self.dy, 1e6), (w, self.w, 0.0)):
-            np.take(src, order, out=dst[: self.n])
-            dst[self.n:] = fill  # padding: far away, weight 0
+        self._key = key[order]  # sorted shell indices (uint16): a shell's inner edge is key * shell
+        del key
         self.centre_arcsec = (cx, cy)
         self.radius_arcsec = float(radius_arcsec)
         self.tail_fraction = float(tail_fraction)
         self._device: dict = {}
+        self._host64 = None
+        host = []
+        for src, fill in ((dx, 1e6), (dy, 1e6), (w, 0.0)):  # padding: far away, weight 0
+            a = np.full(self.size, fill)
+            np.take(src, order, out=a[: self.n])
+            host.append(a)
+        # float32 chunks on the device now (device_put, not jnp.asarray: the latter compiles a staging function)
+        self._device["float32"] = self._chunks(host, np.float32)
+        if keep_float64:
+            self._host64 = host
+
+    def _chunks(self, host, dt):
+        return [tuple(jax.device_put(np.ascontiguousarray(a[c * _CHUNK:(c + 1) * _CHUNK], dtype=dt)) for a in host)
+                for c in range(self.n_chunks)]
 
     @classmethod
-    def from_grid(cls, g: "SourcePlaneGrid") -> "RayTable":
+    def from_grid(cls, g: "SourcePlaneGrid", keep_float64: bool = True) -> "RayTable":
         """The table of every ray of ``g`` with its quadrature weight."""
-        return cls(*g.ray_arrays(), g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction)
+        return cls(*g.ray_arrays(), g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction, keep_float64)
 
-    def _arrays(self, size: int, precision: str):
-        key = (size, precision)
-        hit = self._device.get(key)
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the table (device chunks, host float64 copy, shell keys)."""
+        dev = sum(a.nbytes for chunks in self._device.values() for c in chunks for a in c)
+        return int(dev + self._key.nbytes + (0 if self._host64 is None else sum(a.nbytes for a in self._host64)))
+
+    def _arrays(self, precision: str):
+        hit = self._device.get(precision)
         if hit is None:
-            dt = np.float32 if precision == "float32" else np.float64
-            # device_put, not jnp.asarray: the latter compiles a staging function per new shape
-            hit = tuple(jax.device_put(np.ascontiguousarray(a[:size], dtype=dt)) for a in (self.dx, self.dy, self.w))
-            self._device[key] = hit
+            if self._host64 is None:
+                raise InputError("this RayTable was made with keep_float64=False: precision='float64' needs the "
+                                 "float64 rays (build it with keep_float64=True)")
+            hit = self._device[precision] = self._chunks(self._host64, np.float64)
         return hit
 
     def rays_within_tail(self, r_d_arcsec) -> np.ndarray:
@@ -99,78 +122,115 @@ class RayTable:
         k = np.minimum(np.floor(r), 65536.0).astype(np.int64)
         return np.minimum(np.searchsorted(self._key, k, side="right"), self.n)
 
+    def rays_summed(self, r_d_arcsec) -> np.ndarray:
+        """Rays each draw sums: its prefix (:meth:`rays_within_tail`) rounded up to a size of :data:`_BUCKETS`,
+        at most the table (a multiple of 1024, the block of the float32 sums)."""
+        k = self.rays_within_tail(r_d_arcsec)
+        need = _BUCKETS[np.minimum(np.searchsorted(_BUCKETS, k), len(_BUCKETS) - 1)]
+        top = -(-self.n // _BLOCK) * _BLOCK  # rays past n are padding (weight 0): summing them changes nothing
+        return np.minimum(need, top)
+
     def magnifications(self, params: dict, precision: str = "float32") -> np.ndarray:
         """mu of each draw (``params``: arrays of :data:`HI_DISK` parameters, positions in the grid's frame,
         arcsec) over the rays within its tail radius."""
         if precision not in ("float32", "float64"):
             raise InputError(f"precision must be 'float32' or 'float64', got {precision!r}")
-        rd = np.asarray(params["r_d_arcsec"], float)
-        k = self.rays_within_tail(rd)
-        need = _BUCKETS[np.minimum(np.searchsorted(_BUCKETS, k), np.searchsorted(_BUCKETS, self.size))]
-        need = np.minimum(need, self.size)
+        rd = np.atleast_1d(np.asarray(params["r_d_arcsec"], float))
+        need = self.rays_summed(rd)
         cx, cy = self.centre_arcsec
         # one (n, 7) float64 array: a single host-to-device transfer per call
-        q_all = np.stack([np.broadcast_to(np.asarray(params[k], float), rd.shape) for k in _DISK_KEYS], axis=1)
+        q_all = np.stack([np.broadcast_to(np.asarray(params[k], float), rd.shape).ravel() for k in _DISK_KEYS],
+                         axis=1)
         q_all[:, 0] -= cx
         q_all[:, 1] -= cy
-        fn = _eval_rays32 if precision == "float32" else _eval_rays64
-        out = np.empty(rd.size)
-        for size in np.unique(need):
-            sel = np.nonzero(need == size)[0]
-            bx, by, w = self._arrays(int(size), precision)
-            for s0 in range(0, sel.size, _EVAL_BATCH):  # batches of 64 (the last one 1, 2, 4, ... 32, padded)
+        fn = _eval_chunk32 if precision == "float32" else _eval_chunk64
+        chunks = self._arrays(precision)
+        acc = np.zeros(rd.size)
+        for c, (bx, by, w) in enumerate(chunks):
+            # rays of this chunk each draw sums (0 for draws whose prefix ends before it)
+            here = np.clip(need - c * _CHUNK, 0, _CHUNK)
+            sel = np.nonzero(here)[0]
+            for s0 in range(0, sel.size, _EVAL_BATCH):  # batches of 64, the last one padded with empty prefixes
                 part = sel[s0:s0 + _EVAL_BATCH]
-                b = min(_EVAL_BATCH, _pow2_at_least(part.size))
-                idx = np.concatenate([part, np.full(b - part.size, part[-1])])
-                out[part] = np.asarray(fn(bx, by, w, q_all[idx]))[: part.size]
-        return out
+                idx = np.concatenate([part, np.full(_EVAL_BATCH - part.size, part[-1])])
+                cnt = np.zeros(_EVAL_BATCH, np.int32)
+                cnt[: part.size] = here[part]
+                acc[part] += np.asarray(fn(bx, by, w, q_all[idx], cnt))[: part.size]
+        return acc
 
 
-def warm_up(max_rays: int = 1 << 21, precision: str = "float32") -> float:
-    """Compile the ray evaluator for every bucket size up to ``max_rays`` (seconds taken); once per process."""
+def warm_up(precision: str = "float32") -> float:
+    """Compile the ray evaluator (seconds taken; once per process, and read from the persistent compilation
+    cache after the first process): one kernel serves every table."""
     t0 = time.perf_counter()
-    fn = _eval_rays32 if precision == "float32" else _eval_rays64
+    fn = _eval_chunk32 if precision == "float32" else _eval_chunk64
     dt = jnp.float32 if precision == "float32" else jnp.float64
-    for b in (1, 2, 4, 8, 16, 32, 64):
-        q = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.5, 0.5]), (b, 1))
-        for size in _BUCKETS[: int(np.searchsorted(_BUCKETS, max_rays)) + 1]:
-            z = jnp.zeros(int(size), dtype=dt)
-            fn(z, z, z, q).block_until_ready()
+    q = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.5, 0.5]), (_EVAL_BATCH, 1))
+    z = jax.device_put(np.zeros(_CHUNK, dtype=dt))
+    fn(z, z, z, q, np.zeros(_EVAL_BATCH, np.int32)).block_until_ready()
     return time.perf_counter() - t0
 
 
-def _eval_rays64(bx, by, w, q):
-    """sum_i w_i Sigma(beta_i) / M for each draw of ``q`` (draws, 7) in float64: the generic profile evaluator
-    (:func:`_batched_mu`) on :data:`HI_DISK`."""
-    return _batched_mu(HI_DISK)(bx, by, w, {k: q[:, i] for i, k in enumerate(_DISK_KEYS)})
+@jax.jit
+def _eval_chunk64(bx, by, w, q, cnt):
+    """sum_i w_i Sigma(beta_i) / M over the first ``cnt`` rays of a chunk for each draw of ``q`` (draws, 7) in
+    float64: the reference, the density of :data:`HI_DISK` (hi.disk) on every ray, masked past each prefix."""
+    from ..hi.disk import disk_constants, surface_density_from_constants
+
+    idx = jnp.arange(bx.shape[0])
+
+    def one(a):
+        p, n = a
+        c = disk_constants(*(p[i] for i in range(7)))
+        val = jnp.where(idx < n, w * surface_density_from_constants(bx, by, c), 0.0)
+        return jnp.sum(val) / p[4]
+
+    return jax.lax.map(one, (q, cnt))
 
 
 @jax.jit
-def _eval_rays32(bx, by, w, q):
-    """sum_i w_i Sigma(beta_i) / M per draw as :func:`_eval_rays64`, on float32 rays: the disk shape in float32 (the amplitude, a constant, is
-    applied in float64), blocks of :data:`_BLOCK` rays summed in float32, the block sums in float64.
+def _eval_chunk32(bx, by, w, q, cnt):
+    """sum_i w_i Sigma(beta_i) / M per draw as :func:`_eval_chunk64` over the first ``cnt`` rays of a chunk, on
+    float32 rays: the disk shape in float32 (the amplitude, a constant, is applied in float64),
+    blocks of :data:`_BLOCK` rays summed in float32, the block sums in float64.
 
     The shape is hi.disk's exp(-x) / (1 + R_c exp(-1.6 x)) = e^5 / (1 + R_c e^8) with e = exp(-x/5)
-    (Obreschkow et al. 2009, ApJ 698, 1467; hi.disk.sigma_hi_msun_per_kpc2); the factors 1/5, 1/r_d and 1/q are folded into the rotation
-    so that e = exp(-|A (beta - beta_0)|). Blocks are summed by a dot product with ones (vectorised).
+    (Obreschkow et al. 2009, ApJ 698, 1467; hi.disk.sigma_hi_msun_per_kpc2); the factors 1/5, 1/r_d and 1/q are
+    folded into the rotation so that e = exp(-|A (beta - beta_0)|). Blocks are summed by a dot product with ones
+    (vectorised). Each draw loops over steps of :data:`_STEP_BLOCKS` blocks up to its own count (data, not shape);
+    the blocks of its last step past the count are multiplied by 0.
     """
     from ..hi.disk import disk_constants
 
     f = jnp.float32
+    step = _STEP_BLOCKS * _BLOCK
+    ones = jnp.ones(_BLOCK, dtype=f)
+    blk = jnp.arange(_STEP_BLOCKS)
 
-    def one(p):
+    def one(a):
+        p, n = a
         c = disk_constants(*(p[i] for i in range(7)))
         k = 0.2 * c.inv_rd
         a11, a12 = f(k * c.sin_pa), f(k * c.cos_pa)
         a21, a22 = f(k * c.inv_q * c.cos_pa), f(-k * c.inv_q * c.sin_pa)
-        dx = bx - f(c.x0)
-        dy = by - f(c.y0)
-        u = dx * a11 + dy * a12
-        v = dx * a21 + dy * a22
-        e = jnp.exp(-jnp.sqrt(u * u + v * v))
-        e4 = (e * e) * (e * e)
-        val = (w * (e4 * e) / (1.0 + f(c.r_c) * (e4 * e4))).reshape(-1, _BLOCK)
-        part = jnp.dot(val, jnp.ones(_BLOCK, dtype=f), preferred_element_type=f)
-        return jnp.sum(part.astype(jnp.float64)) * c.amp / p[4]
+        x0, y0, rc = f(c.x0), f(c.y0), f(c.r_c)
+        nb = n // _BLOCK  # counts are multiples of the block
 
-    return jax.lax.map(one, q)
+        def body(s, tot):
+            o = s * step
+            dx = jax.lax.dynamic_slice(bx, (o,), (step,)) - x0
+            dy = jax.lax.dynamic_slice(by, (o,), (step,)) - y0
+            ww = jax.lax.dynamic_slice(w, (o,), (step,))
+            u = dx * a11 + dy * a12
+            v = dx * a21 + dy * a22
+            e = jnp.exp(-jnp.sqrt(u * u + v * v))
+            e4 = (e * e) * (e * e)
+            val = (ww * (e4 * e) / (1.0 + rc * (e4 * e4))).reshape(_STEP_BLOCKS, _BLOCK)
+            part = jnp.dot(val, ones, preferred_element_type=f)
+            part = jnp.where(s * _STEP_BLOCKS + blk < nb, part, f(0.0))
+            return tot + jnp.sum(part.astype(jnp.float64))
+
+        tot = jax.lax.fori_loop(0, (nb + _STEP_BLOCKS - 1) // _STEP_BLOCKS, body, jnp.float64(0.0))
+        return tot * c.amp / p[4]
+
+    return jax.lax.map(one, (q, cnt))

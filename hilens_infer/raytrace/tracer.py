@@ -25,14 +25,46 @@ _JITS: "OrderedDict[tuple, tuple]" = OrderedDict()
 _JIT_LIMIT = 16
 
 
+def _array_leaves(lens):
+    """(device leaves, treedef) of a lens that is a pytree of arrays only (deflection maps, parametric lenses),
+    else None: such a lens is passed to its compiled tracer as arguments, not baked in as constants."""
+    try:
+        leaves, treedef = jax.tree_util.tree_flatten(lens)
+    except Exception:  # noqa: BLE001 -- not a pytree: trace it as a closure
+        return None
+    if not leaves or len(leaves) == 1 and leaves[0] is lens:
+        return None
+    if not all(isinstance(v, (np.ndarray, jax.Array)) for v in leaves):
+        return None
+    return [jax.device_put(v) for v in leaves], treedef
+
+
 def _jitted(lens, z_source=None, cosmology=None):
-    """A jitted alpha(theta) of ``lens`` (``z_source`` None) or beta(theta) at ``z_source``, cached per lens."""
+    """A jitted alpha(theta) of ``lens`` (``z_source`` None) or beta(theta) at ``z_source``, cached per lens:
+    a function of (x, y) arrays.
+
+    A lens that is a pytree of arrays (:class:`~hilens_infer.lens.deflection_map.DeflectionMapLens`) goes in as
+    arguments (its arrays put on the device once): a closure would bake a 1500^2 map into the executable as
+    constants, which took ~4 s to compile per chunk shape and ~0.8 s to read back from the persistent cache;
+    as arguments the kernel compiles in ~0.1 s and is shared by every map of the same shape."""
     key = (id(lens), None if z_source is None else float(z_source), id(cosmology))
     hit = _JITS.get(key)
     if hit is not None and hit[0] is lens and hit[1] is cosmology:
         _JITS.move_to_end(key)
         return hit[2]
-    if z_source is None:
+    tree = _array_leaves(lens)
+    if tree is not None:
+        leaves, treedef = tree
+
+        def call(lv, x, y):
+            m = jax.tree_util.tree_unflatten(treedef, lv)
+            return m.deflection_arcsec(x, y) if z_source is None else m.source_positions(x, y, z_source, cosmology)
+
+        inner = jax.jit(call)
+
+        def fn(x, y):
+            return inner(leaves, x, y)
+    elif z_source is None:
         fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
     else:
         fn = jax.jit(lambda x, y: lens.source_positions(x, y, z_source, cosmology))
@@ -48,13 +80,26 @@ def _shooter(lens, z_source: float, cosmology: Cosmology | None):
     return _Tracer(lens, z_source, cosmology).points
 
 
+#: the chunk shapes of a traced call (rays): a small and a middle one for short calls (search lattices,
+#: image finding), then :data:`_TRACE_CHUNK`: three compiled shapes per lens
+_SMALL_CHUNKS = (2048, 16384)
+
+
+def _chunk_for(n: int) -> int:
+    """Chunk length of a call tracing ``n`` rays (:data:`_SMALL_CHUNKS`, else :data:`_TRACE_CHUNK`)."""
+    for c in _SMALL_CHUNKS:
+        if n <= c:
+            return c
+    return _TRACE_CHUNK
+
+
 def _chunked(fn, x, y):
     x = np.asarray(x, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
     n = x.size
     ox = np.empty(n)
     oy = np.empty(n)
-    chunk = _TRACE_CHUNK if n > _TRACE_CHUNK // 4 else max(1024, 1 << int(np.ceil(np.log2(max(n, 1)))))
+    chunk = _chunk_for(n)
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         cx = np.zeros(chunk)
@@ -74,11 +119,8 @@ def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) ->
     tr = _Tracer(lens, z_source, cosmology)
     c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
     x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
-    small = 1024
-    while small <= _TRACE_CHUNK // 4:  # the shapes of _chunked: powers of two up to a quarter chunk, then a chunk
-        _chunked(tr._fn, np.full(small, x0), np.full(small, y0))
-        small *= 2
-    _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0))
+    for c in _SMALL_CHUNKS + (_TRACE_CHUNK,):  # the shapes of _chunked
+        _chunked(tr._fn, np.full(c, x0), np.full(c, y0))
     return time.perf_counter() - t0
 
 

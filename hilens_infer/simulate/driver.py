@@ -20,11 +20,12 @@ from .lenses import load_lens_cached, resolve_realisations
 
 
 def simulate(source, lens_spec, config: SimulationConfig | None = None, z_lens: float | None = None,
-             lens=None) -> xr.Dataset:
+             lens=None, timings: dict | None = None) -> xr.Dataset:
     """A whole ensemble in memory (all chunks concatenated): ``source`` (Source or SOURCE spec) behind ``lens_spec``.
 
     ``lens`` may be given directly (a LensModel; then realisations are not available). Same numbers
-    as :func:`simulate_to_dir` writes.
+    as :func:`simulate_to_dir` writes. ``timings``: a dict the grid and evaluation seconds and compile counts are
+    added to (:func:`~hilens_infer.simulate.magnify_draws`).
     """
     cfg = config or SimulationConfig()
     src = load_source(source)
@@ -43,7 +44,7 @@ def simulate(source, lens_spec, config: SimulationConfig | None = None, z_lens: 
         lm = lens if lens is not None else load_lens_cached(lens_spec, z_lens, spec.realisation)
         ck = (id(lm),) if lens is not None else (spec_str, z_lens, spec.realisation)
         parts.append(simulate_chunk(src, lm, cfg, spec, lens_spec=spec_str, n_chunks=len(plan), chash=chash,
-                                    cache_key=ck))
+                                    cache_key=ck, timings=timings))
     return _concat(parts)
 
 

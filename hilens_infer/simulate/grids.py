@@ -37,6 +37,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..hi.disk import Q_MIN
+from ..jaxcache import compile_stats
 from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
 from ..raytrace.tracer import _shooter
 from ..sources import Source
@@ -61,16 +62,28 @@ def _solve_rd_jit():
 
 
 @functools.lru_cache(maxsize=4096)
-def _rd_range_kpc(lo: float, hi: float, nuisance: NuisancePriors) -> tuple[float, float]:
-    """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c within +-6 sigma (dense 17 x 17 sample)."""
+def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tuple[float, float]:
+    """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c in [ln_rc_lo, ln_rc_hi] (dense 17 x 17 sample;
+    one R_c when the two bounds are equal)."""
     m = np.linspace(lo, hi, 17)
-    lr = nuisance.ln_rc_mean + nuisance.ln_rc_sd * np.linspace(-_RC_NSIGMA, _RC_NSIGMA, 17)
+    lr = np.linspace(ln_rc_lo, ln_rc_hi, 17 if ln_rc_hi > ln_rc_lo else 1)
     M, L = np.meshgrid(m, lr)
     rd = np.asarray(_solve_rd_jit()(jnp.asarray(M.ravel()), jnp.asarray(np.exp(L.ravel()))))
     rd = rd[np.isfinite(rd)]
     if rd.size == 0:
         raise InputError(f"no Obreschkow disk solution for log M_HI in [{lo}, {hi}]")
     return float(rd.min()), float(rd.max())
+
+
+def _ln_rc_bounds(nuisance: NuisancePriors, rc_range=None) -> tuple[float, float]:
+    """ln R_c bounds the level grids are sized for: ``rc_range`` (R_c lo, hi; equal bounds fix R_c exactly), else
+    the prior's mean +- 6 sigma."""
+    if rc_range is None:
+        return (nuisance.ln_rc_mean - _RC_NSIGMA * nuisance.ln_rc_sd, nuisance.ln_rc_mean + _RC_NSIGMA * nuisance.ln_rc_sd)
+    lo, hi = (float(v) for v in rc_range)
+    if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
+        raise InputError(f"rc_range must be (lo, hi) with 0 < lo <= hi, got {rc_range!r}")
+    return math.log(lo), math.log(hi)
 
 
 _ALPHA_CACHE: "OrderedDict[tuple, float]" = OrderedDict()
@@ -134,9 +147,12 @@ class _GridSummary:
     settings: GridSettings
 
 
-def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
+def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=None):
     """(grid summary, ray table) of the images of the circle (centre, ``radius``) [arcsec] traced with the
-    settings ``st`` (pixel already chosen; search box sized here), cached when ``cache_key`` is given."""
+    settings ``st`` (pixel already chosen; search box sized here), cached when ``cache_key`` is given (in
+    ``grid_cache``, a dict the caller owns, else the per-process LRU ``_GRID_CACHE``). The table keeps float32
+    rays only (the grid's float64 arrays are dropped: 36 bytes per ray)."""
+    cache = _GRID_CACHE if grid_cache is None else grid_cache
     ts, cs = time.perf_counter(), time.process_time()
     st = _search_settings(st, centre, radius, lens, z, cosmo)
     if timings is not None:  # sizing the search box (deflection sampled once per lens, z, box) counts as grid time
@@ -146,11 +162,12 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
     if cache_key is not None:
         key = (cache_key, float(z), round(float(centre[0]), 9), round(float(centre[1]), 9), round(radius, 9), st,
                cosmo.name)
-        hit = _GRID_CACHE.get(key)
+        hit = cache.get(key)
         if hit is not None:
-            _GRID_CACHE.move_to_end(key)
+            if cache is _GRID_CACHE:
+                _GRID_CACHE.move_to_end(key)
             return hit
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0, c0, k0 = time.perf_counter(), time.process_time(), compile_stats()["compile_s"]
     try:
         g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
     except InputError as exc:
@@ -158,14 +175,17 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings):
             raise
         st = dataclasses.replace(st, search_half_size_arcsec=2 * st.search_half_size_arcsec)
         g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
-    hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings), RayTable.from_grid(g))
+    hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings),
+           RayTable.from_grid(g, keep_float64=False))
+    del g
     if timings is not None:
+        timings["grid_compile_s"] = timings.get("grid_compile_s", 0.0) + compile_stats()["compile_s"] - k0
         timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
         timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
         timings["n_grids"] = timings.get("n_grids", 0) + 1
     if key is not None:
-        _GRID_CACHE[key] = hit
-        while len(_GRID_CACHE) > _GRID_CACHE_SIZE:
+        cache[key] = hit
+        while cache is _GRID_CACHE and len(_GRID_CACHE) > _GRID_CACHE_SIZE:
             _GRID_CACHE.popitem(last=False)
     return hit
 
@@ -187,18 +207,22 @@ def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
 def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
                   cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None,
                   cache_key=None, timings: dict | None = None, log_mhi_range=None,
-                  q_min: float | None = None) -> dict:
+                  q_min: float | None = None, rc_range=None, grid_cache: dict | None = None) -> dict:
     """mu_HI and r_d for many draws of one source (centre: source-plane x, y arcsec in the lens frame).
 
     ``draws``: arrays ``log_mhi``, ``r_c``, ``inc_deg``, ``pa_deg``. Each draw is traced at the coarsest
     pixel level that resolves it (``GridSettings.pixel_levels``, the rules of ``for_disk``), on one
     grid per level. A level's grid is sized for the largest disk the prior can put on it: the r_d range
     of ``log_mhi_range`` (the prior's support; default the draws' range) with R_c within +-6 sigma, and
-    axis ratios down to ``q_min`` (default hi.disk.Q_MIN, i.e. any inclination); so which grids exist
+    axis ratios down to ``q_min`` (default hi.disk.Q_MIN, i.e. any inclination); ``rc_range`` (R_c lo, hi;
+    equal values fix R_c exactly) replaces the +-6 sigma range of R_c; so which grids exist
     depends on the configuration, never on the draws, and results do not depend on chunking history or
     caches. Each draw sums only the rays within its own tail radius
     (:class:`~hilens_infer.raytrace.RayTable`); draws larger than their level's grid allows (R_c beyond
-    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. Returns ``{"mu", "r_d_kpc",
+    6 sigma, or q < ``q_min``) are traced on an extra grid made for them. ``grid_cache``: a dict of the
+    caller's holding the level grids (:class:`~hilens_infer.simulate.Magnifier`), instead of the per-process
+    LRU. ``timings`` (a dict, added to): ``grid_s``, ``grid_compile_s`` (compilation inside grid building),
+    ``mu_s``, ``n_grids``, ``n_draws``, ``compile_s`` and ``n_compiles`` (whole call). Returns ``{"mu", "r_d_kpc",
     "grids"}`` (``grids``: one dict per grid used: level, pixel, radius, rays, draws). Raises if any
     magnification is not finite and > 0.
     """
@@ -217,12 +241,13 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     n = rd.size
     lm = np.asarray(draws["log_mhi"], float)
     lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
-    rd_hi = _rd_range_kpc(float(lo), float(hi), nz)[1] / kpa
+    rd_hi = _rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nz, rc_range))[1] / kpa
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
     level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
     mu = np.full(n, np.nan)
     info = []
     t0, c0 = time.perf_counter(), time.process_time()
+    k_before = compile_stats()
     g_before = (timings or {}).get("grid_s", 0.0)
     gc_before = (timings or {}).get("grid_cpu_s", 0.0)
     for k in np.unique(level):
@@ -237,7 +262,8 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
             if ss.size == 0:
                 continue
             radius = hi_disk_radius_arcsec(r_max, st.tail_fraction)
-            g, table = _grid(lens, z, centre, radius, st_k, cosmo, cache_key if what == "level" else None, timings)
+            g, table = _grid(lens, z, centre, radius, st_k, cosmo, cache_key if what == "level" else None, timings,
+                             grid_cache)
             mu[ss] = table.magnifications({key: v[ss] for key, v in p.items()})
             info.append({"level": int(k), "kind": what, "rd_max_arcsec": float(r_max), "pixel_arcsec": g.pixel_arcsec,
                          "radius_arcsec": g.radius_arcsec, "n_pixels": g.n_pixels, "n_rays": g.n_rays,
@@ -249,6 +275,9 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
         timings["mu_cpu_s"] = timings.get("mu_cpu_s", 0.0) + time.process_time() - c0 - (
             timings.get("grid_cpu_s", 0.0) - gc_before)
         timings["n_draws"] = timings.get("n_draws", 0) + n
+        k_after = compile_stats()
+        timings["compile_s"] = timings.get("compile_s", 0.0) + k_after["compile_s"] - k_before["compile_s"]
+        timings["n_compiles"] = timings.get("n_compiles", 0) + k_after["compiles"] - k_before["compiles"]
     if not (np.all(np.isfinite(mu)) and np.all(mu > 0)):
         bad = int(np.argmax(~(np.isfinite(mu) & (mu > 0))))
         raise InputError(f"ray tracing gave mu = {mu[bad]!r} for draw {bad}: the disk left the traced region or "
