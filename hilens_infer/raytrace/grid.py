@@ -306,7 +306,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     else:
         raise InputError(f"image region did not converge after {st.max_grow} rings (last ring added {added} of "
                          f"{total_in} rays); increase search_half_size_arcsec or coarse_pixel_arcsec")
-    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) for k in range(5))
+    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) if len(parts) > 1 else parts[0][k] for k in range(5))
+    del parts  # the per-ring arrays: a second copy of every traced ray otherwise
     if sel[0, :].any() or sel[-1, :].any() or sel[:, 0].any() or sel[:, -1].any():
         # rays in the outer coarse ring are allowed only if none lands in the circle
         edge = np.isin(I, [Imin, Imax - 1]) | np.isin(J, [Jmin, Jmax - 1])
@@ -324,7 +325,9 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     keep = inside.any(axis=2)                                              # (n_cells, m m)
     crit = None
     if st.refine and st.refine_factor > 1 and keep.any():
-        crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).reshape(-1, m, m), (ry.mean(2) - ys).reshape(-1, m, m))
+        # float32 as the function works in (the same values: one rounding of the same float64 offsets)
+        crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).astype(np.float32).reshape(-1, m, m),
+                                        (ry.mean(2) - ys).astype(np.float32).reshape(-1, m, m))
         crit = crit.reshape(keep.shape)[keep]
     fi, fj = (f.reshape(keep.shape) for f in pixel_indices(I, J))
     ij = np.stack([fi[keep], fj[keep]], axis=1)
@@ -366,53 +369,66 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
     The traced pixels come in coarse cells: ``bx``, ``by`` (n_cells, m, m) hold one representative source
     position per pixel of cell (I, J) (pixel (a, b) is fine pixel (I m + a, J m + b)). Neighbours across a
     cell edge are looked up in the adjacent cells; pixels at the rim of the traced region (where no flux
-    lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans.
+    lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans. Cells are taken in
+    batches of ~2^20 pixels (every cell's result depends only on its own and its neighbours' positions), so
+    the float32 temporaries stay a few MB whatever the grid's size.
     """
     n, m, _ = bx.shape
     I0, J0 = int(I.min()) - 1, int(J.min()) - 1
     look = np.full((int(I.max()) - I0 + 2, int(J.max()) - J0 + 2), -1)
     look[I - I0, J - J0] = np.arange(n)
+    batch = max(1, (1 << 20) // (m + 1) ** 2)
 
-    def nb(di, dj):
-        k = look[I - I0 + di, J - J0 + dj]
+    def nb(rows, di, dj):
+        k = look[I[rows] - I0 + di, J[rows] - J0 + dj]
         return np.nonzero(k >= 0)[0], k[k >= 0]
 
-    def pad_after(A):  # (n, m + 1, m + 1): row m from cell I + 1, column m from cell J + 1
-        P = np.full((n, m + 1, m + 1), np.nan, dtype=np.float32)
-        P[:, :m, :m] = A
-        r, k = nb(1, 0)
+    def pad_after(A, rows):  # (nb, m + 1, m + 1): row m from cell I + 1, column m from cell J + 1
+        P = np.full((rows.size, m + 1, m + 1), np.nan, dtype=np.float32)
+        P[:, :m, :m] = A[rows]
+        r, k = nb(rows, 1, 0)
         P[r, m, :m] = A[k, 0, :]
-        r, k = nb(0, 1)
+        r, k = nb(rows, 0, 1)
         P[r, :m, m] = A[k, :, 0]
-        r, k = nb(1, 1)
+        r, k = nb(rows, 1, 1)
         P[r, m, m] = A[k, 0, 0]
         return P
 
     # float32 (positions are offsets from the source centre): only orientation signs are needed, and a sign
     # can flip by rounding only where |det A| is ~1e-6 of a pixel's area, on the curve itself (flagged anyway)
-    X, Y = pad_after(bx), pad_after(by)
-    # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
-    # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
-    # xa(a, b+1) yb(a+1, b) - xb(a+1, b) ya(a, b+1)
-    xa, ya = X[:, 1:, :] - X[:, :-1, :], Y[:, 1:, :] - Y[:, :-1, :]     # (n, m, m + 1)
-    xb, yb = X[:, :, 1:] - X[:, :, :-1], Y[:, :, 1:] - Y[:, :, :-1]     # (n, m + 1, m)
-    with np.errstate(invalid="ignore"):
-        t1 = xa[:, :, :m] * yb[:, :m, :] - xb[:, :m, :] * ya[:, :, :m]
-        t2 = xa[:, :, 1:] * yb[:, 1:, :] - xb[:, 1:, :] * ya[:, :, 1:]
+    pos = np.empty((n, m, m), dtype=bool)
+    neg = np.empty((n, m, m), dtype=bool)
+    for b0 in range(0, n, batch):
+        rows = np.arange(b0, min(n, b0 + batch))
+        X, Y = pad_after(bx, rows), pad_after(by, rows)
+        # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
+        # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
+        # xa(a, b+1) yb(a+1, b) - xb(a+1, b) ya(a, b+1)
+        xa, ya = X[:, 1:, :] - X[:, :-1, :], Y[:, 1:, :] - Y[:, :-1, :]     # (nb, m, m + 1)
+        xb, yb = X[:, :, 1:] - X[:, :, :-1], Y[:, :, 1:] - Y[:, :, :-1]     # (nb, m + 1, m)
+        with np.errstate(invalid="ignore"):
+            t1 = xa[:, :, :m] * yb[:, :m, :] - xb[:, :m, :] * ya[:, :, :m]
+            t2 = xa[:, :, 1:] * yb[:, 1:, :] - xb[:, 1:, :] * ya[:, :, 1:]
+        pos[rows] = (t1 > 0) | (t2 > 0)
+        neg[rows] = (t1 < 0) | (t2 < 0)
 
-    def pad_before(S):  # (n, m + 1, m + 1): row 0 from cell I - 1, column 0 from cell J - 1
-        Q = np.zeros((n, m + 1, m + 1), dtype=bool)
-        Q[:, 1:, 1:] = S
-        r, k = nb(-1, 0)
+    def pad_before(S, rows):  # (nb, m + 1, m + 1): row 0 from cell I - 1, column 0 from cell J - 1
+        Q = np.zeros((rows.size, m + 1, m + 1), dtype=bool)
+        Q[:, 1:, 1:] = S[rows]
+        r, k = nb(rows, -1, 0)
         Q[r, 0, 1:] = S[k, m - 1, :]
-        r, k = nb(0, -1)
+        r, k = nb(rows, 0, -1)
         Q[r, 1:, 0] = S[k, :, m - 1]
-        r, k = nb(-1, -1)
+        r, k = nb(rows, -1, -1)
         Q[r, 0, 0] = S[k, m - 1, m - 1]
         return Q
 
-    out = []
-    for S in ((t1 > 0) | (t2 > 0), (t1 < 0) | (t2 < 0)):
-        Q = pad_before(S)  # every square touches its 4 corner pixels
-        out.append(Q[:, :-1, :-1] | Q[:, 1:, :-1] | Q[:, :-1, 1:] | Q[:, 1:, 1:])
-    return out[0] & out[1]
+    out = np.empty((n, m, m), dtype=bool)
+    for b0 in range(0, n, batch):
+        rows = np.arange(b0, min(n, b0 + batch))
+        flags = []
+        for S in (pos, neg):
+            Q = pad_before(S, rows)  # every square touches its 4 corner pixels
+            flags.append(Q[:, :-1, :-1] | Q[:, 1:, :-1] | Q[:, :-1, 1:] | Q[:, 1:, 1:])
+        out[rows] = flags[0] & flags[1]
+    return out

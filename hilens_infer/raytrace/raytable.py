@@ -60,17 +60,21 @@ class RayTable:
     def __init__(self, bx, by, w, centre_arcsec, radius_arcsec: float, tail_fraction: float,
                  keep_float64: bool = True):
         cx, cy = (float(v) for v in centre_arcsec)
-        dx, dy, w = np.asarray(bx, float) - cx, np.asarray(by, float) - cy, np.asarray(w, float)
-        d = np.hypot(dx, dy)
+        bx, by, w = (np.asarray(a, float).ravel() for a in (bx, by, w))
+        self.n = n = int(bx.size)
         # sorted by distance quantised to 2^16 shells (a linear-time radix sort, ~5x faster than sorting
         # floats); a prefix cut at distance D keeps every ray of every shell starting within D, so every
-        # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535)
-        shell = float(d.max()) / 65535.0 if d.size and d.max() > 0 else 1.0
-        key = np.minimum(d / shell, 65535).astype(np.uint16)
-        del d
+        # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535). Distances, keys and the
+        # sorted float32 offsets are formed in slices of _CHUNK rays: no full-length float64 temporaries.
+        sl = [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]
+        dist = lambda s: np.hypot(bx[s] - cx, by[s] - cy)  # noqa: E731
+        dmax = max((float(dist(s).max()) for s in sl), default=0.0)
+        shell = dmax / 65535.0 if dmax > 0 else 1.0
+        key = np.empty(n, np.uint16)
+        for s in sl:
+            key[s] = np.minimum(dist(s) / shell, 65535)
         order = np.argsort(key, kind="stable")
-        self.n = int(key.size)
-        self.n_chunks = max(1, -(-self.n // _CHUNK))
+        self.n_chunks = max(1, -(-n // _CHUNK))
         self.size = self.n_chunks * _CHUNK
         self._shell = shell
         self._key = key[order]  # sorted shell indices (uint16): a shell's inner edge is key * shell
@@ -80,15 +84,30 @@ class RayTable:
         self.tail_fraction = float(tail_fraction)
         self._device: dict = {}
         self._host64 = None
-        host = []
-        for src, fill in ((dx, 1e6), (dy, 1e6), (w, 0.0)):  # padding: far away, weight 0
-            a = np.full(self.size, fill)
-            np.take(src, order, out=a[: self.n])
-            host.append(a)
-        # float32 chunks on the device now (device_put, not jnp.asarray: the latter compiles a staging function)
-        self._device["float32"] = self._chunks(host, np.float32)
+        sources = ((bx, cx, 1e6), (by, cy, 1e6), (w, 0.0, 0.0))  # padding: far away, weight 0
         if keep_float64:
+            host = []
+            for src, c0, fill in sources:
+                a = np.full(self.size, fill)
+                np.take(src, order, out=a[:n])
+                if c0:
+                    a[:n] -= c0
+                host.append(a)
             self._host64 = host
+            self._device["float32"] = self._chunks(host, np.float32)
+        else:
+            # float32 chunks straight from the unsorted rays (device_put, not jnp.asarray: the latter compiles a
+            # staging function per shape); the same numbers as the float64 route: float32(x - c)
+            chunks = []
+            for c in range(self.n_chunks):
+                idx = order[c * _CHUNK:(c + 1) * _CHUNK]
+                part = []
+                for src, c0, fill in sources:
+                    a = np.full(_CHUNK, fill, dtype=np.float32)
+                    a[: idx.size] = src[idx] - c0
+                    part.append(jax.device_put(a))
+                chunks.append(tuple(part))
+            self._device["float32"] = chunks
 
     def _chunks(self, host, dt):
         return [tuple(jax.device_put(np.ascontiguousarray(a[c * _CHUNK:(c + 1) * _CHUNK], dtype=dt)) for a in host)

@@ -148,8 +148,12 @@ class _Tracer:
         else:
             x = np.asarray(x, dtype=float).ravel()
             y = np.asarray(y, dtype=float).ravel()
-            ax, ay = _chunked(self._fn, x, y)
-            bx, by = x - self.eff * ax, y - self.eff * ay
+            bx, by = _chunked(self._fn, x, y)
+            # beta = theta - eff alpha in place (the same numbers: negation is exact and addition commutes)
+            bx *= -self.eff
+            bx += x
+            by *= -self.eff
+            by += y
         return _finite(bx, by) if finite else (bx, by)
 
 
