@@ -36,7 +36,7 @@ from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
 from ..validate import in_range
 from .profiles import HI_DISK, SourceProfile, _batched_mu
-from .raytable import RayTable
+from .raytable import RayTable, sum_rays64
 from .settings import GridSettings
 from .tracer import _Tracer, _coarse_footprints
 
@@ -123,7 +123,14 @@ class SourcePlaneGrid:
         return t
 
     def magnification(self, profile: SourceProfile, params) -> jax.Array:
-        """Total magnification mu = lensed integral / source integral (METHOD.md) for one source."""
+        """Total magnification mu = lensed integral / source integral (METHOD.md) for one source.
+
+        An :data:`HI_DISK` with concrete scalar parameters is summed by the fixed-shape float64 chunk kernel
+        (:func:`~hilens_infer.raytrace.raytable.sum_rays64`: compiled once, whatever the grid's size; the same
+        sum to float64 rounding, ~1e-16); other profiles and traced parameters (jit, grad) by jnp."""
+        if profile is HI_DISK and all(np.ndim(v) == 0 and not isinstance(v, jax.core.Tracer)
+                                      for v in params.values()):
+            return sum_rays64(*self.ray_arrays(), params)
         x, y, w = self.ray_table()
         return jnp.sum(w * profile.density(x, y, params)) / profile.total(params)
 

@@ -25,14 +25,13 @@ def hi_disk_radius_arcsec(r_d_arcsec: float, tail_fraction: float = 1e-4) -> flo
     return float(x * r_d_arcsec)
 
 
-def _bucket(n: int) -> int:
-    """Padded length of ``n`` draws: a power of two, at least 256 (a few compiled shapes serve every count)."""
-    return max(256, 1 << max(0, int(np.ceil(np.log2(max(n, 1))))))
+#: draws per call of the disk-parameter kernel: every draw count is padded to whole blocks (one compiled shape)
+_PARAM_BLOCK = 1024
 
 
 @jax.jit
 def _disk_params_kernel(log_mhi, r_c, inc_deg, pa_deg, off):
-    """r_d [kpc], mass [Msun], inclination and PA [rad] of padded 1-D draw arrays (one compiled kernel per bucket)."""
+    """r_d [kpc], mass [Msun], inclination and PA [rad] of one block of draws (1-D arrays of _PARAM_BLOCK)."""
     from ..hi.disk import solve_rd_kpc
 
     return (solve_rd_kpc(log_mhi, r_c, off), 10.0**log_mhi, jnp.deg2rad(inc_deg), jnp.deg2rad(pa_deg))
@@ -45,23 +44,28 @@ def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source
     log_mhi: log10 M_HI/Msun; r_c: H2/HI pressure ratio R_c; inc_deg: inclination (0 face on);
     pa_deg: position angle of the projected major axis, deg East of North; x0, y0: source-plane
     centre (arcsec, lens frame). The mass unit of the result is Msun (so densities are Msun/arcsec^2).
-    Returns NumPy float64 arrays of the arguments' broadcast shape. The draws are padded to a power of two
-    (>= 256) and go through one jitted kernel, so new draw counts do not compile again.
+    Returns NumPy float64 arrays of the arguments' broadcast shape. The draws go through one jitted kernel in
+    padded blocks of 1024, so new draw counts do not compile again.
     """
     cosmo = cosmology or default_cosmology()
     shape = np.broadcast_shapes(*(np.shape(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)))
     n = int(np.prod(shape, dtype=np.int64))
-    m = _bucket(n)
+    m = max(1, -(-n // _PARAM_BLOCK)) * _PARAM_BLOCK
 
     def pad(v):
         a = np.broadcast_to(np.asarray(v, dtype=np.float64), shape).ravel()
         out = np.empty(m)
         out[:n] = a
-        out[n:] = a[-1] if n else 0.0  # copies of a real draw: no NaN from the padding
+        out[n:] = a[-1] if n else 1.0  # copies of a real draw: no NaN from the padding
         return out
 
-    r_d_kpc, mass, inc, pa = (np.asarray(v)[:n].reshape(shape) for v in _disk_params_kernel(
-        pad(log_mhi), pad(r_c), pad(inc_deg), pad(pa_deg), pad(log_dhi_offset)))
+    cols = [pad(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)]
+    res = [np.empty(m) for _ in range(4)]
+    for b0 in range(0, m, _PARAM_BLOCK):  # whole blocks: one compiled shape for every draw count
+        sl = slice(b0, b0 + _PARAM_BLOCK)
+        for dst, v in zip(res, _disk_params_kernel(*(c[sl] for c in cols))):
+            dst[sl] = np.asarray(v)
+    r_d_kpc, mass, inc, pa = (v[:n].reshape(shape) for v in res)
     kpc_per_arcsec = float(cosmo.kpc_per_arcsec(z_source))
 
     def b(v):

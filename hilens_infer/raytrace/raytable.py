@@ -178,9 +178,10 @@ class RayTable:
         return acc
 
 
-def warm_up(precision: str = "float32") -> float:
+def warm_up(max_rays: int | None = None, precision: str = "float32") -> float:
     """Compile the ray evaluator (seconds taken; once per process, and read from the persistent compilation
-    cache after the first process): one kernel serves every table."""
+    cache after the first process): one kernel serves every table, so ``max_rays`` (kept for old callers) is
+    not used."""
     t0 = time.perf_counter()
     fn = _eval_chunk32 if precision == "float32" else _eval_chunk64
     dt = jnp.float32 if precision == "float32" else jnp.float64
@@ -193,18 +194,47 @@ def warm_up(precision: str = "float32") -> float:
 @jax.jit
 def _eval_chunk64(bx, by, w, q, cnt):
     """sum_i w_i Sigma(beta_i) / M over the first ``cnt`` rays of a chunk for each draw of ``q`` (draws, 7) in
-    float64: the reference, the density of :data:`HI_DISK` (hi.disk) on every ray, masked past each prefix."""
+    float64: the reference, the density of :data:`~hilens_infer.raytrace.profiles.HI_DISK` (hi.disk) on every
+    ray. Each draw loops over steps of :data:`_STEP_BLOCKS` x :data:`_BLOCK` rays up to its own count (rays of
+    the last step past it masked to 0), so padded draws (count 0) cost nothing."""
     from ..hi.disk import disk_constants, surface_density_from_constants
 
-    idx = jnp.arange(bx.shape[0])
+    step = _STEP_BLOCKS * _BLOCK
+    ray = jnp.arange(step)
 
     def one(a):
         p, n = a
         c = disk_constants(*(p[i] for i in range(7)))
-        val = jnp.where(idx < n, w * surface_density_from_constants(bx, by, c), 0.0)
-        return jnp.sum(val) / p[4]
+
+        def body(s, tot):
+            o = s * step
+            xs, ys, ws = (jax.lax.dynamic_slice(v, (o,), (step,)) for v in (bx, by, w))
+            val = jnp.where(o + ray < n, ws * surface_density_from_constants(xs, ys, c), 0.0)
+            return tot + jnp.sum(val)
+
+        return jax.lax.fori_loop(0, (n + step - 1) // step, body, jnp.float64(0.0)) / p[4]
 
     return jax.lax.map(one, (q, cnt))
+
+
+def sum_rays64(x, y, w, params) -> float:
+    """mu = sum_i w_i Sigma(beta_i) / M of one HI disk (``params``: scalar :data:`HI_DISK` parameters) over every
+    ray (x, y arcsec, weights arcsec^2; any order), in float64 through the fixed-shape chunk kernel: no compile
+    per grid size (the sum of :meth:`SourcePlaneGrid.magnification`, summed chunk by chunk)."""
+    x, y, w = (np.asarray(v, float).ravel() for v in (x, y, w))
+    q = np.tile(np.array([float(np.asarray(params[k])) for k in _DISK_KEYS]), (_EVAL_BATCH, 1))
+    cnt = np.zeros(_EVAL_BATCH, np.int32)
+    tot = 0.0
+    for c0 in range(0, x.size, _CHUNK):
+        k = min(_CHUNK, x.size - c0)
+        parts = []
+        for v, fill in ((x, 1e6), (y, 1e6), (w, 0.0)):
+            a = np.full(_CHUNK, fill)
+            a[:k] = v[c0:c0 + k]
+            parts.append(jax.device_put(a))
+        cnt[0] = k
+        tot += float(np.asarray(_eval_chunk64(*parts, q, cnt))[0])
+    return tot
 
 
 @jax.jit

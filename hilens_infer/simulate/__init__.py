@@ -17,6 +17,7 @@ Submodules, lowest layer first (each imports only those before it):
 * :mod:`.lenses`: ``lens_label``, ``lens_tag``, ``load_lens_cached`` (per-process cache), ``resolve_realisations``;
 * :mod:`.draws`: ``draw_parameters``;
 * :mod:`.grids`: one grid per pixel level, the grid cache, ``magnify_draws``, ``source_q_min``;
+* :mod:`.magnifier`: ``Magnifier``, the user-facing fast path (own parameter values, grids cached in the object);
 * :mod:`.chunk`: one chunk in memory (``simulate_chunk``), ``config_hash``;
 * :mod:`.files`: chunk files on disk (``chunk_path``, atomic ``write_chunk``, ``chunk_is_valid``,
   ``find_chunks``, ``open_ensemble``);
@@ -36,6 +37,7 @@ from .driver import SimulateResult, simulate, simulate_to_dir
 from .files import chunk_is_valid, chunk_path, find_chunks, open_ensemble, write_chunk
 from .grids import magnify_draws, source_q_min
 from .lenses import lens_label, lens_tag, load_lens_cached, resolve_realisations
+from .magnifier import Magnifier
 from .priors import LN_RC_MEAN, LN_RC_SD, LOG_MHI_LIMITS, MassPrior, NuisancePriors
 from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, mu_mhi_bands, mu_versus_pa,
                       source_plane_products, summarize_simset, write_mean_image)
@@ -43,7 +45,7 @@ from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, 
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
     "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "magnify_draws",
-    "source_q_min",
+    "source_q_min", "Magnifier",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",

@@ -63,10 +63,9 @@ def _solve_rd_jit():
 
 @functools.lru_cache(maxsize=4096)
 def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tuple[float, float]:
-    """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c in [ln_rc_lo, ln_rc_hi] (dense 17 x 17 sample;
-    one R_c when the two bounds are equal)."""
+    """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c in [ln_rc_lo, ln_rc_hi] (dense 17 x 17 sample)."""
     m = np.linspace(lo, hi, 17)
-    lr = np.linspace(ln_rc_lo, ln_rc_hi, 17 if ln_rc_hi > ln_rc_lo else 1)
+    lr = np.linspace(ln_rc_lo, ln_rc_hi, 17)  # 17 equal values for a fixed R_c: one compiled shape
     M, L = np.meshgrid(m, lr)
     rd = np.asarray(_solve_rd_jit()(jnp.asarray(M.ravel()), jnp.asarray(np.exp(L.ravel()))))
     rd = rd[np.isfinite(rd)]
