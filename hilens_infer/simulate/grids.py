@@ -284,6 +284,27 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     return {"mu": mu, "r_d_kpc": rd * kpa, "grids": info}
 
 
+def prepare_level_grids(lens, z: float, centre, settings: GridSettings | None = None,
+                        cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None, *, cache_key,
+                        log_mhi_range, q_min: float | None = None, rc_range=None, grid_cache: dict | None = None,
+                        timings: dict | None = None) -> list[int]:
+    """Build now every level grid :func:`magnify_draws` can use for disks of ``log_mhi_range`` (R_c in
+    ``rc_range`` or the prior's +-6 sigma, axis ratios down to ``q_min``), as it would on demand; returns the
+    levels. Levels run from that of the largest face-on disk to that of the smallest disk at ``q_min``."""
+    st = settings or GridSettings()
+    cosmo = cosmology or default_cosmology()
+    nz = nuisance or NuisancePriors()
+    kpa = float(cosmo.kpc_per_arcsec(z))
+    rd_lo, rd_hi = (v / kpa for v in _rd_range_kpc(float(log_mhi_range[0]), float(log_mhi_range[1]),
+                                                    *_ln_rc_bounds(nz, rc_range)))
+    q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    k0, k1 = int(st.pixel_levels(rd_hi, 1.0)), int(st.pixel_levels(rd_lo, q_lo))
+    for k in range(k0, k1 + 1):
+        radius = hi_disk_radius_arcsec(_level_rd_max(k, rd_hi, q_lo, st) * (1 + 1e-9), st.tail_fraction)
+        _grid(lens, z, centre, radius, st.at_level(k), cosmo, cache_key, timings, grid_cache)
+    return list(range(k0, k1 + 1))
+
+
 def source_q_min(source: Source | None) -> float:
     """Smallest axis ratio cos i the inclination prior of ``source`` produces within 4 sigma (hi.disk.Q_MIN
     for free orientations or when the range reaches edge-on); sizes the pixel-level grids."""

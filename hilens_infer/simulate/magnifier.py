@@ -21,7 +21,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..raytrace import GridSettings
-from .grids import magnify_draws, source_q_min
+from .grids import magnify_draws, prepare_level_grids, source_q_min
 from .priors import LN_RC_MEAN, NuisancePriors
 
 
@@ -55,6 +55,7 @@ class Magnifier:
     --------
     >>> m = Magnifier("sis:theta_e=20,ra=39.97134,dec=-1.58226", z_lens=0.375, z=1.0, centre_arcsec=(0.0, 30.0))
     >>> m.mu(9.5, inc_deg=60.0, pa_deg=30.0)             # one disk (the first call builds its level's grid)
+    >>> m.prepare()                                      # or build every level's grid now
     >>> m.mu(np.linspace(8, 11, 1000), inc_deg=60.0, pa_deg=np.linspace(0, 180, 1000))  # arrays broadcast
     """
 
@@ -110,6 +111,17 @@ class Magnifier:
         """Number of level grids built so far."""
         return len(self._grids)
 
+    def prepare(self) -> "Magnifier":
+        """Build now every level grid the declared ranges can need (else each is built by the first disk that
+        needs it); returns self. After it, every call within the ranges is evaluation only."""
+        prepare_level_grids(self.lens, self.z, self.centre_arcsec, self.settings, self.cosmology, NuisancePriors(),
+                            cache_key="magnifier", log_mhi_range=self.log_mhi_range, q_min=self.q_min,
+                            rc_range=self._rc_range(), grid_cache=self._grids)
+        return self
+
+    def _rc_range(self):
+        return None if self.r_c is None else (self.r_c, self.r_c)
+
     def _defaults(self, r_c, inc_deg, pa_deg):
         src = self.source
         if r_c is None:
@@ -135,10 +147,10 @@ class Magnifier:
                             ("inc_deg", inc, (inc >= 0) & (inc <= 90)), ("pa_deg", pa, np.isfinite(pa))):
             if not np.all(ok):
                 bad = int(np.argmax(~ok))
-                raise InputError(f"{name}[{bad}] = {v[bad]!r} is out of range (log_mhi finite, r_c > 0, "
+                raise InputError(f"{name}[{bad}] = {float(v[bad]):g} is out of range (log_mhi finite, r_c > 0, "
                                  f"inc_deg in [0, 90], pa_deg finite)")
         nz = NuisancePriors()
-        rc_range = None if self.r_c is None else (self.r_c, self.r_c)
+        rc_range = self._rc_range()
         res = magnify_draws(self.lens, self.z, self.centre_arcsec,
                             {"log_mhi": lm, "r_c": rc, "inc_deg": inc, "pa_deg": pa}, self.settings, self.cosmology,
                             nz, cache_key="magnifier", log_mhi_range=self.log_mhi_range, q_min=self.q_min,
