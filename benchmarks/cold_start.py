@@ -6,7 +6,8 @@ The lens is an analytic SIS (theta_E = 30", z = 0.375) written as HFF-format def
 own writer (``--size`` x ``--size`` pixels of 0.2", in a temporary folder), read back as a DeflectionMapLens: the
 format campaigns read. The source is Great-Arc-like (z = 0.725, 3" from the SIS centre, i = 75 +- 5 deg,
 PA = 140 +- 5 deg), ``--n`` draws of log M_HI ~ U(8, 11) with the default accuracy (``GridSettings()``),
-through ``hilens_infer.simulate.simulate`` (chunks of 250). Import and map reading are not timed.
+through ``hilens_infer.simulate.simulate`` (chunks of 250). Imports (also the dask import xarray makes when it
+builds its first Dataset) and map reading are not timed.
 
 Cases, each a fresh Python process:
 
@@ -27,7 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -63,6 +63,13 @@ def _child(args) -> None:
     jax.monitoring.register_event_duration_secs_listener(on_dur)
     jax.monitoring.register_event_listener(on_event)
 
+    # imports are not timed: xarray imports dask (if installed) when it makes its first Dataset, 0.5-2.7 s here
+    # (this machine sets PYTHONDONTWRITEBYTECODE, so every process compiles dask's sources)
+    import xarray  # noqa: F401
+    try:
+        import dask.array  # noqa: F401
+    except ImportError:
+        pass
     from hilens_infer.lens.deflection_map import open_hff_lens
     from hilens_infer.simulate import SimulationConfig, simulate
     from hilens_infer.simulate import grids as G

@@ -313,7 +313,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     else:
         raise InputError(f"image region did not converge after {st.max_grow} rings (last ring added {added} of "
                          f"{total_in} rays); increase search_half_size_arcsec or coarse_pixel_arcsec")
-    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) if len(parts) > 1 else parts[0][k] for k in range(5))
+    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) if len(parts) > 1 else parts[0][k]
+                            for k in range(5))
     del parts  # the per-ring arrays: a second copy of every traced ray otherwise
     if sel[0, :].any() or sel[-1, :].any() or sel[:, 0].any() or sel[:, -1].any():
         # rays in the outer coarse ring are allowed only if none lands in the circle

@@ -37,17 +37,9 @@ def _disk_params_kernel(log_mhi, r_c, inc_deg, pa_deg, off):
     return (solve_rd_kpc(log_mhi, r_c, off), 10.0**log_mhi, jnp.deg2rad(inc_deg), jnp.deg2rad(pa_deg))
 
 
-def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source: float,
-                   cosmology: Cosmology | None = None, log_dhi_offset=0.0) -> dict:
-    """Parameters of :data:`HI_DISK` (arrays allowed: one entry per draw) from physical quantities.
-
-    log_mhi: log10 M_HI/Msun; r_c: H2/HI pressure ratio R_c; inc_deg: inclination (0 face on);
-    pa_deg: position angle of the projected major axis, deg East of North; x0, y0: source-plane
-    centre (arcsec, lens frame). The mass unit of the result is Msun (so densities are Msun/arcsec^2).
-    Returns NumPy float64 arrays of the arguments' broadcast shape. The draws go through one jitted kernel in
-    padded blocks of 1024, so new draw counts do not compile again.
-    """
-    cosmo = cosmology or default_cosmology()
+def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):
+    """(broadcast shape, (r_d [kpc], mass [Msun], inc [rad], PA [rad])) of draws, NumPy, through
+    :func:`_disk_params_kernel` in padded blocks of :data:`_PARAM_BLOCK` (one compiled shape for every count)."""
     shape = np.broadcast_shapes(*(np.shape(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)))
     n = int(np.prod(shape, dtype=np.int64))
     m = max(1, -(-n // _PARAM_BLOCK)) * _PARAM_BLOCK
@@ -65,7 +57,27 @@ def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source
         sl = slice(b0, b0 + _PARAM_BLOCK)
         for dst, v in zip(res, _disk_params_kernel(*(c[sl] for c in cols))):
             dst[sl] = np.asarray(v)
-    r_d_kpc, mass, inc, pa = (v[:n].reshape(shape) for v in res)
+    return shape, tuple(v[:n].reshape(shape) for v in res)
+
+
+def solve_rd_kpc_blocks(log_mhi, r_c, log_dhi_offset=0.0) -> np.ndarray:
+    """r_d [kpc] of disks (``hi.disk.solve_rd_kpc``, NumPy in and out) through the block kernel of
+    :func:`hi_disk_params`: any count, no compile of its own."""
+    return _disk_arrays(log_mhi, r_c, 0.0, 0.0, log_dhi_offset)[1][0]
+
+
+def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source: float,
+                   cosmology: Cosmology | None = None, log_dhi_offset=0.0) -> dict:
+    """Parameters of :data:`HI_DISK` (arrays allowed: one entry per draw) from physical quantities.
+
+    log_mhi: log10 M_HI/Msun; r_c: H2/HI pressure ratio R_c; inc_deg: inclination (0 face on);
+    pa_deg: position angle of the projected major axis, deg East of North; x0, y0: source-plane
+    centre (arcsec, lens frame). The mass unit of the result is Msun (so densities are Msun/arcsec^2).
+    Returns NumPy float64 arrays of the arguments' broadcast shape. The draws go through one jitted kernel in
+    padded blocks of 1024, so new draw counts do not compile again.
+    """
+    cosmo = cosmology or default_cosmology()
+    shape, (r_d_kpc, mass, inc, pa) = _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)
     kpc_per_arcsec = float(cosmo.kpc_per_arcsec(z_source))
 
     def b(v):

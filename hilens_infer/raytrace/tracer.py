@@ -80,9 +80,9 @@ def _shooter(lens, z_source: float, cosmology: Cosmology | None):
     return _Tracer(lens, z_source, cosmology).points
 
 
-#: the chunk shapes of a traced call (rays): a small and a middle one for short calls (search lattices,
-#: image finding), then :data:`_TRACE_CHUNK`: three compiled shapes per lens
-_SMALL_CHUNKS = (2048, 16384)
+#: the chunk shapes of a traced call (rays): one for short calls (deflection samples, refined pixels, image
+#: finding), then :data:`_TRACE_CHUNK`: two compiled shapes per lens (each compile of a map tracer ~0.3 s)
+_SMALL_CHUNKS = (16384,)
 
 
 def _chunk_for(n: int) -> int:

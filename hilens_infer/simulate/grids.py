@@ -30,8 +30,6 @@ import time
 from collections import OrderedDict
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
@@ -39,6 +37,7 @@ from ..errors import InputError
 from ..hi.disk import Q_MIN
 from ..jaxcache import compile_stats
 from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
+from ..raytrace.hidisk import solve_rd_kpc_blocks
 from ..raytrace.tracer import _shooter
 from ..sources import Source
 from .priors import NuisancePriors
@@ -54,20 +53,13 @@ _GRID_CACHE_SIZE = 8
 _GRID_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
 
 
-@functools.lru_cache(maxsize=None)
-def _solve_rd_jit():
-    from ..hi.disk import solve_rd_kpc
-
-    return jax.jit(solve_rd_kpc)
-
-
 @functools.lru_cache(maxsize=4096)
 def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tuple[float, float]:
     """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c in [ln_rc_lo, ln_rc_hi] (dense 17 x 17 sample)."""
     m = np.linspace(lo, hi, 17)
-    lr = np.linspace(ln_rc_lo, ln_rc_hi, 17)  # 17 equal values for a fixed R_c: one compiled shape
+    lr = np.linspace(ln_rc_lo, ln_rc_hi, 17)
     M, L = np.meshgrid(m, lr)
-    rd = np.asarray(_solve_rd_jit()(jnp.asarray(M.ravel()), jnp.asarray(np.exp(L.ravel()))))
+    rd = solve_rd_kpc_blocks(M.ravel(), np.exp(L.ravel()))  # the disk-parameter kernel: no compile of its own
     rd = rd[np.isfinite(rd)]
     if rd.size == 0:
         raise InputError(f"no Obreschkow disk solution for log M_HI in [{lo}, {hi}]")
@@ -78,7 +70,8 @@ def _ln_rc_bounds(nuisance: NuisancePriors, rc_range=None) -> tuple[float, float
     """ln R_c bounds the level grids are sized for: ``rc_range`` (R_c lo, hi; equal bounds fix R_c exactly), else
     the prior's mean +- 6 sigma."""
     if rc_range is None:
-        return (nuisance.ln_rc_mean - _RC_NSIGMA * nuisance.ln_rc_sd, nuisance.ln_rc_mean + _RC_NSIGMA * nuisance.ln_rc_sd)
+        m, d = nuisance.ln_rc_mean, _RC_NSIGMA * nuisance.ln_rc_sd
+        return m - d, m + d
     lo, hi = (float(v) for v in rc_range)
     if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
         raise InputError(f"rc_range must be (lo, hi) with 0 < lo <= hi, got {rc_range!r}")
