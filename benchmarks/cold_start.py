@@ -16,7 +16,8 @@ Cases, each a fresh Python process:
 (c) steady state: in one process, a first call, then three calls with other seeds (new draws, same grids and
     kernels); the median of the three.
 
-For each: wall seconds split into compilation (tracing + lowering + XLA compile, or the persistent-cache
+For each: wall seconds (and the process's CPU seconds, all threads: less sensitive to a busy machine) split
+into compilation (tracing + lowering + XLA compile, or the persistent-cache
 reads that replace them; from jax.monitoring events), grids (grid building, compilation inside it excluded)
 and evaluation (the rest: draws, disk parameters, the ray sums, the Dataset), the number of XLA compiles
 (cache reads not counted), and peak RSS of the process (ru_maxrss, MB). Then (a)/(c) and (b)/(c).
@@ -94,13 +95,13 @@ def _child(args) -> None:
 
     def call(seed):
         snap = (dict(stats), dict(grid_t))
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         ds = simulate(src, "sis-map", SimulationConfig(n=args.n, chunk=250, prior="uniform:8,11", seed=seed),
                       lens=lens)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         comp = stats["compile_s"] - snap[0]["compile_s"]
         grids = (grid_t["wall"] - snap[1]["wall"]) - (grid_t["compile"] - snap[1]["compile"])
-        return {"wall_s": wall, "compile_s": comp, "grids_s": grids, "eval_s": wall - comp - grids,
+        return {"wall_s": wall, "cpu_s": cpu, "compile_s": comp, "grids_s": grids, "eval_s": wall - comp - grids,
                 "compiles": stats["compiles"] - snap[0]["compiles"] - (stats["hits"] - snap[0]["hits"]),
                 "cache_reads": stats["hits"] - snap[0]["hits"], "mu_mean": float(ds["mu"].mean())}
 
@@ -129,7 +130,7 @@ def _run_case(case: str, maps: str, n: int, cache_dir: str) -> dict:
 def _row(label: str, r: dict, rss: float) -> str:
     return (f"{label:<34} {r['wall_s']:7.2f} s = compile {r['compile_s']:6.2f} + grids {r['grids_s']:6.2f} + "
             f"evaluation {r['eval_s']:6.2f}   compiles {r['compiles']:3d} (cache reads {r['cache_reads']:3d})   "
-            f"peak RSS {rss:6.0f} MB")
+            f"peak RSS {rss:6.0f} MB   (cpu {r['cpu_s']:.2f} s)")
 
 
 def main() -> None:
