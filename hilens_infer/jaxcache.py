@@ -12,7 +12,9 @@ share one cache. Its folder, in order:
 ``HILENS_JAX_CACHE=0`` (or ``off``/``false``/``no``) turns it off. A folder or cache the user set in JAX itself
 (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``) is left as it is. A folder that cannot be created or written only
 warns (the package then compiles in memory as JAX always does). Every kernel is cached, however fast its
-compile (``jax_persistent_cache_min_compile_time_secs = 0``): ours take 0.02-0.5 s each and are many.
+compile (``jax_persistent_cache_min_compile_time_secs = 0``): ours take 0.02-0.5 s each and are many. The folder
+is not size-capped (JAX's cap needs the ``filelock`` package, not a dependency): ~5 MB for a simulation's
+kernels, tens of MB after many versions and lens shapes; deleting it is always safe.
 
 Compile counter. :func:`compile_stats` returns running totals of XLA compilations in this process (and their
 seconds: tracing, lowering to MLIR and the backend compile, or the persistent-cache read that replaces it),
