@@ -34,7 +34,7 @@ from ..cosmology import Cosmology
 from ..errors import FootprintError
 from ..raytrace import GridSettings, hi_disk_radius_arcsec
 from ..raytrace.reach import REACH_MARGIN, footprint_reach_arcsec
-from .grids import _rd_range_kpc
+from .grids import _ln_rc_bounds, _rd_range_kpc
 from .priors import MassPrior, NuisancePriors
 
 #: a model supporting less than this much of the prior's log M_HI range [dex] is refused
@@ -84,7 +84,8 @@ _CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
 
 
 def _radius_arcsec(lo: float, hi: float, nuisance: NuisancePriors, kpc_per_arcsec: float, tail: float) -> float:
-    return hi_disk_radius_arcsec(_rd_range_kpc(float(lo), float(hi), nuisance)[1] / kpc_per_arcsec, tail)
+    return hi_disk_radius_arcsec(_rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nuisance))[1] / kpc_per_arcsec,
+                                 tail)
 
 
 def mass_support(lens, z_source: float, centre_arcsec, prior: MassPrior, settings: GridSettings | None = None,
