@@ -107,6 +107,34 @@ def _mixture_on_grid(emulators, weights, xg):
     return np.concatenate(lws, -1), np.concatenate(ms, -1), np.concatenate(ss, -1)
 
 
+def _flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
+    """Per-mock grid e = log10 S_HI [dex] and log(L(S0 | 10^e) x trapezoid weight) on it, shapes (n, n_log + n_lin).
+
+    ``n_log`` points uniform in e over [``e_lo``, min(S0 + 8 sigma_S, 10^``e_hi``)] merged with ``n_lin`` points
+    uniform in S_HI over S0 +- 8 sigma_S (from 10^``e_lo`` for upper limits); L is Normal(S0 | S_HI, sigma_S),
+    or Phi((S_lim - S_HI) / sigma_S) for upper limits (the likelihood of infer.hi_mass_model).
+    """
+    s_top = f + 8.0 * sg
+    top = np.where(s_top > 10.0 ** e_lo, np.log10(np.maximum(s_top, 1e-300)), e_hi)
+    top = np.minimum(top, e_hi)
+    ga = e_lo + np.linspace(0.0, 1.0, n_log)[None] * (top - e_lo)[:, None]
+    lin_lo = np.where(up, 10.0 ** e_lo, np.maximum(f - 8.0 * sg, 10.0 ** e_lo))
+    lin_hi = np.minimum(s_top, 10.0 ** e_hi)
+    lin_hi = np.maximum(lin_hi, lin_lo * (1 + 1e-9))
+    gb = np.log10(lin_lo[:, None] + np.linspace(0.0, 1.0, n_lin)[None] * (lin_hi - lin_lo)[:, None])
+    eg = np.sort(np.concatenate([ga, gb], axis=1), axis=1)
+    de = np.diff(eg, axis=1)
+    wt = np.zeros_like(eg)
+    wt[:, 1:] += 0.5 * de
+    wt[:, :-1] += 0.5 * de
+    sflux = 10.0 ** eg
+    from scipy.special import log_ndtr as _lndtr
+
+    log_l = np.where(up[:, None], _lndtr((f[:, None] - sflux) / sg[:, None]),
+                     -0.5 * ((f[:, None] - sflux) / sg[:, None]) ** 2)
+    return eg, log_l + np.log(np.maximum(wt, 1e-300))
+
+
 def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, upper_limit=False,
                           z_source: float | None = None, cosmology: Cosmology | None = None, n_x: int = 512,
                           n_log: int = 384, n_lin: int = 128, batch: int = 16) -> QuadraturePosteriors:
@@ -155,26 +183,7 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
     c = _log_c(z, cosmo)
     e_lo, e_hi = lo + ymin - c, hi + ymax - c
-    # e grid per mock: log-uniform part + linear-in-flux part around S0
-    s_top = f + 8.0 * sg
-    top = np.where(s_top > 10.0 ** e_lo, np.log10(np.maximum(s_top, 1e-300)), e_hi)
-    top = np.minimum(top, e_hi)
-    ga = e_lo + np.linspace(0.0, 1.0, int(n_log))[None] * (top - e_lo)[:, None]
-    lin_lo = np.where(up, 10.0 ** e_lo, np.maximum(f - 8.0 * sg, 10.0 ** e_lo))
-    lin_hi = np.minimum(s_top, 10.0 ** e_hi)
-    lin_hi = np.maximum(lin_hi, lin_lo * (1 + 1e-9))
-    gb = np.log10(lin_lo[:, None] + np.linspace(0.0, 1.0, int(n_lin))[None] * (lin_hi - lin_lo)[:, None])
-    eg = np.sort(np.concatenate([ga, gb], axis=1), axis=1)
-    de = np.diff(eg, axis=1)
-    wt = np.zeros_like(eg)
-    wt[:, 1:] += 0.5 * de
-    wt[:, :-1] += 0.5 * de
-    sflux = 10.0 ** eg
-    from scipy.special import log_ndtr as _lndtr
-
-    log_l = np.where(up[:, None], _lndtr((f[:, None] - sflux) / sg[:, None]),
-                     -0.5 * ((f[:, None] - sflux) / sg[:, None]) ** 2)
-    log_lw = log_l + np.log(np.maximum(wt, 1e-300))
+    eg, log_lw = _flux_grid(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
     lp = np.asarray(_quad_kernel(int(batch))(jnp.asarray(xg), jnp.asarray(log_px), jnp.asarray(lw), jnp.asarray(m),
                                              jnp.asarray(s), c, jnp.asarray(eg), jnp.asarray(log_lw)))
     mx = lp.max(axis=1, keepdims=True)
