@@ -14,7 +14,8 @@ from .. import __version__
 from ..errors import HilensError
 
 #: command-group modules, in the order they appear in ``hilens --help``
-COMMAND_MODULES = ("magnify", "lens", "simulate", "emulate", "systematics", "obstime", "demo", "calibrate")
+COMMAND_MODULES = ("magnify", "lens", "simulate", "emulate", "systematics", "obstime", "demo", "calibrate",
+                   "population")
 
 
 def build_parser() -> argparse.ArgumentParser:

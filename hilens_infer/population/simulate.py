@@ -87,6 +87,22 @@ def _sample_emulators(key, emulators, weights, x):
     return out
 
 
+def _median_log_mu(emulators, x) -> np.ndarray:
+    """Per source the mean over its lens models of the median log10 mu at x (evaluated on a 0.05-dex grid per
+    distinct emulator and interpolated: one kernel call per emulator instead of one per source)."""
+    out = np.empty(len(emulators))
+    grids: dict = {}
+    xg = np.arange(5.0, 14.0001, 0.05)
+    for j, emus in enumerate(emulators):
+        vals = []
+        for e in emus:
+            if id(e) not in grids:
+                grids[id(e)] = np.asarray(e.quantiles(xg, np.array([0.5])), float).reshape(-1)
+            vals.append(np.interp(x[j], xg, grids[id(e)]))
+        out[j] = float(np.mean(vals))
+    return out
+
+
 def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper: Hyperpriors | None = None,
                 mstar_mean: float = 10.0, mstar_sd: float = 0.5, err_log_mstar: float = 0.1, mu_im=None,
                 err_mu_frac: float = 0.1, snr: float | None = 5.0, sigma_jyhz=None, limit_nsigma: float | None = None,
@@ -116,8 +132,7 @@ def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper:
     normal = lambda kk, shape: np.asarray(jax.random.normal(kk, shape), float)  # noqa: E731
     m_obs = mstar_mean + mstar_sd * normal(k[0], (n,))
     x_ref = hyper.alpha_mean + hyper.beta_mean * (m_obs - LOG_MSTAR_PIVOT)
-    y_med = np.array([float(np.median(np.concatenate([np.asarray(e.quantiles(np.array([xr]), np.array([0.5]))).ravel()
-                                                       for e in emulators[j]]))) for j, xr in enumerate(x_ref)])
+    y_med = _median_log_mu(emulators, x_ref)
     mu_i = 10.0 ** y_med if mu_im is None else np.asarray(mu_im, float).reshape(-1)
     err_mu = err_mu_frac * mu_i
     s = np.sqrt(err_log_mstar ** 2 + (err_mu / (mu_i * math.log(10.0))) ** 2)
@@ -156,3 +171,85 @@ def draw_relation(key, hyper: Hyperpriors, fit_gamma: bool = False) -> tuple:
     s = hyper.sigma_scale * abs(float(jax.random.normal(k[2])))
     g = hyper.gamma_mean + hyper.gamma_sd * float(jax.random.normal(k[3])) if fit_gamma else 0.0
     return a, b, s, g
+
+
+#: default source-plane positions [arcsec from the lens frame's origin, x East, y North]: radii 3-14" at one
+#: position angle, so that the HI magnifications range from strong (near the caustics of a cluster core) to weak
+DEFAULT_POSITIONS = ((2.0, 2.5), (3.5, 5.0), (6.0, 8.0), (10.0, 10.0))
+
+
+def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z: float = 1.0, snr: float | None = 5.0,
+                        hours: float | None = None, band: str = "uhf", positions=DEFAULT_POSITIONS, draws: int = 1500,
+                        limit_nsigma: float | None = None, seed: int = 0, mstar_mean: float = 10.0,
+                        mstar_sd: float = 0.5, err_log_mstar: float = 0.1, err_mu_frac: float = 0.1,
+                        mhi_prior: str = "uniform:7.5,11", progress=None) -> dict:
+    """A mock population behind ``lens_spec``, end to end, written to ``out_dir`` (``hilens population simulate``).
+
+    Per source-plane position (``positions``, arcsec in the lens frame): ``draws`` ray-traced HI disks
+    (:func:`hilens_infer.calibration.prepare_emulator`, fast grid settings, uniform ``mhi_prior``) and the emulator
+    fitted to them (``emulators/posK.json``). Sources are assigned to positions in turn; their truths follow
+    the module docstring with the magnification of a FRESH ray-traced disk at the source's true M_HI
+    (:class:`hilens_infer.calibration.ForwardModel`, never the emulator), mu_im the median HI mu (10 % error).
+    Noise: ``hours`` of MeerKAT ``band`` (:func:`noise_for_hours`) if given, else ``snr`` at the hyperprior-mean
+    relation. Writes ``table.csv`` (:func:`~.table.write_population_table`) and ``truth.json``; returns
+    ``sample``, ``table``, ``emulators`` (paths) and ``timings`` [s].
+    """
+    import json
+    import time
+
+    from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
+    from ..calibration.util import to_jsonable
+    from ..outputs import check_output_dir
+    from ..simulate import SimulationConfig, load_lens_cached
+    from ..sources import Source
+    from .table import write_population_table
+
+    say = progress or (lambda m: None)
+    out = check_output_dir(out_dir, "--out")
+    (out / "emulators").mkdir(exist_ok=True)
+    if int(n_sources) < 1:
+        raise InputError(f"n_sources must be >= 1, got {n_sources}")
+    lens = load_lens_cached(str(lens_spec), None, None)
+    t0 = time.perf_counter()
+    emus, fms, paths = [], [], []
+    for k, (x, y) in enumerate(positions):
+        ra, dec = lens.frame.to_radec(float(x), float(y))
+        src = Source(name=f"pos{k}", z=float(z), ra_deg=float(ra), dec_deg=float(dec))
+        cfg = SimulationConfig(n=int(draws), prior=mhi_prior, chunk=int(draws), seed=int(seed) + k,
+                               settings=FAST_GRID_SETTINGS)
+        r = prepare_emulator(src, str(lens_spec), config=cfg)
+        p = out / "emulators" / f"pos{k}.json"
+        r["emulator"].save(p)
+        emus.append(r["emulator"])
+        fms.append(ForwardModel(src, str(lens_spec), cfg))
+        paths.append(str(p))
+        say(f"position {k} ({x:g}, {y:g}) arcsec: {draws} draws, emulator max |dq| = "
+            f"{r['validation'].max_abs_diff:.3f} dex")
+    t1 = time.perf_counter()
+    n = int(n_sources)
+    pos_of = np.arange(n) % len(positions)
+
+    def mu_sampler(key, x):
+        mu = np.empty(n)
+        for k, fm in enumerate(fms):
+            idx = np.flatnonzero(pos_of == k)
+            if idx.size:
+                mu[idx] = fm.draw(jax.random.fold_in(fresh_key(int(seed)), k), x[idx])["mu"]
+        return mu
+
+    zz = np.full(n, float(z))
+    sg = noise_for_hours(float(hours), zz, band) if hours is not None else None
+    sample = mock_sample(jax.random.PRNGKey(int(seed)), [[emus[k]] for k in pos_of], zz, relation, snr=snr,
+                         sigma_jyhz=sg, limit_nsigma=limit_nsigma, mu_sampler=mu_sampler, mstar_mean=mstar_mean,
+                         mstar_sd=mstar_sd, err_log_mstar=err_log_mstar, err_mu_frac=err_mu_frac,
+                         names=[f"src{j:04d}_pos{pos_of[j]}" for j in range(n)],
+                         emulator_paths=[[paths[k]] for k in pos_of])
+    t2 = time.perf_counter()
+    table = write_population_table(sample, out / "table.csv")
+    truth = {**{k: v for k, v in sample.truth.items()}, "source": sample.names, "lens": str(lens_spec),
+             "positions_arcsec": [list(p) for p in positions], "draws_per_position": int(draws), "seed": int(seed),
+             "noise": {"hours": hours, "band": band} if hours is not None else {"snr": snr},
+             "limit_nsigma": limit_nsigma}
+    (out / "truth.json").write_text(json.dumps(to_jsonable(truth), indent=1))
+    return {"sample": sample, "table": table, "emulators": paths,
+            "timings": {"emulators_s": t1 - t0, "truths_s": t2 - t1}}
