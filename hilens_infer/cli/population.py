@@ -4,6 +4,7 @@ Examples::
 
     hilens population fit TABLE.csv --out pop.nc --json
     hilens population simulate --lens demo-cluster --n-sources 40 --relation 9.4,0.6,0.3 --out mock/
+    hilens population forecast mock/table.csv --hours 50,200 --targets-n 10,40 --out fc/
 
 ``fit`` reads the table (columns: :mod:`hilens_infer.population.table`), fits the hierarchical model and writes
 the InferenceData (netCDF), ``--plots DIR`` the corner plot and the relation figure; ``--json`` prints
@@ -42,7 +43,7 @@ def _positions(text: str) -> tuple:
 
 
 def register(subparsers) -> argparse.ArgumentParser:
-    """Add the ``population`` command group (``fit``, ``simulate``); returns its parser."""
+    """Add the ``population`` command group (``fit``, ``simulate``, ``forecast``); returns its parser."""
     p = subparsers.add_parser("population", help="population inference: the HI-stellar mass relation of a sample",
                               description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="population_command", metavar="SUBCOMMAND")
@@ -81,6 +82,19 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="publish S0 < N sigma as upper limits at N sigma (default: forced fluxes for all)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=run_simulate)
+
+    fc = sub.add_parser("forecast", help="expected 68 %% widths of alpha, beta, sigma vs hours and targets")
+    fc.add_argument("targets", help="target list as a population table (flux columns ignored)")
+    fc.add_argument("--hours", required=True, help="total hours, comma-separated (e.g. 50,100,200)")
+    fc.add_argument("--targets-n", default=None, help="numbers of targets (first N of the list), e.g. 10,20,40")
+    fc.add_argument("--band", choices=("uhf", "l"), default="uhf")
+    fc.add_argument("--relation", type=_relation, default=None, help="assumed ALPHA,BETA,SIGMA (default "
+                                                                     "hyperprior means, sigma 0.3)")
+    fc.add_argument("--repeats", type=int, default=4, help="mock realisations per point (default 4)")
+    fc.add_argument("--limit-nsigma", type=float, default=3.0)
+    fc.add_argument("--seed", type=int, default=0)
+    fc.add_argument("--out", required=True, type=output_dir(), help="folder for forecast.json and forecast.png")
+    fc.set_defaults(func=run_forecast)
     p.set_defaults(func=lambda a: (p.print_help(), 1)[1])
     return p
 
@@ -128,4 +142,35 @@ def run_simulate(args) -> int:
     s = r["sample"]
     print(f"wrote {r['table']} ({s.n} sources, {int(s.upper_limit.sum())} upper limits) and "
           f"{len(r['emulators'])} emulators; truth in truth.json")
+    return 0
+
+
+def _numbers(text: str, what: str, cast=float) -> list:
+    try:
+        return [cast(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{what}: comma-separated numbers expected, got {text!r}") from None
+
+
+def run_forecast(args) -> int:
+    """``hilens population forecast``."""
+    from pathlib import Path
+
+    from ..calibration.util import to_jsonable
+    from ..population import read_population_table
+    from ..population.forecast import forecast, plot_forecast
+
+    t = read_population_table(args.targets)
+    hours = _numbers(args.hours, "--hours")
+    counts = _numbers(args.targets_n, "--targets-n", int) if args.targets_n else None
+    r = forecast(t, hours, target_counts=counts, relation=args.relation, band=args.band, n_repeats=args.repeats,
+                 limit_nsigma=args.limit_nsigma, seed=args.seed)
+    out = Path(args.out)
+    (out / "forecast.json").write_text(json.dumps(to_jsonable(r), indent=1))
+    plot_forecast(r, out / "forecast.png")
+    print("n_targets hours  h/target  det.frac  w68(alpha) w68(beta) w68(sigma)")
+    for row in r["rows"]:
+        print(f"{row['n_targets']:9d} {row['hours_total']:6.1f} {row['hours_per_target']:8.2f}  "
+              f"{row['detected_fraction']:7.2f}  {row['alpha_width68']:9.3f} {row['beta_width68']:9.3f} "
+              f"{row['sigma_width68']:9.3f}")
     return 0

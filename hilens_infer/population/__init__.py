@@ -13,11 +13,13 @@ from __future__ import annotations
 from .fit import corner_plot, fit_population, population_json, relation_plot, summarize, tables_for
 from .likelihood import LikelihoodTables, draw_log_mu, likelihood_tables
 from .model import Hyperpriors, PopulationData, parse_hyperpriors, population_model
-from .simulate import draw_relation, gaussian_emulator, mock_sample, noise_for_hours
+from .forecast import forecast
+from .simulate import draw_relation, gaussian_emulator, mock_sample, noise_for_hours, simulate_population
 from .table import PopulationSample, read_population_table, write_population_table
 
 __all__ = [
-    "Hyperpriors", "PopulationData", "PopulationSample", "LikelihoodTables", "corner_plot", "draw_log_mu",
+    "Hyperpriors", "PopulationData", "PopulationSample", "LikelihoodTables", "corner_plot", "draw_log_mu", "forecast",
+    "simulate_population",
     "draw_relation", "fit_population", "gaussian_emulator", "likelihood_tables", "mock_sample", "noise_for_hours",
     "parse_hyperpriors", "population_json", "population_model", "read_population_table", "relation_plot",
     "summarize", "tables_for", "write_population_table",

@@ -66,12 +66,13 @@ def noise_for_hours(hours, z, band: str = "uhf", width_kms: float = 200.0) -> np
     """
     from ..observe import observing_time_hours
 
-    h = np.atleast_1d(np.asarray(hours, float))
-    zz = np.broadcast_to(np.asarray(z, float), h.shape)
+    h, zz = np.broadcast_arrays(np.atleast_1d(np.asarray(hours, float)), np.atleast_1d(np.asarray(z, float)))
     if np.any(~(h > 0)):
         raise InputError(f"hours must be > 0, got {h.tolist()}")
     s_ref = 1.0
-    t1 = np.array([observing_time_hours(s_ref, float(zi), band=band, snr=1.0, width_kms=width_kms).hours for zi in zz])
+    t1 = {float(zi): observing_time_hours(s_ref, float(zi), band=band, snr=1.0, width_kms=width_kms).hours
+          for zi in np.unique(zz)}
+    t1 = np.array([t1[float(zi)] for zi in zz])
     return s_ref * np.sqrt(t1 / h)
 
 
@@ -106,13 +107,15 @@ def _median_log_mu(emulators, x) -> np.ndarray:
 def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper: Hyperpriors | None = None,
                 mstar_mean: float = 10.0, mstar_sd: float = 0.5, err_log_mstar: float = 0.1, mu_im=None,
                 err_mu_frac: float = 0.1, snr: float | None = 5.0, sigma_jyhz=None, limit_nsigma: float | None = None,
-                mu_sampler=None, cosmology: Cosmology | None = None, emulator_paths=None) -> PopulationSample:
+                mu_sampler=None, cosmology: Cosmology | None = None, emulator_paths=None,
+                mstar_obs=None) -> PopulationSample:
     """One mock population (module docstring, steps 1-4).
 
     ``emulators``: per source a list of Emulators (used for the median mu of the noise rule and, without
     ``mu_sampler``, for the truth); ``z`` (N,); ``relation``: (alpha, beta, sigma[, gamma]); ``mu_im`` (N,) the
     stellar magnifications (default: the median HI mu at the reference relation); ``sigma_jyhz`` (N,) [Jy Hz]
-    overrides ``snr``; ``mu_sampler(key, x) -> mu`` (N,) gives truths instead of the emulators (fresh ray tracing).
+    overrides ``snr``; ``mu_sampler(key, x) -> mu`` (N,) gives truths instead of the emulators (fresh ray tracing);
+    ``mstar_obs`` (N,) [log10 Msun]: given lensing-corrected catalogue masses m_j instead of drawing them.
     The truths are in ``sample.truth`` (``alpha``, ``beta``, ``sigma``, ``gamma``, ``log_mstar``, ``log_mhi``,
     ``log_mu``, ``flux_jyhz``).
     """
@@ -130,7 +133,7 @@ def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper:
     gamma = rel[3] if len(rel) == 4 else 0.0
     k = jax.random.split(key, 6)
     normal = lambda kk, shape: np.asarray(jax.random.normal(kk, shape), float)  # noqa: E731
-    m_obs = mstar_mean + mstar_sd * normal(k[0], (n,))
+    m_obs = mstar_mean + mstar_sd * normal(k[0], (n,)) if mstar_obs is None else np.asarray(mstar_obs, float).reshape(n)
     x_ref = hyper.alpha_mean + hyper.beta_mean * (m_obs - LOG_MSTAR_PIVOT)
     y_med = _median_log_mu(emulators, x_ref)
     mu_i = 10.0 ** y_med if mu_im is None else np.asarray(mu_im, float).reshape(-1)
