@@ -7,7 +7,7 @@ import pytest
 nbformat = pytest.importorskip("nbformat")
 
 NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
-NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb"]
+NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb", "05_population.ipynb"]
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -55,3 +55,5 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
         assert "NUTS:" in text and "h for S/N = 5" in text
     if name.startswith("03"):
         assert "verdict:" in text and "SBC (quadrature" in text
+    if name.startswith("05"):
+        assert "population SBC:" in text and "w68 alpha" in text and "divergences:" in text

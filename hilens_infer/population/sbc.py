@@ -76,13 +76,15 @@ class PopulationSBCResult:
 def population_sbc(emulators, n_populations: int, n_sources: int, hyper: Hyperpriors | None = None, *,
                    z: float = 1.0, seed: int = 0, snr: float = 5.0, limit_nsigma: float | None = 3.0,
                    num_warmup: int = 400, num_samples: int = 400, num_chains: int = 2, n_ranks: int = 99,
-                   batch: int = 8, parametrisation: str = "marginal", mstar_sd: float = 0.5) -> PopulationSBCResult:
+                   batch: int = 8, parametrisation: str = "marginal", mstar_sd: float = 0.5,
+                   grid=None) -> PopulationSBCResult:
     """SBC of the population model (module docstring).
 
     ``emulators``: a list of per-source emulator lists, assigned to the sources in turn; sources at redshift ``z``;
     noise from ``snr`` at the hyperprior-mean relation, non-detections below ``limit_nsigma`` published as
     limits (:func:`~.simulate.mock_sample`). Populations are fitted ``batch`` at a time (vmapped lanes of one
-    compiled sampler). ``n_ranks``: draws per population kept for the ranks (thinned evenly).
+    compiled sampler). ``n_ranks``: draws per population kept for the ranks (thinned evenly). ``grid``: the
+    likelihood grid (lo, hi, n) [log10 Msun] (default :data:`~.likelihood.LOG_MHI_GRID`).
     """
     hyper = hyper or Hyperpriors()
     if n_populations < 2 or n_sources < 1:
@@ -96,7 +98,7 @@ def population_sbc(emulators, n_populations: int, n_sources: int, hyper: Hyperpr
         emus = [emulators[j % len(emulators)] for j in range(int(n_sources))]
         s = mock_sample(jax.random.fold_in(kp, 1), emus, np.full(int(n_sources), float(z)), rel, hyper=hyper,
                         snr=snr, limit_nsigma=limit_nsigma, mstar_sd=mstar_sd)
-        tab = tables_for(s)
+        tab = tables_for(s) if grid is None else tables_for(s, grid=grid)
         samples.append(s)
         datas.append(population_data(s, tab))
         for k, v in zip(POP_PARAMS, rel):
