@@ -145,3 +145,17 @@ def test_population_sbc_small():
         for lev in ("68", "95"):
             assert abs(r.coverage[k][lev]["z"]) <= 3.0, (k, lev, r.coverage[k][lev])
         assert r.uniformity[k]["p_chi2"] > 1e-3, (k, r.uniformity[k])
+
+
+@pytest.mark.slow
+def test_forecast_widths_shrink_with_hours():
+    """sigma_int ∝ (hours / target)^-1/2, so 100x the hours must narrow alpha's expected 68 % width (mean of 3
+    mocks; the measured ratio is ~0.3, the assertion asks only for < 0.8) and raise the detected fraction."""
+    from hilens_infer.population.forecast import forecast
+
+    t = _sample(20, seed=7)
+    r = forecast(t, [10.0, 1000.0], n_repeats=3, num_warmup=200, num_samples=300)
+    lo, hi = r["rows"]
+    assert hi["alpha_width68"] < 0.8 * lo["alpha_width68"], r["rows"]
+    assert hi["detected_fraction"] > lo["detected_fraction"]
+    assert hi["sigma_jyhz_median"] == pytest.approx(lo["sigma_jyhz_median"] / 10.0, rel=1e-9)
