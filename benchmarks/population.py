@@ -1,7 +1,7 @@
 """Population inference benchmarks (issue 11): ``python benchmarks/population.py bench|sbc|scaling``.
 
 * ``bench``: fit N = 500 sources (analytic Gaussian emulators, 3 lens configurations, S/N 5 at the reference
-  relation, 3-sigma limits) and print the time of the tables, NUTS (2 chains x (1000 + 1000)) and the per-source
+  relation, 3-sigma limits) and print the time of the tables, NUTS (2 chains x (500 + 1000)) and the per-source
   draws, and the recovery of the hidden relation; target < 2 min on 2 cores.
 * ``sbc``: population SBC, 100 populations x 30 sources drawn from the default hyperpriors (1 chain, 300 + 300); coverage (binomial
   z), rank uniformity, bias and width, and the naive route's bias.
@@ -32,7 +32,7 @@ def bench(n: int = 500, relation=(9.3, 0.8, 0.25)):
     s = P.mock_sample(jax.random.PRNGKey(11), emus, np.full(n, 1.0), relation, snr=5.0, limit_nsigma=3.0)
     for rep in range(2):  # the first run compiles the sampler; the second is what a later fit of that size costs
         t = time.perf_counter()
-        idata = P.fit_population(s, num_warmup=1000, num_samples=1000, num_chains=2, seed=rep)
+        idata = P.fit_population(s, num_warmup=500, num_samples=1000, num_chains=2, seed=rep)
         wall = time.perf_counter() - t
         a = idata.posterior.attrs
         print(f"N={n} run {rep}: total {wall:.1f} s (tables {a['tables_s']:.1f}, NUTS {a['nuts_s']:.1f}, "
@@ -45,9 +45,9 @@ def bench(n: int = 500, relation=(9.3, 0.8, 0.25)):
 
 def sbc(n_pop: int = 100, n_src: int = 30):
     t = time.perf_counter()
-    # one chain of 300 + 300 per population and a 0.02-dex likelihood grid: what the loaded 2 cores allow
+    # one chain of 300 + 300 per population: what the loaded 2 cores allow
     r = population_sbc(EMUS, n_pop, n_src, seed=0, snr=5.0, limit_nsigma=3.0, num_warmup=300, num_samples=300,
-                       num_chains=1, batch=10, grid=(6.0, 13.0, 351))
+                       num_chains=1, batch=10)
     print(r.table())
     print(f"timings {r.timings}, total {time.perf_counter() - t:.0f} s")
     return r
@@ -56,14 +56,14 @@ def sbc(n_pop: int = 100, n_src: int = 30):
 def scaling():
     for n in (5, 15, 30, 100):
         r = population_sbc(EMUS, 20, n, seed=1, snr=5.0, limit_nsigma=3.0, num_warmup=300, num_samples=300,
-                           num_chains=1, batch=10, grid=(6.0, 13.0, 351))
+                           num_chains=1, batch=10)
         print(f"N={n:3d} det={np.mean(r.detected_fraction):.2f} " + "  ".join(
             f"{k}: bias {r.bias[k]:+.3f} w68 {r.width68[k]:.3f}" for k in ("alpha", "beta", "sigma")) +
               f"  naive bias alpha {np.nanmean(r.naive['alpha'] - r.truth['alpha']):+.3f} beta "
               f"{np.nanmean(r.naive['beta'] - r.truth['beta']):+.3f}")
     for snr in (2.0, 5.0, 15.0):
         r = population_sbc(EMUS, 20, 30, seed=2, snr=snr, limit_nsigma=3.0, num_warmup=300, num_samples=300,
-                           num_chains=1, batch=10, grid=(6.0, 13.0, 351))
+                           num_chains=1, batch=10)
         print(f"S/N={snr:4.1f} det={np.mean(r.detected_fraction):.2f} " + "  ".join(
             f"{k}: bias {r.bias[k]:+.3f} w68 {r.width68[k]:.3f}" for k in ("alpha", "beta", "sigma")) +
               f"  naive bias alpha {np.nanmean(r.naive['alpha'] - r.truth['alpha']):+.3f} beta "

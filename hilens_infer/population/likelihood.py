@@ -28,10 +28,12 @@ from jax.scipy.special import logsumexp
 from ..emulator import mixture_log_prob
 from ..errors import InputError
 
-#: default log10 M_HI grid [log10 Msun] of the tables: spacing 0.01 dex, finer than the narrowest likelihood of a
-#: detection (mu spread >= 0.03 dex in every emulator fitted so far) so that linear interpolation of log L is
-#: accurate to < 1e-3 in log L there (``test_population.py::test_table_interpolation_matches_direct_integral``)
-LOG_MHI_GRID = (6.0, 13.0, 701)
+#: default log10 M_HI grid [log10 Msun] of the tables: spacing 0.02 dex. The marginal model's node sum is exact to
+#: < 6e-5 for Gaussians wider than 0.014 dex (tau_j >= |beta| err(log M*) ~ 0.05 in practice), and L_j of an
+#: S/N-5 detection is ~0.1-0.2 dex wide (the mu spread and the flux error), so linear interpolation (the
+#: non-centred model) errs by ~dx^2/(8 w^2) <= 5e-3 in log L; 0.01 dex (701 nodes) doubles the cost for no
+#: measurable change in the benchmark's posteriors
+LOG_MHI_GRID = (6.0, 13.0, 351)
 
 
 @dataclass
