@@ -116,6 +116,7 @@ def test_noise_for_hours_scales_as_inverse_sqrt_time():
     assert s[0] / s[1] == pytest.approx(2.0, rel=1e-9)
 
 
+@pytest.mark.slow
 def test_cli_fit_json(tmp_path, capsys):
     """``hilens population fit TABLE --out pop.nc --json`` prints the alpha/beta/sigma keys and writes the file."""
     from hilens_infer.cli import main
