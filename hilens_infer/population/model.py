@@ -79,7 +79,8 @@ class Hyperpriors:
         """The numbers and their reference (for provenance in outputs)."""
         return {"alpha": f"Normal({self.alpha_mean:g}, {self.alpha_sd:g})",
                 "beta": f"Normal({self.beta_mean:g}, {self.beta_sd:g})",
-                "sigma": f"HalfNormal({self.sigma_scale:g})", "gamma": f"Normal({self.gamma_mean:g}, {self.gamma_sd:g})",
+                "sigma": f"HalfNormal({self.sigma_scale:g})",
+                "gamma": f"Normal({self.gamma_mean:g}, {self.gamma_sd:g})",
                 "centred_on": self.reference}
 
 

@@ -21,7 +21,6 @@ Imports emulator, cosmology, observe, errors, :mod:`.table` and :mod:`.model`; s
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import jax
 import numpy as np
