@@ -43,7 +43,8 @@ def test_table_likelihood_matches_closed_form():
     yy = np.linspace(-0.5, 2.1, 5201)  # +-8.7 sd of log mu about its mean over the grid
     s = 10.0 ** (x[:, None] + yy[None, :] - tab.log_c[0])
     py = np.exp(np.asarray(e.log_prob(yy[None, :], np.broadcast_to(x[:, None], s.shape))))
-    ref = np.log(np.trapezoid(py * np.exp(-0.5 * ((20.0 - s) / 4.0) ** 2), yy, axis=1))
+    with np.errstate(divide="ignore"):  # far from the data the integrand underflows to 0: log -> -inf, not used
+        ref = np.log(np.trapezoid(py * np.exp(-0.5 * ((20.0 - s) / 4.0) ** 2), yy, axis=1))
     ref -= ref.max()
     live = ref > -10
     assert live.sum() > 10
