@@ -217,7 +217,8 @@ def test_cli_commands_with_several_lenses_expand_at_cluster(monkeypatch, tmp_pat
     monkeypatch.setattr(campaign, "run_campaign", stub("campaign"))
     monkeypatch.setattr(systematics, "compare_lens_models", stub("systematics"))
     for argv in (["campaign", "demo-source", "--lens", "@abell370", "--out", str(tmp_path / "o1")],
-                 ["systematics", "demo-source", "--lens", "@abell370", "demo-cluster", "--out", str(tmp_path / "o2")]):
+                 ["systematics", "demo-source", "--lens", "@abell370", "demo-cluster", "--image-weights", "none",
+                  "--out", str(tmp_path / "o2")]):
         with pytest.raises(Stop):
             main(argv)
     assert seen == {"campaign": ["abell370-cats-v4", "abell370-williams-v4"],

@@ -40,7 +40,8 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
 
     cfg = SimulationConfig(n=600, prior="uniform:8,11", chunk=1000, seed=1, settings=FAST_GRID_SETTINGS)
     res = compare_lens_models("demo-source", [DEMO, HEAVY], ["demo", "heavy"], config=cfg, out_dir=tmp_path,
-                              nuts={"num_warmup": 300, "num_samples": 500}, seed=2, weights=[3, 1])
+                              nuts={"num_warmup": 300, "num_samples": 500}, seed=2, weights=[3, 1],
+                              inferred="nuts")
     print(res.table())
     a, b = res.posteriors["demo alone"], res.posteriors["heavy alone"]
     mix = res.posteriors["mixture (equal weights)"]

@@ -42,6 +42,9 @@ def register(sub) -> None:
     p.add_argument("--weights", type=float, nargs="+", default=None, metavar="W",
                    help="user lens-model weights, one per model (normalised): an extra mixture beside equal and "
                         "inferred weights")
+    p.add_argument("--inferred", choices=("exact", "nuts"), default="exact",
+                   help="inferred (Dirichlet) weights: exact for one source (the equal-weight posterior and weight "
+                        "means (1 + P_k)/(K + 1), default) or sampled with NUTS")
     p.add_argument("--image-weights", default="auto", metavar="auto|none|CATALOGUE",
                    help="weights from each model's reproduction of one common image set (auto: the cluster's "
                         "default set; a catalogue path; none: skip)")
@@ -83,6 +86,7 @@ def run(args) -> int:
         image_w, image_scores = got if got is not None else (None, None)
     res = compare_lens_models(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
                               weights=args.weights, image_weights=image_w, image_scores=image_scores,
+                              inferred=args.inferred,
                               recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,
                               mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,
                               sigma_frac=args.sigma_frac, seed=args.seed, progress=print)

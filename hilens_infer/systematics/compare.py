@@ -151,7 +151,7 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
                         out_dir=None, config=None, mock_log_mhi: float = 9.8, mock_model: int = 0,
                         sigma_frac: float = 0.2, seed: int = 0, weights: Sequence[float] | None = None,
                         image_weights: Mapping[str, float] | None = None, image_scores: dict | None = None,
-                        nuts: dict | None = None,
+                        inferred: str = "exact", nuts: dict | None = None,
                         progress: Callable | None = None) -> ModelComparison:
     """Simulate ``source`` behind every lens model, fit/validate one emulator each, and compare them (module docstring).
 
@@ -165,8 +165,9 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     alone and with the mixture under equal weights, ``image_weights`` ({label: weight}, e.g.
     :func:`hilens_infer.systematics.weights.weights_from_images`) and user ``weights`` (one per model), by quadrature
     (:func:`hilens_infer.calibration.quadrature_posteriors`, exact up to its grid; model probabilities from the
-    single-model evidences), and with Dirichlet(1)-inferred weights by NUTS (``nuts`` overrides
-    :func:`infer.reconstruct`'s settings). ``out_dir``: chunk files (resumable),
+    single-model evidences), and with Dirichlet(1)-inferred weights: ``inferred="exact"`` (default) uses that for one
+    source this posterior of M_HI is the equal-weight one and E[w_k | S0] = (1 + P_k) / (K + 1); ``"nuts"`` samples it
+    (``nuts`` overrides :func:`infer.reconstruct`'s settings), as a check of the sampler. ``out_dir``: chunk files (resumable),
     ``emulator_<label>.json``, ``mu_mhi_models.png``, ``comparison.json`` and ``comparison.txt``.
     """
     import jax
@@ -235,6 +236,13 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
             f"{float(np.min(val.ks_pvalue)):.3f}, max |dq| {val.max_abs_diff:.4f} dex ({timings[lab]['total_s']:.1f} s)")
         if out is not None:
             emu.save(out / f"emulator_{_slug(lab)}.json")
+        if len(models) - 1 == int(mock_model):
+            # the mock: a fresh disk through the chosen model, drawn while that model's grids are still cached
+            if not emu.mhi_range[0] <= float(mock_log_mhi) <= emu.mhi_range[1]:
+                raise InputError(f"mock_log_mhi = {mock_log_mhi} lies outside the mass range {lab} supports "
+                                 f"[{emu.mhi_range[0]:.2f}, {emu.mhi_range[1]:.2f}]")
+            fm = ForwardModel(src, spec, cfg, z_lens=z_lens)
+            mock_draw = fm.draw(fresh_key(int(seed), 7), np.array([float(mock_log_mhi)]))
     across = cross_model_spread(dict(zip(labels, emus)))
     # where the teams put the source: separations on the sky from the first model's position [arcsec]
     ra0, dec0 = np.radians(models[0]["source_ra_deg"]), np.radians(models[0]["source_dec_deg"])
@@ -257,9 +265,7 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
         raise InputError(f"mock_log_mhi = {mock_log_mhi} lies outside the mass range every model supports "
                          f"[{bottom:.2f}, {top:.2f}]")
 
-    # the mock: a fresh disk through the chosen model
-    fm = ForwardModel(src, specs[int(mock_model)], cfg, z_lens=z_lens)
-    d = fm.draw(fresh_key(int(seed), 7), np.array([float(mock_log_mhi)]))
+    d = mock_draw
     s_true = float(d["flux_jyhz"][0])
     sigma = float(sigma_frac) * s_true
     s_obs = s_true + sigma * float(jax.random.normal(jax.random.fold_in(fresh_key(int(seed), 8), 0), ()))
@@ -292,22 +298,31 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
         pk /= pk.sum()
         posts[names[key]] = {**q.summary()[0], "engine": "quadrature", "weights": dict(zip(labels, map(float, w))),
                              "model_probabilities": {lab: float(v) for lab, v in zip(labels, pk)}}
-    # inferred weights: Dirichlet(1) sampled with the mass (NUTS, as infer.reconstruct does it); for one source the
-    # posterior mean weight is (1 + P_k) / (K + 1) with P_k the equal-weight model probability (stated beside it)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        idata = reconstruct(emus, s_obs, sigma, pr, infer_weights=True, **kw)
-    s = summarize(idata)[0]
-    keep = {k: s[k] for k in ("log_mhi_median", "log_mhi_lo68", "log_mhi_hi68", "log_mhi_lo95", "log_mhi_hi95",
-                              "mu_median", "r_hat", "ess_bulk", "n_divergent") if k in s}
-    keep["engine"] = "nuts"
-    keep["model_probabilities"] = {lab: float(v) for lab, v in zip(labels, s.get("model_probabilities", {}).values())}
-    if "model_weights" in idata.posterior:
-        wpost = np.asarray(idata.posterior["model_weights"].values).reshape(-1, len(emus))
-        keep["weights_posterior_mean"] = {lab: float(v) for lab, v in zip(labels, wpost.mean(axis=0))}
-    p_eq = posts["mixture (equal weights)"]["model_probabilities"]
-    keep["weights_posterior_mean_expected"] = {lab: (1.0 + p_eq[lab]) / (len(emus) + 1.0) for lab in labels}
-    keep["warnings"] = sorted({" ".join(str(w.message).split())[:300] for w in caught})
+    # inferred weights, Dirichlet(1) prior: for one source the likelihood is linear in w, so the posterior of M_HI is
+    # the equal-weight one, P(k | S0) is the equal-weight model probability P_k and E[w_k | S0] = (1 + P_k) / (K + 1)
+    # (E_Dir[w_j w_k] = (1 + delta_jk) / (K (K + 1))); "nuts" samples it as infer.reconstruct(infer_weights=True) does
+    p_eq = posts["mixture (equal weights)"]
+    expected = {lab: (1.0 + p_eq["model_probabilities"][lab]) / (len(emus) + 1.0) for lab in labels}
+    if inferred == "exact":
+        keep = {k: v for k, v in p_eq.items() if k not in ("weights", "engine")}
+        keep.update({"engine": "exact (one source: the equal-weight posterior, Dirichlet(1) weight means)",
+                     "weights_posterior_mean": expected, "weights_posterior_mean_expected": expected})
+    elif inferred == "nuts":
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            idata = reconstruct(emus, s_obs, sigma, pr, infer_weights=True, **kw)
+        s = summarize(idata)[0]
+        keep = {k: s[k] for k in ("log_mhi_median", "log_mhi_lo68", "log_mhi_hi68", "log_mhi_lo95", "log_mhi_hi95",
+                                  "mu_median", "r_hat", "ess_bulk", "n_divergent") if k in s}
+        keep["engine"] = "nuts"
+        keep["model_probabilities"] = {lab: float(v) for lab, v in zip(labels, s.get("model_probabilities", {}).values())}
+        if "model_weights" in idata.posterior:
+            wpost = np.asarray(idata.posterior["model_weights"].values).reshape(-1, len(emus))
+            keep["weights_posterior_mean"] = {lab: float(v) for lab, v in zip(labels, wpost.mean(axis=0))}
+        keep["weights_posterior_mean_expected"] = expected
+        keep["warnings"] = sorted({" ".join(str(w.message).split())[:300] for w in caught})
+    else:
+        raise InputError(f"inferred must be 'exact' or 'nuts', got {inferred!r}")
     posts["mixture (inferred weights)"] = keep
     for name, p in posts.items():
         say(f"[systematics] posterior with {name}: log M_HI = {p['log_mhi_median']:.3f}")
