@@ -161,3 +161,21 @@ def test_forecast_widths_shrink_with_hours():
     assert hi["alpha_width68"] < 0.8 * lo["alpha_width68"], r["rows"]
     assert hi["detected_fraction"] > lo["detected_fraction"]
     assert hi["sigma_jyhz_median"] == pytest.approx(lo["sigma_jyhz_median"] / 10.0, rel=1e-9)
+
+
+@pytest.mark.slow
+def test_redshift_term_gamma_is_recovered_when_asked_for():
+    """With ``fit_gamma`` the redshift slope of log M_HI = alpha + beta (m - 10) + gamma log10(1 + z) is sampled: a
+    hidden gamma = 1.5 over z = 0.2-3 (40 sources, S/N 8) lies within the 95 % band widened by 1.5 sd (the same
+    allowance as the recovery test above; measured 1.54 [0.97, 2.17]); without it gamma is fixed at 0 (absent)."""
+    n = 40
+    z = np.linspace(0.2, 3.0, n)
+    s = P.mock_sample(jax.random.PRNGKey(5), [EMUS[j % 3] for j in range(n)], z, (9.3, 0.8, 0.2, 1.5), snr=8.0,
+                      limit_nsigma=3.0)
+    a = P.fit_population(s, fit_gamma=True, num_warmup=300, num_samples=400, seed=0)
+    sm = P.summarize(a)
+    g = sm["population"]["gamma"]
+    sd = 0.5 * (g["hi68"] - g["lo68"])
+    assert g["lo95"] - 1.5 * sd < 1.5 < g["hi95"] + 1.5 * sd and sd < 0.6, g
+    assert sm["n_divergent"] == 0
+    assert "gamma" not in P.summarize(P.fit_population(_sample(10), num_warmup=100, num_samples=100))["population"]
