@@ -38,7 +38,7 @@ from ..validate import in_range
 from .profiles import HI_DISK, SourceProfile, _batched_mu
 from .raytable import RayTable, sum_rays64
 from .settings import GridSettings
-from .tracer import _Tracer, _coarse_footprints
+from .tracer import _Tracer, _coarse_footprints, _search_lattice
 
 
 @jax.tree_util.register_pytree_node_class
@@ -243,21 +243,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     # coarse lattice: cell (I, J) holds fine pixels i in [I m, I m + m), j likewise
     cx0, cy0 = st.search_centre_arcsec
     H = st.search_half_size_arcsec
-    bx0, bx1, by0, by1 = cx0 - H, cx0 + H, cy0 - H, cy0 + H
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
-    if fp is not None:
-        # a map is defined only inside its footprint: search there (one coarse cell inside its edge)
-        fx0, fx1, fy0, fy1 = (float(v) for v in fp)
-        if not (fx0 + cp <= xs <= fx1 - cp and fy0 + cp <= ys <= fy1 - cp):
-            raise FootprintError(f"source position ({xs:.3f}, {ys:.3f}) arcsec lies outside the footprint of lens "
-                                 f"model {getattr(lens, 'name', '?')}: x in [{fx0:.1f}, {fx1:.1f}], "
-                                 f"y in [{fy0:.1f}, {fy1:.1f}] arcsec")
-        bx0, bx1 = max(bx0, fx0 + cp), min(bx1, fx1 - cp)
-        by0, by1 = max(by0, fy0 + cp), min(by1, fy1 - cp)
-    Imin = int(np.ceil(-bx1 / cp))
-    Imax = int(np.floor(-bx0 / cp))
-    Jmin = int(np.ceil(by0 / cp))
-    Jmax = int(np.floor(by1 / cp))
+    # a map is defined only inside its footprint: search there (one coarse cell inside its edge)
+    Imin, Imax, Jmin, Jmax, fp = _search_lattice(lens, xs, ys, cp, (cx0 - H, cx0 + H, cy0 - H, cy0 + H))
     nI, nJ = Imax - Imin, Jmax - Jmin
     if nI * nJ > 4e6:
         raise InputError(f"search region too large for coarse_pixel_arcsec={st.coarse_pixel_arcsec}: "

@@ -20,8 +20,7 @@ import math
 import numpy as np
 
 from ..cosmology import Cosmology
-from ..errors import FootprintError
-from .tracer import _Tracer, _coarse_footprints
+from .tracer import _Tracer, _coarse_footprints, _search_lattice
 
 #: fraction of the reach a caller should use (the cell boxes are approximate, see the module docstring)
 REACH_MARGIN = 0.95
@@ -41,14 +40,8 @@ def footprint_reach_arcsec(lens, z_source: float, centre_arcsec, coarse_pixel_ar
         return math.inf
     xs, ys = (float(v) for v in centre_arcsec)
     cp = float(coarse_pixel_arcsec)
-    fx0, fx1, fy0, fy1 = (float(v) for v in fp)
-    if not (fx0 + cp <= xs <= fx1 - cp and fy0 + cp <= ys <= fy1 - cp):
-        raise FootprintError(f"source position ({xs:.3f}, {ys:.3f}) arcsec lies outside the footprint of lens model "
-                             f"{getattr(lens, 'name', '?')}: x in [{fx0:.1f}, {fx1:.1f}], y in [{fy0:.1f}, {fy1:.1f}] arcsec")
-    # the same lattice indices as build_source_plane_grid over a box clipped to the footprint (one cell inside)
-    bx0, bx1, by0, by1 = fx0 + cp, fx1 - cp, fy0 + cp, fy1 - cp
-    Imin, Imax = int(np.ceil(-bx1 / cp)), int(np.floor(-bx0 / cp))
-    Jmin, Jmax = int(np.ceil(by0 / cp)), int(np.floor(by1 / cp))
+    # the grid builder's own lattice, laid over the whole footprint (one cell inside its edge)
+    Imin, Imax, Jmin, Jmax, _ = _search_lattice(lens, xs, ys, cp)
     tracer = _Tracer(lens, float(z_source), cosmology)
     fx_lo, fx_hi, fy_lo, fy_hi = _coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
     dx = np.maximum(np.maximum(fx_lo - xs, xs - fx_hi), 0.0)

@@ -14,7 +14,7 @@ import jax
 import numpy as np
 
 from ..cosmology import Cosmology
-from ..errors import InputError
+from ..errors import FootprintError, InputError
 
 #: number of rays traced per jitted call while building grids (bounds memory)
 _TRACE_CHUNK = 1 << 16
@@ -164,6 +164,31 @@ class _Tracer:
 #: source, so a source's levels trace the search box once
 _COARSE: "OrderedDict[tuple, tuple]" = OrderedDict()
 _COARSE_LIMIT = 8
+
+
+def _search_lattice(lens, xs: float, ys: float, cp: float, box=None):
+    """Coarse-cell index ranges (Imin, Imax, Jmin, Jmax) of the grid builder's search lattice, and the footprint.
+
+    ``box``: (x0, x1, y0, y1) arcsec to search, clipped to one cell ``cp`` inside the lens model's footprint when it
+    has one; None searches the whole footprint. Cell (I, J) spans x in [-(I + 1) cp, -I cp], y in [J cp, (J + 1) cp].
+    Raises :class:`FootprintError` if the source (``xs``, ``ys``, arcsec) is not inside the footprint by a cell.
+    """
+    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    bx0, bx1, by0, by1 = (None,) * 4 if box is None else box
+    if fp is not None:
+        fx0, fx1, fy0, fy1 = (float(v) for v in fp)
+        if not (fx0 + cp <= xs <= fx1 - cp and fy0 + cp <= ys <= fy1 - cp):
+            raise FootprintError(f"source position ({xs:.3f}, {ys:.3f}) arcsec lies outside the footprint of lens "
+                                 f"model {getattr(lens, 'name', '?')}: x in [{fx0:.1f}, {fx1:.1f}], "
+                                 f"y in [{fy0:.1f}, {fy1:.1f}] arcsec")
+        if box is None:
+            bx0, bx1, by0, by1 = fx0 + cp, fx1 - cp, fy0 + cp, fy1 - cp
+        else:
+            bx0, bx1 = max(bx0, fx0 + cp), min(bx1, fx1 - cp)
+            by0, by1 = max(by0, fy0 + cp), min(by1, fy1 - cp)
+    elif box is None:
+        raise InputError(f"lens model {getattr(lens, 'name', '?')} has no footprint: give the search box")
+    return (int(np.ceil(-bx1 / cp)), int(np.floor(-bx0 / cp)), int(np.ceil(by0 / cp)), int(np.floor(by1 / cp)), fp)
 
 
 def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: int, Jmax: int) -> np.ndarray:

@@ -22,7 +22,7 @@ import json
 import re
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
@@ -126,20 +126,24 @@ def _slug(label: str) -> str:
 def _model_record(label: str, spec: str, lens, src, cfg) -> dict:
     """Name, team, method and the source position through this model (images traced, rms) [arcsec, deg]."""
     from ..lens.registry import lens_descriptor_record
-    from ..sources import trace_to_source_plane
+    from ..sources import check_in_footprint, trace_to_source_plane
 
     rec = lens_descriptor_record(lens) or {}
     out = {"name": label, "spec": spec, "team": rec.get("team"), "method": rec.get("method"),
            "version": rec.get("version"), "reference": rec.get("reference"), "cluster": rec.get("cluster"),
            "z_lens": float(lens.z_lens)}
-    x, y = src.source_offsets(lens, cfg.cosmo, cfg.position)
     rms, n_im = 0.0, 0
     if src.images and cfg.position != "stored":
+        # the images traced once: their mean is Source.source_offsets' "auto" position, their scatter the rms
         ra = np.array([im.ra_deg for im in src.images])
         dec = np.array([im.dec_deg for im in src.images])
         t = trace_to_source_plane(lens, ra, dec, src.z, cfg.cosmo, what=f"source {src.name}")
+        x, y = (float(v) for v in t.mean(axis=0))
+        check_in_footprint(lens, [x], [y], f"source {src.name} (source plane)")
         rms = float(np.sqrt(np.mean(np.sum((t - t.mean(axis=0)) ** 2, axis=1))))
         n_im = int(len(ra))
+    else:
+        x, y = src.source_offsets(lens, cfg.cosmo, cfg.position)
     ra0, dec0 = lens.frame.to_radec(x, y)
     out.update({"source_x_arcsec": float(x), "source_y_arcsec": float(y), "source_ra_deg": float(ra0),
                 "source_dec_deg": float(dec0), "source_rms_arcsec": rms, "n_images_traced": n_im})
@@ -245,11 +249,13 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
             mock_draw = fm.draw(fresh_key(int(seed), 7), np.array([float(mock_log_mhi)]))
     across = cross_model_spread(dict(zip(labels, emus)))
     # where the teams put the source: separations on the sky from the first model's position [arcsec]
-    ra0, dec0 = np.radians(models[0]["source_ra_deg"]), np.radians(models[0]["source_dec_deg"])
+    import astropy.units as u
+    from astropy.coordinates import SkyCoord
+
+    first = SkyCoord(models[0]["source_ra_deg"] * u.deg, models[0]["source_dec_deg"] * u.deg)
     for rec in models:
-        ra, dec = np.radians(rec["source_ra_deg"]), np.radians(rec["source_dec_deg"])
-        h = np.sin(0.5 * (dec - dec0)) ** 2 + np.cos(dec0) * np.cos(dec) * np.sin(0.5 * (ra - ra0)) ** 2  # haversine
-        rec["source_offset_from_first_arcsec"] = float(np.degrees(2.0 * np.arcsin(np.sqrt(h))) * 3600.0)
+        here = SkyCoord(rec["source_ra_deg"] * u.deg, rec["source_dec_deg"] * u.deg)
+        rec["source_offset_from_first_arcsec"] = float(first.separation(here).arcsec)
     across["source_offset_max_arcsec"] = max(r["source_offset_from_first_arcsec"] for r in models)
 
     # the reconstruction prior: a log-uniform range ends where the narrowest emulator does

@@ -51,23 +51,26 @@ def mu_at_masses(emu, masses: Sequence[float] = TABLE_MASSES) -> dict:
     return out
 
 
-def mixture_quantiles(emulators: Sequence, log_mhi: float, q: Sequence[float], weights=None,
-                      n_grid: int = 4001) -> np.ndarray:
+def mixture_quantiles(emulators: Sequence, log_mhi: float, q: Sequence[float], weights=None) -> np.ndarray:
     """Quantiles ``q`` of log10 mu under the mixture sum_k w_k p_k(log10 mu | log10 M_HI) (METHOD.md "Inference").
 
-    The mixture CDF is tabulated on ``n_grid`` points spanning every component's 1e-6 .. 1 - 1e-6 range and
-    inverted by linear interpolation (error << 1e-3 dex). ``weights``: default equal.
+    The emulators' components are pooled into one Gaussian mixture with log weights log w_k + log pi_kj (the
+    quadrature engine's ``_mixture_on_grid``) and inverted by :func:`hilens_infer.emulator.mixture_quantile`.
+    ``weights``: default equal.
     """
+    from jax.scipy.special import ndtri
+
+    from ..calibration.quadrature import _mixture_on_grid
+    from ..emulator import mixture_quantile
+
     emus = list(emulators)
     w = np.full(len(emus), 1.0 / len(emus)) if weights is None else np.asarray(weights, float) / np.sum(weights)
-    x = jnp.asarray([float(log_mhi)])
-    edges = np.concatenate([np.asarray(e.quantiles(x, jnp.asarray([1e-6, 1 - 1e-6])))[0] for e in emus])
-    y = np.linspace(edges.min(), edges.max(), int(n_grid))
-    cdf = np.zeros_like(y)
-    for wk, e in zip(w, emus):
-        cdf += wk * np.asarray(e.cdf(jnp.asarray(y), jnp.full(y.shape, float(log_mhi))))
-    cdf = np.maximum.accumulate(np.clip(cdf, 0.0, 1.0))
-    return np.interp(np.asarray(q, float), cdf, y)
+    lw, m, s = (a[0] for a in _mixture_on_grid(emus, w, np.array([float(log_mhi)])))
+    qa = np.atleast_1d(np.asarray(q, float))
+    shape = (qa.size, lw.size)
+    out = mixture_quantile(*(jnp.broadcast_to(jnp.asarray(v), shape) for v in (lw, m, s)), ndtri(jnp.asarray(qa)),
+                           n_iter=30)
+    return np.asarray(out)
 
 
 def cross_model_spread(emulators: Mapping[str, object], masses: Sequence[float] = TABLE_MASSES) -> dict:
