@@ -92,13 +92,16 @@ class ImageSet:
 
     @property
     def n_images(self) -> int:
+        """Images in the set."""
         return len(self.catalogue.images)
 
     @property
     def n_systems(self) -> int:
+        """Multiple-image systems in the set."""
         return len(self.catalogue.systems())
 
     def to_dict(self) -> dict:
+        """Plain-dict record (JSON)."""
         return {"cluster": self.cluster, "source": self.source, "path": self.path, "rule": self.rule,
                 "n_systems": self.n_systems, "n_images": self.n_images, "redshifts": dict(self.redshifts),
                 "images": [im.id for im in self.catalogue.images],
@@ -238,13 +241,16 @@ class SystemScore:
 
     @property
     def n_images(self) -> int:
+        """Observed images of the system."""
         return len(self.image_ids)
 
     @property
     def n_not_reproduced(self) -> int:
+        """Observed images with no predicted image within the match radius."""
         return sum(d is None for d in self.image_offsets_arcsec)
 
     def to_dict(self) -> dict:
+        """Plain-dict record (offsets in arcsec)."""
         return {"id": self.id, "z": self.z, "n_images": self.n_images, "image_ids": self.image_ids,
                 "magnifications": self.magnifications, "source_offsets_arcsec": self.source_offsets_arcsec,
                 "image_offsets_arcsec": self.image_offsets_arcsec, "n_predicted": self.n_predicted,
@@ -270,6 +276,7 @@ class ModelScore:
     systems: list
 
     def to_dict(self) -> dict:
+        """Plain-dict record (rms in arcsec)."""
         return {"model": self.model, "team": self.team, "method": self.method, "cosmology": self.cosmology,
                 "n_systems": self.n_systems, "n_images": self.n_images,
                 "n_outside_footprint": self.n_outside_footprint, "rms_source_arcsec": self.rms_source_arcsec,
@@ -292,6 +299,7 @@ class ScoreTable:
 
     @property
     def models(self) -> list:
+        """Model names, in row order."""
         return [r.model for r in self.rows]
 
     def weights(self, method: str = "inverse-variance") -> dict:
@@ -299,6 +307,7 @@ class ScoreTable:
         return dict(zip(self.models, (float(w) for w in image_weights(self.rows, method))))
 
     def row(self, model: str) -> ModelScore:
+        """The row of ``model`` (InputError naming the models there if absent)."""
         for r in self.rows:
             if r.model == model:
                 return r
@@ -330,6 +339,7 @@ class ScoreTable:
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
+        """Plain-dict record: the image set, settings, every row and the weights of each method."""
         return {"cluster": self.image_set.cluster, "image_set": self.image_set.to_dict(),
                 "sigma_pos_arcsec": self.sigma_pos_arcsec, "match_radius_arcsec": self.match_radius_arcsec,
                 "barycentre": self.barycentre, "pixel_arcsec": self.pixel_arcsec,

@@ -77,6 +77,7 @@ class MassSupport:
                         "REACH_MARGIN x the footprint reach (hilens_infer.simulate.support)"}
 
     def to_json(self) -> str:
+        """:meth:`describe` as sorted-key JSON (the chunk attribute)."""
         return json.dumps(self.describe(), sort_keys=True)
 
 
