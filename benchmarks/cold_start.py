@@ -11,16 +11,20 @@ builds its first Dataset) and map reading are not timed.
 
 Cases, each a fresh Python process:
 
-(a) first call with an empty persistent compilation cache (``HILENS_JAX_CACHE_DIR`` = a new folder);
-(b) first call with that cache warm (filled by (a));
+(a) first call with an empty persistent compilation cache (``HILENS_JAX_CACHE_DIR`` = a new folder) and an empty
+    grid store (``HILENS_GRID_CACHE_DIR``, simulate/gridstore.py): a machine that never ran the package;
+(b) first call with both warm (filled by (a)): a later CLI call, notebook restart or Dask worker; also shown with the
+    compilation cache warm and the grid store empty (the same source on a new lens model, say);
 (c) steady state: in one process, a first call, then three calls with other seeds (new draws, same grids and
     kernels); the median of the three.
 
-For each: wall seconds (and the process's CPU seconds, all threads: less sensitive to a busy machine) split
-into compilation (tracing + lowering + XLA compile, or the persistent-cache
-reads that replace them; from jax.monitoring events), grids (grid building, compilation inside it excluded)
-and evaluation (the rest: draws, disk parameters, the ray sums, the Dataset), the number of XLA compiles
-(cache reads not counted), and peak RSS of the process (ru_maxrss, MB). Then (a)/(c) and (b)/(c).
+For each: wall seconds (and the process's CPU seconds, all threads: less sensitive to a busy machine) split into
+grids (the grid phase of ``magnify_draws``: level grids traced in two threads or read from the store, the search
+box sized, compiles waited for inside it) and other (mass support, draws, disk parameters, the ray sums, the
+Dataset); then the compile seconds (tracing + lowering + XLA compile, or the persistent-cache reads that replace
+them; from jax.monitoring events, in any thread: ``compile_ahead`` runs them beside the grid phase, so they overlap
+the two parts), the number of XLA compiles (cache reads not counted), and peak RSS of the process (ru_maxrss, MB).
+Then (a)/(c) and (b)/(c).
 Targets: (b)/(c) <= 3, (a)/(c) <= 10, peak RSS < 800 MB. The machine is shared and small: measure all three
 in one run (this script) and compare ratios, not absolute seconds, between machines.
 """
@@ -73,37 +77,25 @@ def _child(args) -> None:
         pass
     from hilens_infer.lens.deflection_map import open_hff_lens
     from hilens_infer.simulate import SimulationConfig, simulate
-    from hilens_infer.simulate import grids as G
     from hilens_infer.sources import Source
 
-    grid_t = {"wall": 0.0, "compile": 0.0}
-    inner = G._grid
-
-    def timed_grid(*a, **kw):  # grid building time, the compilation inside it kept apart
-        t0, c0 = time.perf_counter(), stats["compile_s"]
-        try:
-            return inner(*a, **kw)
-        finally:
-            grid_t["wall"] += time.perf_counter() - t0
-            grid_t["compile"] += stats["compile_s"] - c0
-
-    G._grid = timed_grid
     # the finite-difference curl check of the reader trips on the SIS cusp (one pixel): the maps are ours
     lens = open_hff_lens(args.maps, ZL, check_gradient=False)
     src = Source(name="arc-like", z=0.725, ra_deg=RA0, dec_deg=DEC0 + 3.0 / 3600, inc_deg=75.0, inc_sigma_deg=5.0,
                  pa_deg=140.0, pa_sigma_deg=5.0)
 
     def call(seed):
-        snap = (dict(stats), dict(grid_t))
+        snap = dict(stats)
+        t = {}
         t0, c0 = time.perf_counter(), time.process_time()
         ds = simulate(src, "sis-map", SimulationConfig(n=args.n, chunk=250, prior="uniform:8,11", seed=seed),
-                      lens=lens)
+                      lens=lens, timings=t)
         wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-        comp = stats["compile_s"] - snap[0]["compile_s"]
-        grids = (grid_t["wall"] - snap[1]["wall"]) - (grid_t["compile"] - snap[1]["compile"])
-        return {"wall_s": wall, "cpu_s": cpu, "compile_s": comp, "grids_s": grids, "eval_s": wall - comp - grids,
-                "compiles": stats["compiles"] - snap[0]["compiles"] - (stats["hits"] - snap[0]["hits"]),
-                "cache_reads": stats["hits"] - snap[0]["hits"], "mu_mean": float(ds["mu"].mean())}
+        grids = t.get("grid_s", 0.0)
+        return {"wall_s": wall, "cpu_s": cpu, "compile_s": stats["compile_s"] - snap["compile_s"], "grids_s": grids,
+                "other_s": wall - grids, "n_traced": t.get("n_grids", 0), "n_read": t.get("n_grids_read", 0),
+                "compiles": stats["compiles"] - snap["compiles"] - (stats["hits"] - snap["hits"]),
+                "cache_reads": stats["hits"] - snap["hits"], "mu_mean": float(ds["mu"].mean())}
 
     out = {"first": call(1)}
     if args.case == "c":
@@ -116,9 +108,10 @@ def _child(args) -> None:
     print("RESULT " + json.dumps(out))
 
 
-def _run_case(case: str, maps: str, n: int, cache_dir: str) -> dict:
-    env = dict(os.environ, HILENS_JAX_CACHE_DIR=cache_dir)
-    env.pop("HILENS_JAX_CACHE", None)
+def _run_case(case: str, maps: str, n: int, cache_dir: str, store_dir: str) -> dict:
+    env = dict(os.environ, HILENS_JAX_CACHE_DIR=cache_dir, HILENS_GRID_CACHE_DIR=store_dir)
+    for k in ("HILENS_JAX_CACHE", "HILENS_GRID_CACHE"):
+        env.pop(k, None)
     r = subprocess.run([sys.executable, __file__, "--child", case, "--maps", maps, "--n", str(n)], env=env,
                        capture_output=True, text=True, cwd=str(ROOT))
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("RESULT ")]
@@ -128,9 +121,9 @@ def _run_case(case: str, maps: str, n: int, cache_dir: str) -> dict:
 
 
 def _row(label: str, r: dict, rss: float) -> str:
-    return (f"{label:<34} {r['wall_s']:7.2f} s = compile {r['compile_s']:6.2f} + grids {r['grids_s']:6.2f} + "
-            f"evaluation {r['eval_s']:6.2f}   compiles {r['compiles']:3d} (cache reads {r['cache_reads']:3d})   "
-            f"peak RSS {rss:6.0f} MB   (cpu {r['cpu_s']:.2f} s)")
+    return (f"{label:<34} {r['wall_s']:6.2f} s = grids {r['grids_s']:5.2f} ({r['n_traced']} traced, {r['n_read']} "
+            f"read) + other {r['other_s']:5.2f}   compile {r['compile_s']:5.2f} s in {r['compiles']:2d} compiles + "
+            f"{r['cache_reads']:2d} cache reads   peak RSS {rss:5.0f} MB   (cpu {r['cpu_s']:.2f} s)")
 
 
 def main() -> None:
@@ -159,21 +152,25 @@ def main() -> None:
     files = write_hff_maps(sis, maps, "sis", 0.2, nx=args.size, ny=args.size, overwrite=True)
     print(f"SIS maps {args.size}^2 px of 0.2\" written in {time.perf_counter() - t0:.1f} s ({maps})")
     spec = f"{files['x-arcsec-deflect']},{files['y-arcsec-deflect']}"
-    cache = base / f"jax-cache-{os.getpid()}-{int(time.time())}"
-    ra = _run_case("a", spec, args.n, str(cache))
-    rb = _run_case("b", spec, args.n, str(cache))
-    rc = _run_case("c", spec, args.n, str(cache))
+    tag = f"{os.getpid()}-{int(time.time())}"
+    cache, store = base / f"jax-cache-{tag}", base / f"grid-store-{tag}"
+    ra = _run_case("a", spec, args.n, str(cache), str(store))
+    rb = _run_case("b", spec, args.n, str(cache), str(store))
+    rb0 = _run_case("b", spec, args.n, str(cache), str(base / f"grid-store-empty-{tag}"))
+    rc = _run_case("c", spec, args.n, str(cache), str(store))
     c = rc["steady"]
     print(f"{args.n} draws, Great-Arc-like source behind the SIS map, default GridSettings, fresh processes:")
-    print(_row("(a) first call, empty cache", ra["first"], ra["peak_rss_mb"]))
-    print(_row("(b) first call, warm cache", rb["first"], rb["peak_rss_mb"]))
+    print(_row("(a) first call, empty caches", ra["first"], ra["peak_rss_mb"]))
+    print(_row("(b) first call, warm caches", rb["first"], rb["peak_rss_mb"]))
+    print(_row("    (b, grid store empty)", rb0["first"], rb0["peak_rss_mb"]))
     print(_row("(c) steady state (median of 3)", c, rc["peak_rss_mb"]))
     print("    (c) calls: " + ", ".join(f"{r['wall_s']:.3f} s" for r in rc["reps"]) +
           f"; its first call {rc['first']['wall_s']:.2f} s")
     ratio_a, ratio_b = ra["first"]["wall_s"] / c["wall_s"], rb["first"]["wall_s"] / c["wall_s"]
     print(f"ratios: (a)/(c) = {ratio_a:.1f} (target <= 10)   (b)/(c) = {ratio_b:.1f} (target <= 3)   "
           f"per draw (c): {1e3 * c['wall_s'] / args.n:.3f} ms")
-    print(f"same numbers in (a) and (b): mean mu {ra['first']['mu_mean']:.10g} / {rb['first']['mu_mean']:.10g}")
+    print(f"same numbers in (a) and (b): mean mu {ra['first']['mu_mean']:.10g} / {rb['first']['mu_mean']:.10g} / "
+          f"{rb0['first']['mu_mean']:.10g}")
     if args.verbose:
         for label, r in (("a", ra), ("b", rb)):
             print(f"compiled in ({label}) [name, compiles or cache reads, backend seconds]: {r['compiled']}")

@@ -154,8 +154,8 @@ def test_reproducible_and_independent_of_chunk_history():
     one = S.simulate_chunk(SRC, lens, c, plan[2], lens_spec=SIS_SPEC)
     for v in ("log_mhi", "r_c", "inc_deg", "pa_deg", "mu", "flux_jyhz"):
         assert np.array_equal(one[v].values, full[v].values[8:12])
-    # the draws of chunk k come from fold_in(PRNGKey(seed), k)
-    d = S.draw_parameters(jax.random.fold_in(jax.random.PRNGKey(7), 2), 4, c.mass_prior(SRC))
+    # the draws of chunk k come from the generator of (seed, k)
+    d = S.draw_parameters(S.chunk_rng(7, 2), 4, c.mass_prior(SRC))
     assert np.array_equal(d["pa_deg"], one["pa_deg"].values)
     other = S.simulate(SRC, SIS_SPEC, cfg(n=12, chunk=4, seed=8))
     assert not np.array_equal(other["pa_deg"].values, full["pa_deg"].values)

@@ -109,6 +109,47 @@ class RayTable:
                 chunks.append(tuple(part))
             self._device["float32"] = chunks
 
+    def sorted_float32(self) -> dict:
+        """The table as stored on disk (:mod:`hilens_infer.simulate.gridstore`), NumPy, unpadded: ``x``, ``y``
+        (float32 offsets from the centre, arcsec, sorted by distance), ``w`` (float32 weights, arcsec^2) and
+        ``shell_counts`` (int64 rays per distance shell: the sorted shell keys run-length coded), ``shell``
+        (arcsec), ``n``."""
+        parts = [np.concatenate([np.asarray(c[k]) for c in self._device["float32"]])[: self.n] for k in range(3)]
+        counts = np.bincount(self._key, minlength=65536).astype(np.int64)
+        return {"x": parts[0], "y": parts[1], "w": parts[2], "shell_counts": counts, "shell": self._shell,
+                "n": self.n}
+
+    @classmethod
+    def from_sorted_float32(cls, x, y, w, shell_counts, shell: float, centre_arcsec, radius_arcsec: float,
+                            tail_fraction: float) -> "RayTable":
+        """The float32 table :meth:`sorted_float32` wrote (the same device chunks, shell keys and prefixes; no
+        float64 rays, as ``keep_float64=False``)."""
+        self = cls.__new__(cls)
+        n = int(np.asarray(x).size)
+        counts = np.asarray(shell_counts, np.int64)
+        if counts.shape != (65536,) or int(counts.sum()) != n or np.asarray(y).size != n or np.asarray(w).size != n:
+            raise InputError(f"inconsistent ray table: {n} rays, shell counts summing to {int(counts.sum())}")
+        self.n = n
+        self.n_chunks = max(1, -(-n // _CHUNK))
+        self.size = self.n_chunks * _CHUNK
+        self._shell = float(shell)
+        self._key = np.repeat(np.arange(65536, dtype=np.uint16), counts)
+        self.centre_arcsec = tuple(float(v) for v in centre_arcsec)
+        self.radius_arcsec = float(radius_arcsec)
+        self.tail_fraction = float(tail_fraction)
+        self._host64 = None
+        chunks = []
+        for c in range(self.n_chunks):
+            part = []
+            for src, fill in ((x, 1e6), (y, 1e6), (w, 0.0)):  # padding: far away, weight 0 (as __init__)
+                a = np.full(_CHUNK, fill, dtype=np.float32)
+                seg = np.asarray(src[c * _CHUNK:(c + 1) * _CHUNK], dtype=np.float32)
+                a[: seg.size] = seg
+                part.append(jax.device_put(a))
+            chunks.append(tuple(part))
+        self._device = {"float32": chunks}
+        return self
+
     def _chunks(self, host, dt):
         return [tuple(jax.device_put(np.ascontiguousarray(a[c * _CHUNK:(c + 1) * _CHUNK], dtype=dt)) for a in host)
                 for c in range(self.n_chunks)]

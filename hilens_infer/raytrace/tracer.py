@@ -7,6 +7,7 @@ no other raytrace submodule.
 """
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 
@@ -16,7 +17,9 @@ import numpy as np
 from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
 
-#: number of rays traced per jitted call while building grids (bounds memory)
+#: rays per jitted call of a tracer (bounds memory): every call is padded to whole chunks of this one shape, so a
+#: lens has one compiled tracer (a map tracer compiles in ~0.3 s; a second, smaller shape for short calls cost one
+#: more compile per process and saved only ~4 ms per short call)
 _TRACE_CHUNK = 1 << 16
 
 
@@ -83,26 +86,13 @@ def _shooter(lens, z_source: float, cosmology: Cosmology | None):
     return _Tracer(lens, z_source, cosmology).points
 
 
-#: the chunk shapes of a traced call (rays): one for short calls (deflection samples, refined pixels, image
-#: finding), then :data:`_TRACE_CHUNK`: two compiled shapes per lens (each compile of a map tracer ~0.3 s)
-_SMALL_CHUNKS = (16384,)
-
-
-def _chunk_for(n: int) -> int:
-    """Chunk length of a call tracing ``n`` rays (:data:`_SMALL_CHUNKS`, else :data:`_TRACE_CHUNK`)."""
-    for c in _SMALL_CHUNKS:
-        if n <= c:
-            return c
-    return _TRACE_CHUNK
-
-
 def _chunked(fn, x, y):
     x = np.asarray(x, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
     n = x.size
     ox = np.empty(n)
     oy = np.empty(n)
-    chunk = _chunk_for(n)
+    chunk = _TRACE_CHUNK
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         cx = np.zeros(chunk)
@@ -116,14 +106,13 @@ def _chunked(fn, x, y):
 
 
 def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) -> float:
-    """Compile the ray shooter of ``lens`` at ``z_source`` for every chunk shape :func:`_chunked` uses
-    (seconds taken; once per process and lens, or per redshift for multi-plane lenses)."""
+    """Compile the ray shooter of ``lens`` at ``z_source`` for the chunk shape :func:`_chunked` uses (seconds taken;
+    once per process and lens, or per redshift for multi-plane lenses)."""
     t0 = time.perf_counter()
     tr = _Tracer(lens, z_source, cosmology)
     c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
     x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
-    for c in _SMALL_CHUNKS + (_TRACE_CHUNK,):  # the shapes of _chunked
-        _chunked(tr._fn, np.full(c, x0), np.full(c, y0))
+    _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0))
     return time.perf_counter() - t0
 
 
@@ -164,6 +153,7 @@ class _Tracer:
 #: source, so a source's levels trace the search box once
 _COARSE: "OrderedDict[tuple, tuple]" = OrderedDict()
 _COARSE_LIMIT = 8
+_COARSE_LOCK = threading.Lock()
 
 
 def _search_lattice(lens, xs: float, ys: float, cp: float, box=None):
@@ -212,15 +202,16 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
         key = (id(tracer.lens), "alpha") + box
     else:
         key = (id(tracer.lens), tracer.z_source, id(tracer.cosmology)) + box
-    hit = _COARSE.get(key)
-    if hit is not None and hit[0] is tracer.lens and hit[1] is tracer.cosmology:
-        _COARSE.move_to_end(key)
-        a, b = hit[2]
-    else:
-        a, b = _chunked(tracer._fn, x, y)
-        _COARSE[key] = (tracer.lens, tracer.cosmology, (a, b))
-        while len(_COARSE) > _COARSE_LIMIT:
-            _COARSE.popitem(last=False)
+    with _COARSE_LOCK:  # the level grids of one source are traced in threads and share this lattice: trace it once
+        hit = _COARSE.get(key)
+        if hit is not None and hit[0] is tracer.lens and hit[1] is tracer.cosmology:
+            _COARSE.move_to_end(key)
+            a, b = hit[2]
+        else:
+            a, b = _chunked(tracer._fn, x, y)
+            _COARSE[key] = (tracer.lens, tracer.cosmology, (a, b))
+            while len(_COARSE) > _COARSE_LIMIT:
+                _COARSE.popitem(last=False)
     bx, by = (x - tracer.eff * a, y - tracer.eff * b) if tracer.eff is not None else (a, b)
     bx, by = _finite(bx, by)
     nc = EX.size

@@ -5,17 +5,18 @@ nuisance parameters (PA uniform, i with density sin i, ln R_c ~ Normal(-0.1, 0.3
 uniform, Normal or M*-based prior; fixed orientations drawn around their values: :mod:`.priors`) and
 ray trace every draw.
 
-Randomness (docs/architecture.md): one JAX key ``PRNGKey(seed)``; chunk k of a (source, lens model)
-ensemble draws from ``fold_in(key, k)``, so a chunk's numbers do not depend on which other chunks
-ran, in which process, or in which order; with the same seed every (source, lens model) pair sees
-the same nuisance draws (common random numbers).
+Randomness (docs/architecture.md): chunk k of a (source, lens model) ensemble draws from NumPy's PCG64
+seeded by ``SeedSequence(seed, spawn_key=(k,))`` (:func:`.draws.chunk_rng`), so a chunk's numbers do not
+depend on which other chunks ran, in which process, or in which order; with the same seed every
+(source, lens model) pair sees the same nuisance draws (common random numbers).
 
 Submodules, lowest layer first (each imports only those before it):
 
 * :mod:`.priors`: ``NuisancePriors``, ``MassPrior``, ``LN_RC_MEAN``, ``LN_RC_SD``, ``LOG_MHI_LIMITS``;
 * :mod:`.config`: ``SimulationConfig``, ``ChunkSpec``, ``chunk_plan``, ``realisation_indices``;
 * :mod:`.lenses`: ``lens_label``, ``lens_tag``, ``load_lens_cached`` (per-process cache), ``resolve_realisations``;
-* :mod:`.draws`: ``draw_parameters``;
+* :mod:`.draws`: ``draw_parameters``, ``chunk_rng``;
+* :mod:`.gridstore`: the disk store of traced level grids (read by a later process instead of tracing again);
 * :mod:`.grids`: one grid per pixel level, the grid cache, ``magnify_draws``, ``source_q_min``;
 * :mod:`.magnifier`: ``Magnifier``, the user-facing fast path (own parameter values, grids cached in the object);
 * :mod:`.chunk`: one chunk in memory (``simulate_chunk``), ``config_hash``;
@@ -33,7 +34,7 @@ from ..lens.tabulated import LensTabulation
 from ..raytrace import warm_up
 from .chunk import config_hash, simulate_chunk
 from .config import ChunkSpec, SimulationConfig, chunk_plan, realisation_indices
-from .draws import draw_parameters
+from .draws import chunk_rng, draw_parameters
 from .driver import SimulateResult, simulate, simulate_to_dir
 from .files import chunk_is_valid, chunk_path, find_chunks, open_ensemble, write_chunk
 from .grids import magnify_draws, source_q_min
@@ -45,7 +46,8 @@ from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, 
 
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
-    "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "magnify_draws",
+    "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "chunk_rng",
+    "magnify_draws",
     "source_q_min", "LensTabulation", "Magnifier",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",

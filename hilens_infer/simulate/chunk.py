@@ -7,7 +7,6 @@ import dataclasses
 import hashlib
 import json
 
-import jax
 import numpy as np
 import xarray as xr
 
@@ -15,8 +14,8 @@ from .. import __version__
 from ..simset import DRAW_DIM
 from ..sources import Source
 from .config import ChunkSpec, SimulationConfig
-from .draws import draw_parameters
-from .grids import magnify_draws, source_q_min
+from .draws import KEY_DERIVATION, chunk_rng, draw_parameters
+from .grids import compile_ahead, magnify_draws, source_q_min
 from .lenses import lens_label
 from .support import mass_support
 
@@ -51,7 +50,7 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     """The SimulationSet of one chunk (``spec`` from :func:`chunk_plan`) for ``source`` behind ``lens``.
 
     ``lens`` is the LensModel of this chunk's realisation. Draws come from
-    ``fold_in(PRNGKey(config.seed), spec.index)``; the Dataset has one row per draw (coordinate
+    ``chunk_rng(config.seed, spec.index)``; the Dataset has one row per draw (coordinate
     ``draw`` = global draw index) and the attributes listed in :mod:`hilens_infer.simset` plus the
     provenance (source record, lens spec, priors, M*-M_HI relation, grids, seed, chunk). The prior is cut to
     the mass range the lens model's field supports (:func:`~hilens_infer.simulate.support.mass_support`):
@@ -59,13 +58,14 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     largest mass drawn (the prior's upper end when nothing was cut).
     """
     cosmo = config.cosmo
+    # the kernels compile in the background while the mass support and the grids are made
+    compile_ahead(lens, source.z, cosmo, config.tabulation)
     requested = config.mass_prior(source)
     centre = source.source_offsets(lens, cosmo, config.position)
     support = mass_support(lens, source.z, centre, requested, config.settings, config.nuisance, cosmo,
                            what=f"source {source.name}")
     prior = support.prior
-    key = jax.random.fold_in(jax.random.PRNGKey(int(config.seed)), int(spec.index))
-    draws = draw_parameters(key, spec.size, prior, source, config.nuisance)
+    draws = draw_parameters(chunk_rng(config.seed, spec.index), spec.size, prior, source, config.nuisance)
     res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
                         cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
                         q_min=source_q_min(source), tabulation=config.tabulation)
@@ -97,7 +97,7 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
         "realisation": -1 if spec.realisation is None else int(spec.realisation), "realisation_slot": int(spec.slot),
         "chunk": int(spec.index), "n_chunks": int(n_chunks or 0), "chunk_size": int(config.chunk),
         "draw_start": int(spec.start), "n_draws_total": int(config.n), "config_hash": chash,
-        "key_derivation": "jax.random.fold_in(jax.random.PRNGKey(seed), chunk), then split(4): mass, R_c, i, PA",
+        "key_derivation": KEY_DERIVATION,
         "source_json": source.to_json(), "source_x_arcsec": float(centre[0]), "source_y_arcsec": float(centre[1]),
         "source_ra_deg": float(ra), "source_dec_deg": float(dec), "position_mode": config.position,
         "prior_json": _json(prior.describe()), "nuisance_json": _json(config.nuisance.describe(source)),

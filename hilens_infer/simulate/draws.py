@@ -1,18 +1,31 @@
 """Seeded batched draws of (log M_HI, R_c, i, PA) from the priors (:mod:`.priors` lists them).
 
-Randomness (docs/architecture.md): one JAX key ``PRNGKey(seed)``; chunk k of a (source, lens model)
-ensemble draws from ``fold_in(key, k)`` (:func:`.chunk.simulate_chunk`), so a chunk's numbers do not
-depend on which other chunks ran, in which process, or in which order. With the same seed every
-(source, lens model) pair sees the same nuisance draws (common random numbers: differences between
-lens models are not noise). Imports priors only.
+Randomness (docs/architecture.md): NumPy's PCG64 from ``SeedSequence(seed, spawn_key=(k,))`` for chunk k of a
+(source, lens model) ensemble (:func:`chunk_rng`), so a chunk's numbers do not depend on which other chunks ran,
+in which process, or in which order; each chunk spawns one stream per quantity (mass, R_c, i, PA). With the
+same seed every (source, lens model) pair sees the same nuisance draws (common random numbers: differences
+between lens models are not noise). NumPy rather than jax.random: the draws are a few thousand numbers, and
+JAX's generator compiled five kernels (threefry seed, fold-in, split, uniform, normal) per process, ~0.8 s of a
+cold start. Imports priors only.
 """
 from __future__ import annotations
 
-import jax
 import numpy as np
 
 from ..sources import Source
-from .priors import MassPrior, NuisancePriors
+from .priors import MassPrior, NuisancePriors, generator
+
+#: what the chunk attribute ``key_derivation`` says
+KEY_DERIVATION = ("numpy PCG64(SeedSequence(seed, spawn_key=(chunk,))), then spawn(4): mass, R_c, i, PA "
+                  "(hilens_infer.simulate.draws)")
+
+
+def chunk_rng(seed: int, chunk: int) -> np.random.Generator:
+    """The generator of chunk ``chunk`` of an ensemble with ``seed`` (module docstring)."""
+    from .._testing import seed_offset  # HILENS_TEST_SEED (tests only)
+
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed) + seed_offset(),
+                                                                      spawn_key=(int(chunk),))))
 
 
 def _fold_deg(i_deg):
@@ -21,25 +34,25 @@ def _fold_deg(i_deg):
     return np.where(t > 90.0, 180.0 - t, t)
 
 
-def draw_parameters(key, n: int, prior: MassPrior, source: Source | None = None,
+def draw_parameters(rng, n: int, prior: MassPrior, source: Source | None = None,
                     nuisance: NuisancePriors | None = None) -> dict:
-    """``n`` draws of (log_mhi, r_c, inc_deg, pa_deg) [+ log_mstar] from ``key`` (JAX PRNG key), NumPy float64.
+    """``n`` draws of (log_mhi, r_c, inc_deg, pa_deg) [+ log_mstar], NumPy float64.
 
-    Priors: module docstring (METHOD.md). One subkey per quantity (``split(key, 4)``), so the
-    orientation draws do not change when only the mass prior changes.
+    ``rng``: a NumPy Generator made from a SeedSequence (:func:`chunk_rng`), a SeedSequence, an int seed or a
+    JAX key (:func:`.priors.generator`). Priors: module docstring (METHOD.md). One spawned stream per quantity,
+    so the orientation draws do not change when only the mass prior changes.
     """
     nz = nuisance or NuisancePriors()
-    k_m, k_rc, k_inc, k_pa = jax.random.split(key, 4)
-    out = prior.sample(k_m, n)
-    out["r_c"] = np.exp(nz.ln_rc_mean + nz.ln_rc_sd * np.asarray(jax.random.normal(k_rc, (n,)), float))
+    g_m, g_rc, g_inc, g_pa = (np.random.Generator(np.random.PCG64(s))
+                              for s in generator(rng).bit_generator.seed_seq.spawn(4))
+    out = prior.sample(g_m, n)
+    out["r_c"] = np.exp(nz.ln_rc_mean + nz.ln_rc_sd * g_rc.standard_normal(n))
     if source is not None and source.inc_deg is not None:
-        inc = source.inc_deg + source.inc_sigma_deg * np.asarray(jax.random.normal(k_inc, (n,)), float)
-        out["inc_deg"] = _fold_deg(inc)
+        out["inc_deg"] = _fold_deg(source.inc_deg + source.inc_sigma_deg * g_inc.standard_normal(n))
     else:  # density sin(i): cos i ~ U(0, 1) (isotropic orientations)
-        out["inc_deg"] = np.degrees(np.arccos(np.asarray(jax.random.uniform(k_inc, (n,)), float)))
+        out["inc_deg"] = np.degrees(np.arccos(g_inc.random(n)))
     if source is not None and source.pa_deg is not None:
-        pa = source.pa_deg + source.pa_sigma_deg * np.asarray(jax.random.normal(k_pa, (n,)), float)
-        out["pa_deg"] = np.mod(pa, 180.0)
+        out["pa_deg"] = np.mod(source.pa_deg + source.pa_sigma_deg * g_pa.standard_normal(n), 180.0)
     else:
-        out["pa_deg"] = np.asarray(jax.random.uniform(k_pa, (n,), minval=0.0, maxval=180.0), float)
+        out["pa_deg"] = g_pa.uniform(0.0, 180.0, n)
     return out

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -44,8 +45,9 @@ from ..jaxcache import compile_stats
 from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
 from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
 from ..raytrace.hidisk import solve_rd_kpc_blocks
-from ..raytrace.tracer import _shooter
+from ..raytrace.tracer import _shooter, _Tracer
 from ..sources import Source
+from . import gridstore
 from .priors import NuisancePriors
 
 #: sigma range of ln R_c a level's grid is sized for (draws beyond get their own grid)
@@ -166,26 +168,128 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=Non
                 _GRID_CACHE.move_to_end(key)
             return hit
     t0, c0, k0 = time.perf_counter(), time.process_time(), compile_stats()["compile_s"]
-    try:
-        g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
-    except InputError as exc:
-        if "edge of the search box" not in str(exc):
-            raise
-        st = dataclasses.replace(st, search_half_size_arcsec=2 * st.search_half_size_arcsec)
-        g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
-    hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings),
-           RayTable.from_grid(g, keep_float64=False))
-    del g
+    stored = gridstore.store_key(lens, z, centre, radius, st, cosmo) if key is not None else None
+    hit = None
+    if stored is not None:  # traced by an earlier process: read back (the same rays and weights, float32)
+        got = gridstore.load(*stored)
+        if got is not None:
+            sm, table = got
+            hit = (_GridSummary(sm["pixel_arcsec"], sm["radius_arcsec"], sm["n_pixels"], sm["n_rays"],
+                                dataclasses.replace(st, search_half_size_arcsec=sm["search_half_size_arcsec"])),
+                   table)
+            if timings is not None:
+                timings["n_grids_read"] = timings.get("n_grids_read", 0) + 1
+    if hit is None:
+        try:
+            g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
+        except InputError as exc:
+            if "edge of the search box" not in str(exc):
+                raise
+            st = dataclasses.replace(st, search_half_size_arcsec=2 * st.search_half_size_arcsec)
+            g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
+        hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings),
+               RayTable.from_grid(g, keep_float64=False))
+        del g
+        if stored is not None:
+            sm = hit[0]
+            gridstore.save(*stored, {"pixel_arcsec": sm.pixel_arcsec, "radius_arcsec": sm.radius_arcsec,
+                                     "n_pixels": sm.n_pixels, "n_rays": sm.n_rays,
+                                     "search_half_size_arcsec": sm.settings.search_half_size_arcsec}, hit[1])
+        if timings is not None:
+            timings["n_grids"] = timings.get("n_grids", 0) + 1
     if timings is not None:
         timings["grid_compile_s"] = timings.get("grid_compile_s", 0.0) + compile_stats()["compile_s"] - k0
         timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
         timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
-        timings["n_grids"] = timings.get("n_grids", 0) + 1
     if key is not None:
         cache[key] = hit
         while cache is _GRID_CACHE and len(_GRID_CACHE) > _GRID_CACHE_SIZE:
             _GRID_CACHE.popitem(last=False)
     return hit
+
+
+_AHEAD: set = set()
+
+
+def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation: LensTabulation | None = None) -> list:
+    """Start compiling, each in a background thread, the kernels a simulation behind ``lens`` at source redshift
+    ``z`` will need: the lens's tracer, the disk-parameter kernel and the ray-table evaluator (once per process;
+    per lens and redshift for the tracer; not for a lens ``tabulation`` will replace by its table). Returns the
+    threads started.
+
+    Why: a first call otherwise compiles them one after the other on its critical path (~1.2 s on two cores),
+    although the tracer is not needed before the mass support, and the evaluator not before the grids are traced
+    (~2 s). XLA compiles outside the GIL, and a call of a kernel whose compile is in flight waits for it instead of
+    compiling again, so this only moves compiles off the critical path. A failed warm-up is ignored: the real
+    call raises its own error."""
+    from ..raytrace import warm_up
+    from ..raytrace.hidisk import _PARAM_BLOCK, _disk_params_kernel
+    from ..raytrace.tracer import _TRACE_CHUNK, _chunked, _Tracer
+
+    jobs = []
+    if "eval32" not in _AHEAD:
+        _AHEAD.add("eval32")
+        jobs.append(warm_up)
+    if "disk_params" not in _AHEAD:
+        _AHEAD.add("disk_params")
+        ones = np.ones(_PARAM_BLOCK)
+        jobs.append(lambda: [np.asarray(v) for v in _disk_params_kernel(ones * 9.0, ones, ones, ones, ones * 0.0)])
+    try:
+        tab = should_tabulate(lens, LensTabulation() if tabulation is None else tabulation)
+        # made here: the cached jitted function is created on the caller's thread (one compile, not one per thread)
+        tr = None if tab else _Tracer(lens, z, cosmology)
+    except Exception:  # noqa: BLE001 -- the simulation's own call reports it
+        tr = None
+    tkey = ("tracer", id(tr._fn) if tr is not None else None)
+    if tr is not None and tkey not in _AHEAD:
+        _AHEAD.add(tkey)
+        fp = lens.footprint() if hasattr(lens, "footprint") else None
+        x0, y0 = (0.5 * (fp[0] + fp[1]), 0.5 * (fp[2] + fp[3])) if fp is not None else (0.0, 0.0)
+        jobs.append(lambda: _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0)))
+    threads = []
+    for job in jobs:
+        def run(job=job):
+            try:
+                job()
+            except Exception:  # noqa: BLE001 -- see the docstring
+                pass
+        t = threading.Thread(target=run, name="hilens-compile-ahead", daemon=True)
+        t.start()
+        threads.append(t)
+    return threads
+
+
+#: threads that trace the grids of one call (two cores here; more would mostly add memory: each grid being traced
+#: holds ~30 bytes per traced ray)
+_GRID_WORKERS = 2
+
+
+def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
+    """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
+    :func:`_grid`; the grids not yet in memory are traced (or read from the store) in :data:`_GRID_WORKERS`
+    threads, the costliest (finest pixel) first. Each grid is a pure function of its arguments, so the results do not
+    depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the phase's wall and process CPU seconds,
+    the counts are summed over the grids."""
+    if len(jobs) <= 1 or _GRID_WORKERS <= 1:
+        return [_grid(lens, z, centre, r, st_k, cosmo, key, timings, grid_cache) for st_k, r, key in jobs]
+    from concurrent.futures import ThreadPoolExecutor
+
+    _Tracer(lens, z, cosmo)  # the lens's jitted tracer is made on this thread: one compiled kernel, not one per thread
+    t0, c0 = time.perf_counter(), time.process_time()
+    local = [{} for _ in jobs]
+    order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
+    with ThreadPoolExecutor(max_workers=min(_GRID_WORKERS, len(jobs)), thread_name_prefix="hilens-grid") as ex:
+        futs = {i: ex.submit(_grid, lens, z, centre, jobs[i][1], jobs[i][0], cosmo, jobs[i][2], local[i], grid_cache)
+                for i in order}
+        out = [futs[i].result() for i in range(len(jobs))]
+    if timings is not None:
+        for d in local:
+            for k, v in d.items():
+                if k not in ("grid_s", "grid_cpu_s"):
+                    timings[k] = timings.get(k, 0) + v
+        timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
+        timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
+    return out
 
 
 def _level_rd_max(k: int, rd_hi: float, q_lo: float, st: GridSettings) -> float:
@@ -217,6 +321,17 @@ def _tabulated(lens, z, centre, radius, st, cosmo, tabulation, timings):
         timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - t0
         timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - c0
     return out
+
+
+def _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key):
+    """(lens traced, table record or None, grid cache key): :func:`_tabulated` for the largest disk of the
+    configuration (scale length ``rd_hi`` arcsec), the cache key set apart for a table."""
+    lens, tab = _tabulated(lens, z, centre, hi_disk_radius_arcsec(rd_hi, st.tail_fraction),
+                           st.at_level(st.coarsest_level), cosmo,
+                           LensTabulation() if tabulation is None else tabulation, timings)
+    if tab is not None and cache_key is not None:  # a traced table is not the model: grids apart
+        cache_key = (cache_key, "table", table_digest(lens))
+    return lens, tab, cache_key
 
 
 def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
@@ -264,11 +379,7 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
     rd_hi = _rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nz, rc_range))[1] / kpa
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
-    lens, tab = _tabulated(lens, z, centre, hi_disk_radius_arcsec(rd_hi, st.tail_fraction),
-                           st.at_level(st.coarsest_level), cosmo,
-                           LensTabulation() if tabulation is None else tabulation, timings)
-    if tab is not None and cache_key is not None:  # a traced table is not the model: grids apart
-        cache_key = (cache_key, "table", table_digest(lens))
+    lens, tab, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
     level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
     mu = np.full(n, np.nan)
     info = []
@@ -276,25 +387,24 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     k_before = compile_stats()
     g_before = (timings or {}).get("grid_s", 0.0)
     gc_before = (timings or {}).get("grid_cpu_s", 0.0)
+    plan = []  # (level, draws, rd_max, kind): every grid this call uses
     for k in np.unique(level):
         sel = np.nonzero(level == k)[0]
-        st_k = st.at_level(int(k))
         rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
-        jobs = [(sel[rd[sel] <= rd_max], rd_max, "level")]
+        plan.append((int(k), sel[rd[sel] <= rd_max], rd_max, "level"))
         over = sel[rd[sel] > rd_max]
         if over.size:  # beyond what the prior puts on this level: a grid made for exactly these draws
-            jobs.append((over, float(rd[over].max()), "overflow"))
-        for ss, r_max, what in jobs:
-            if ss.size == 0:
-                continue
-            radius = hi_disk_radius_arcsec(r_max, st.tail_fraction)
-            g, table = _grid(lens, z, centre, radius, st_k, cosmo, cache_key if what == "level" else None, timings,
-                             grid_cache)
-            mu[ss] = table.magnifications({key: v[ss] for key, v in p.items()})
-            info.append({"level": int(k), "kind": what, "rd_max_arcsec": float(r_max), "pixel_arcsec": g.pixel_arcsec,
-                         "radius_arcsec": g.radius_arcsec, "n_pixels": g.n_pixels, "n_rays": g.n_rays,
-                         "n_draws": int(ss.size), "mean_rays_per_draw": float(np.mean(table.rays_within_tail(rd[ss]))),
-                         "search_half_size_arcsec": g.settings.search_half_size_arcsec})
+            plan.append((int(k), over, float(rd[over].max()), "overflow"))
+    plan = [j for j in plan if j[1].size]
+    built = _grids_for(lens, z, centre, [(st.at_level(k), hi_disk_radius_arcsec(r_max, st.tail_fraction),
+                                          cache_key if what == "level" else None) for k, _, r_max, what in plan],
+                       cosmo, timings, grid_cache)
+    for (k, ss, r_max, what), (g, table) in zip(plan, built):
+        mu[ss] = table.magnifications({key: v[ss] for key, v in p.items()})
+        info.append({"level": int(k), "kind": what, "rd_max_arcsec": float(r_max), "pixel_arcsec": g.pixel_arcsec,
+                     "radius_arcsec": g.radius_arcsec, "n_pixels": g.n_pixels, "n_rays": g.n_rays,
+                     "n_draws": int(ss.size), "mean_rays_per_draw": float(np.mean(table.rays_within_tail(rd[ss]))),
+                     "search_half_size_arcsec": g.settings.search_half_size_arcsec})
     if timings is not None:
         total = time.perf_counter() - t0
         timings["mu_s"] = timings.get("mu_s", 0.0) + total - (timings.get("grid_s", 0.0) - g_before)
@@ -314,10 +424,11 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
 def prepare_level_grids(lens, z: float, centre, settings: GridSettings | None = None,
                         cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None, *, cache_key,
                         log_mhi_range, q_min: float | None = None, rc_range=None, grid_cache: dict | None = None,
-                        timings: dict | None = None) -> list[int]:
+                        timings: dict | None = None, tabulation: LensTabulation | None = None) -> list[int]:
     """Build now every level grid :func:`magnify_draws` can use for disks of ``log_mhi_range`` (R_c in
-    ``rc_range`` or the prior's +-6 sigma, axis ratios down to ``q_min``), as it would on demand; returns the
-    levels. Levels run from that of the largest face-on disk to that of the smallest disk at ``q_min``."""
+    ``rc_range`` or the prior's +-6 sigma, axis ratios down to ``q_min``), as it would on demand (through the
+    lens's table where ``tabulation`` asks for one, as :func:`magnify_draws` does); returns the levels. Levels run
+    from that of the largest face-on disk to that of the smallest disk at ``q_min``."""
     st = settings or GridSettings()
     cosmo = cosmology or default_cosmology()
     nz = nuisance or NuisancePriors()
@@ -325,6 +436,7 @@ def prepare_level_grids(lens, z: float, centre, settings: GridSettings | None = 
     rd_lo, rd_hi = (v / kpa for v in _rd_range_kpc(float(log_mhi_range[0]), float(log_mhi_range[1]),
                                                     *_ln_rc_bounds(nz, rc_range)))
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    lens, _, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
     k0, k1 = int(st.pixel_levels(rd_hi, 1.0)), int(st.pixel_levels(rd_lo, q_lo))
     for k in range(k0, k1 + 1):
         radius = hi_disk_radius_arcsec(_level_rd_max(k, rd_hi, q_lo, st) * (1 + 1e-9), st.tail_fraction)

@@ -21,7 +21,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..raytrace import GridSettings
-from .grids import magnify_draws, prepare_level_grids, source_q_min
+from .grids import compile_ahead, magnify_draws, prepare_level_grids, source_q_min
 from .priors import LN_RC_MEAN, NuisancePriors
 
 
@@ -114,6 +114,7 @@ class Magnifier:
     def prepare(self) -> "Magnifier":
         """Build now every level grid the declared ranges can need (else each is built by the first disk that
         needs it); returns self. After it, every call within the ranges is evaluation only."""
+        compile_ahead(self.lens, self.z, self.cosmology)
         prepare_level_grids(self.lens, self.z, self.centre_arcsec, self.settings, self.cosmology, NuisancePriors(),
                             cache_key="magnifier", log_mhi_range=self.log_mhi_range, q_min=self.q_min,
                             rc_range=self._rc_range(), grid_cache=self._grids)

@@ -18,12 +18,37 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import jax
 import numpy as np
+from scipy.stats import truncnorm
 
 from ..errors import InputError
 from ..hi.scaling import MADDOX2015, MaddoxRelation
 from ..sources import Source
+
+def generator(rng) -> np.random.Generator:
+    """A NumPy Generator (PCG64) from ``rng``: a Generator (returned as it is), a SeedSequence, an int seed, or a
+    JAX PRNG key (its key data seed the sequence). Draws are made with NumPy: no XLA compile per draw shape."""
+    if isinstance(rng, np.random.Generator):
+        if getattr(rng.bit_generator, "seed_seq", None) is None:
+            raise InputError("rng: a Generator made from a SeedSequence is needed (np.random.default_rng(seed))")
+        return rng
+    if isinstance(rng, np.random.SeedSequence):
+        return np.random.Generator(np.random.PCG64(rng))
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
+        return np.random.default_rng(int(rng))  # PCG64(SeedSequence(seed)); HILENS_TEST_SEED shifts it
+    try:
+        import jax
+
+        data = np.asarray(jax.random.key_data(rng) if jax.dtypes.issubdtype(getattr(rng, "dtype", None),
+                                                                             jax.dtypes.prng_key) else rng)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"rng must be a NumPy Generator or SeedSequence, an int seed or a JAX key, got "
+                         f"{type(rng).__name__}") from exc
+    if data.dtype != np.uint32 or data.size == 0:
+        raise InputError(f"rng must be a NumPy Generator or SeedSequence, an int seed or a JAX key, got an array "
+                         f"of {data.dtype} {data.shape}")
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(v) for v in data.ravel()])))
+
 
 #: ln R_c ~ Normal(LN_RC_MEAN, LN_RC_SD) (METHOD.md "Per-source simulation ensembles")
 LN_RC_MEAN = -0.1
@@ -165,18 +190,20 @@ class MassPrior:
         lo = LOG_MHI_LIMITS[0]
         return max(lo, m - 5 * sd), min(self._hi_limit, m + 5 * sd)
 
-    def sample(self, key, n: int) -> dict:
-        """``n`` draws: ``{"log_mhi": ...}`` (plus ``"log_mstar"`` for mstar), NumPy float64."""
+    def sample(self, rng, n: int) -> dict:
+        """``n`` draws: ``{"log_mhi": ...}`` (plus ``"log_mstar"`` for mstar), NumPy float64. ``rng``: anything
+        :func:`generator` takes (a NumPy Generator or SeedSequence, an int seed, a JAX key)."""
+        rng = generator(rng)
         lo, hi = LOG_MHI_LIMITS[0], self._hi_limit
         if self.kind == "uniform":
-            return {"log_mhi": np.asarray(jax.random.uniform(key, (n,), minval=self.a, maxval=self.b), float)}
+            return {"log_mhi": rng.uniform(self.a, self.b, n)}
         if self.kind == "normal":
-            z = jax.random.truncated_normal(key, (lo - self.a) / self.b, (hi - self.a) / self.b, (n,))
+            z = truncnorm.rvs((lo - self.a) / self.b, (hi - self.a) / self.b, size=n, random_state=rng)
             return {"log_mhi": self.a + self.b * np.asarray(z, float)}
-        k1, k2 = jax.random.split(key)
-        log_ms = self.a + self.b * np.asarray(jax.random.normal(k1, (n,)), float)
+        r1, r2 = (np.random.Generator(np.random.PCG64(s)) for s in rng.bit_generator.seed_seq.spawn(2))
+        log_ms = self.a + self.b * r1.standard_normal(n)
         mean, sc = (np.asarray(v, float) for v in self.relation(log_ms))
-        z = np.asarray(jax.random.truncated_normal(k2, (lo - mean) / sc, (hi - mean) / sc, (n,)), float)
+        z = np.asarray(truncnorm.rvs((lo - mean) / sc, (hi - mean) / sc, size=n, random_state=r2), float)
         return {"log_mhi": mean + sc * z, "log_mstar": log_ms}
 
     def describe(self) -> dict:
