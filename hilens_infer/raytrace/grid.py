@@ -217,6 +217,11 @@ class _Static:
         return isinstance(other, _Static) and all(a is b for a, b in zip(self.value, other.value))
 
 
+#: rays traced per batch while a grid is built: only the rays of kept pixels outlive a batch, so the builder's
+#: temporaries stay ~30 MB whatever the grid (tracing a whole fine level at once held ~160 MB more)
+_TRACE_BATCH_RAYS = 1 << 18
+
+
 def _sub_offsets(s: int) -> np.ndarray:
     """Offsets (units of the pixel) of an s x s sub-ray lattice centred in the pixel."""
     return (np.arange(s) + 0.5) / s - 0.5
@@ -272,19 +277,42 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         fj = np.broadcast_to((J[:, None] * m + a_m)[:, None, :], (J.size, m, m))
         return fi, fj
 
+    want_crit = bool(st.refine and st.refine_factor > 1)
+    batch = max(1, _TRACE_BATCH_RAYS // (m * m * s * s))  # cells per batch
+
     def trace_cells(cells_mask):
-        """(I, J) of the cells, their sub-rays' beta (n_cells, m m, s^2) and which land in the circle."""
+        """The cells (I, J) of ``cells_mask``, traced in batches of ~:data:`_TRACE_BATCH_RAYS` rays: which of their
+        pixels have a sub-ray in the circle (n_cells, m m), rays in the circle per cell, the float32 mean offset of
+        each pixel's sub-rays from the centre (for the critical-curve test; None without refinement) and the
+        sub-rays' beta of the pixels kept (n_kept, s^2), in cell-major order. Only the kept rays outlive a batch."""
         I, J = np.nonzero(cells_mask)
         I = I + Imin
         J = J + Jmin
-        fi, fj = pixel_indices(I, J)
-        rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (n, m, m, s^2)
-        rx = rx.reshape(I.size, m * m, s * s)
-        ry = ry.reshape(I.size, m * m, s * s)
-        return I, J, rx, ry, (rx - xs) ** 2 + (ry - ys) ** 2 < r2max
+        n = I.size
+        keep = np.empty((n, m * m), bool)
+        cell_in = np.empty(n, np.int64)
+        mx = np.empty((n, m * m), np.float32) if want_crit else None
+        my = np.empty((n, m * m), np.float32) if want_crit else None
+        kx, ky = [], []
+        for b0 in range(0, n, batch):
+            b1 = min(n, b0 + batch)
+            fi, fj = pixel_indices(I[b0:b1], J[b0:b1])
+            rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (nb, m, m, s^2)
+            rx = rx.reshape(b1 - b0, m * m, s * s)
+            ry = ry.reshape(b1 - b0, m * m, s * s)
+            inside = (rx - xs) ** 2 + (ry - ys) ** 2 < r2max
+            k = inside.any(axis=2)
+            keep[b0:b1] = k
+            cell_in[b0:b1] = inside.sum(axis=(1, 2))
+            if want_crit:  # float32 as the test works in (one rounding of the same float64 offsets)
+                mx[b0:b1] = (rx.mean(2) - xs).astype(np.float32)
+                my[b0:b1] = (ry.mean(2) - ys).astype(np.float32)
+            kx.append(rx[k])
+            ky.append(ry[k])
+        return I, J, keep, cell_in, mx, my, kx, ky
 
     parts = [trace_cells(sel)]
-    total_in = int(parts[0][4].sum())
+    total_in = int(parts[0][3].sum())
     grown = 0
     added = 0
     for grown in range(1, st.max_grow + 1):
@@ -292,7 +320,7 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         if not ring.any():
             break
         parts.append(trace_cells(ring))
-        added = int(parts[-1][4].sum())
+        added = int(parts[-1][3].sum())
         sel = sel | ring
         total_in += added
         if added <= st.converge_tol * max(total_in, 1):
@@ -300,33 +328,31 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     else:
         raise InputError(f"image region did not converge after {st.max_grow} rings (last ring added {added} of "
                          f"{total_in} rays); increase search_half_size_arcsec or coarse_pixel_arcsec")
-    I, J, rx, ry, inside = (np.concatenate([q[k] for q in parts]) if len(parts) > 1 else parts[0][k]
-                            for k in range(5))
-    del parts  # the per-ring arrays: a second copy of every traced ray otherwise
+    I, J, keep, cell_in = (np.concatenate([q[k] for q in parts]) for k in range(4))
     if sel[0, :].any() or sel[-1, :].any() or sel[:, 0].any() or sel[:, -1].any():
         # rays in the outer coarse ring are allowed only if none lands in the circle
         edge = np.isin(I, [Imin, Imax - 1]) | np.isin(J, [Jmin, Jmax - 1])
-        if int(inside[edge].sum()):
+        if int(cell_in[edge].sum()):
             if fp is not None:
                 raise FootprintError(
                     f"images of the source reach the edge of the lens model's footprint (disk radius "
-                    f"{radius_arcsec:.3g} arcsec in the source plane): the model cannot hold the whole lensed disk. Use a "
-                    f"map with a larger field, or a lower upper bound of the HI-mass prior (--prior uniform:LO,HI; "
-                    f"larger masses have larger disks)")
+                    f"{radius_arcsec:.3g} arcsec in the source plane): the model cannot hold the whole lensed disk. "
+                    f"Use a map with a larger field, or a lower upper bound of the HI-mass prior (--prior "
+                    f"uniform:LO,HI; larger masses have larger disks)")
             raise InputError(f"images of the source reach the edge of the search box (half-size {H} arcsec): "
                              f"enlarge it (--search-half-size ARCSEC on the command line; "
                              f"GridSettings(search_half_size_arcsec=...) in Python)")
 
-    keep = inside.any(axis=2)                                              # (n_cells, m m)
     crit = None
-    if st.refine and st.refine_factor > 1 and keep.any():
-        # float32 as the function works in (the same values: one rounding of the same float64 offsets)
-        crit = _crosses_critical_blocks(I, J, (rx.mean(2) - xs).astype(np.float32).reshape(-1, m, m),
-                                        (ry.mean(2) - ys).astype(np.float32).reshape(-1, m, m))
+    if want_crit and keep.any():
+        crit = _crosses_critical_blocks(I, J, np.concatenate([q[4] for q in parts]).reshape(-1, m, m),
+                                        np.concatenate([q[5] for q in parts]).reshape(-1, m, m))
         crit = crit.reshape(keep.shape)[keep]
     fi, fj = (f.reshape(keep.shape) for f in pixel_indices(I, J))
     ij = np.stack([fi[keep], fj[keep]], axis=1)
-    rx, ry = rx[keep], ry[keep]
+    rx = np.concatenate([a for q in parts for a in q[6]])
+    ry = np.concatenate([a for q in parts for a in q[7]])
+    del parts
 
     # adaptive refinement: critical-curve crossings and large source-plane footprints
     ref_rows = np.zeros(0, dtype=int)
