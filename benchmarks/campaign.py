@@ -39,6 +39,9 @@ import time
 # one compute thread, as in a campaign's LocalCluster workers (set before JAX is imported)
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("HILENS_GRID_THREADS", "1")
+# every ensemble from scratch, as a campaign's first run: no grids read back from the disk store
+os.environ.setdefault("HILENS_GRID_CACHE", "0")
 
 from pathlib import Path  # noqa: E402
 

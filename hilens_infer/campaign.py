@@ -36,7 +36,7 @@ __all__ = ["CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run
 #: environment of LocalCluster workers: one compute thread each (n_workers = cores)
 WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
               "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-              "JAX_PLATFORMS": "cpu"}
+              "JAX_PLATFORMS": "cpu", "HILENS_GRID_THREADS": "1"}
 #: glibc malloc settings of LocalCluster workers, set before they are spawned (Dask's
 #: ``distributed.nanny.pre-spawn-environ``; Dask's own default trims freed memory at 64 KiB): large arrays
 #: come from the heap and freed memory is kept for the next task instead of being returned to the OS and

@@ -99,3 +99,17 @@ def test_off_and_cap(store, monkeypatch):
     monkeypatch.setenv("HILENS_GRID_CACHE_MB", "lots")
     with pytest.raises(Exception, match="HILENS_GRID_CACHE_MB"):
         gridstore.trim(store)
+
+
+def test_cache_command_reports_and_clears_the_store(store, capsys):
+    from hilens_infer.cli import main
+
+    _run(parse_lens_spec(SPEC), _draws())
+    n = len(list(store.glob("*.npz")))
+    assert main(["cache", "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)["level_grids"]
+    assert rec["dir"] == str(store) and rec["files"] == n and rec["bytes"] == sum(p.stat().st_size
+                                                                                  for p in store.glob("*.npz"))
+    assert main(["cache", "clear", "--grids"]) == 0
+    assert not (store.exists() and list(store.glob("*.npz")))
+    assert "cleared level_grids" in capsys.readouterr().out

@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -259,18 +260,29 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
     return threads
 
 
-#: threads that trace the grids of one call (two cores here; more would mostly add memory: each grid being traced
-#: holds ~30 bytes per traced ray)
-_GRID_WORKERS = 2
+def _grid_workers() -> int:
+    """Threads that trace the grids of one call: ``$HILENS_GRID_THREADS``, else min(2, cores) (more would mostly add
+    memory: each grid being traced holds its kept rays and a batch; campaign workers, one per core, set 1)."""
+    raw = os.environ.get("HILENS_GRID_THREADS")
+    if raw is None:
+        return min(2, os.cpu_count() or 1)
+    try:
+        n = int(raw)
+    except ValueError:
+        raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}") from None
+    if n < 1:
+        raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}")
+    return n
 
 
 def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
-    :func:`_grid`; the grids not yet in memory are traced (or read from the store) in :data:`_GRID_WORKERS`
+    :func:`_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
     threads, the costliest (finest pixel) first. Each grid is a pure function of its arguments, so the results do not
     depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the phase's wall and process CPU seconds,
     the counts are summed over the grids."""
-    if len(jobs) <= 1 or _GRID_WORKERS <= 1:
+    workers = min(_grid_workers(), len(jobs))
+    if workers <= 1:
         return [_grid(lens, z, centre, r, st_k, cosmo, key, timings, grid_cache) for st_k, r, key in jobs]
     from concurrent.futures import ThreadPoolExecutor
 
@@ -278,7 +290,7 @@ def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     t0, c0 = time.perf_counter(), time.process_time()
     local = [{} for _ in jobs]
     order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
-    with ThreadPoolExecutor(max_workers=min(_GRID_WORKERS, len(jobs)), thread_name_prefix="hilens-grid") as ex:
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hilens-grid") as ex:
         futs = {i: ex.submit(_grid, lens, z, centre, jobs[i][1], jobs[i][0], cosmo, jobs[i][2], local[i], grid_cache)
                 for i in order}
         out = [futs[i].result() for i in range(len(jobs))]
