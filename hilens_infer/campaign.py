@@ -33,10 +33,12 @@ from .sources import Source, load_source
 __all__ = ["CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run_task", "task_is_done",
            "run_campaign", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV"]
 
-#: environment of LocalCluster workers: one compute thread each (n_workers = cores)
+#: environment of LocalCluster workers: one compute thread each (n_workers = cores), level grids traced in the
+#: worker's thread, and no grid store: a campaign traces each (source, model) once and keeps its chunk files
+#: (resumable), so storing ~45 MB of rays per ensemble would only churn the store's cap
 WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
               "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-              "JAX_PLATFORMS": "cpu", "HILENS_GRID_THREADS": "1"}
+              "JAX_PLATFORMS": "cpu", "HILENS_GRID_THREADS": "1", "HILENS_GRID_CACHE": "0"}
 #: glibc malloc settings of LocalCluster workers, set before they are spawned (Dask's
 #: ``distributed.nanny.pre-spawn-environ``; Dask's own default trims freed memory at 64 KiB): large arrays
 #: come from the heap and freed memory is kept for the next task instead of being returned to the OS and

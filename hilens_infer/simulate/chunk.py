@@ -15,7 +15,7 @@ from ..simset import DRAW_DIM
 from ..sources import Source
 from .config import ChunkSpec, SimulationConfig
 from .draws import KEY_DERIVATION, chunk_rng, draw_parameters
-from .grids import compile_ahead, magnify_draws, source_q_min
+from .grids import compile_ahead, magnify_draws, prepare_for_draws, source_q_min
 from .lenses import lens_label
 from .support import mass_support
 
@@ -44,6 +44,35 @@ def _table_record(rec, config: SimulationConfig) -> dict:
     return out
 
 
+def _chunk_draws(source: Source, lens, config: SimulationConfig, spec: ChunkSpec):
+    """(source-plane centre [arcsec], requested prior, mass support, draws) of one chunk; starts compiling the
+    kernels in the background first (they compile while the mass support and the grids are made)."""
+    compile_ahead(lens, source.z, config.cosmo, config.tabulation)
+    requested = config.mass_prior(source)
+    centre = source.source_offsets(lens, config.cosmo, config.position)
+    support = mass_support(lens, source.z, centre, requested, config.settings, config.nuisance, config.cosmo,
+                           what=f"source {source.name}")
+    draws = draw_parameters(chunk_rng(config.seed, spec.index), spec.size, support.prior, source, config.nuisance)
+    return centre, requested, support, draws
+
+
+def prepare_chunks(source: Source, lens, config: SimulationConfig, specs, *, cache_key=None,
+                   timings: dict | None = None) -> int:
+    """Build, in threads, every level grid the chunks ``specs`` (all of one lens model ``lens``) will use, before
+    they run one by one (each chunk alone would trace only its own new levels, one or two at a time); returns the
+    number of grids. The chunks' draws are made here as :func:`simulate_chunk` makes them (a few ms), so exactly
+    the grids they need are built, whatever the ensemble's size. ``cache_key``: the one the chunks will get."""
+    specs = list(specs)
+    if len(specs) == 0:
+        return 0
+    parts = [_chunk_draws(source, lens, config, s) for s in specs]
+    centre, _, support, _ = parts[0]
+    draws = {k: np.concatenate([d[3][k] for d in parts]) for k in ("log_mhi", "r_c", "inc_deg", "pa_deg")}
+    return prepare_for_draws(lens, source.z, centre, draws, config.settings, config.cosmo, config.nuisance,
+                             cache_key=cache_key, log_mhi_range=support.prior.support(), q_min=source_q_min(source),
+                             tabulation=config.tabulation, timings=timings)
+
+
 def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSpec, *, lens_spec: str | None = None,
                    n_chunks: int | None = None, chash: str = "", cache_key=None,
                    timings: dict | None = None) -> xr.Dataset:
@@ -58,14 +87,8 @@ def simulate_chunk(source: Source, lens, config: SimulationConfig, spec: ChunkSp
     largest mass drawn (the prior's upper end when nothing was cut).
     """
     cosmo = config.cosmo
-    # the kernels compile in the background while the mass support and the grids are made
-    compile_ahead(lens, source.z, cosmo, config.tabulation)
-    requested = config.mass_prior(source)
-    centre = source.source_offsets(lens, cosmo, config.position)
-    support = mass_support(lens, source.z, centre, requested, config.settings, config.nuisance, cosmo,
-                           what=f"source {source.name}")
+    centre, requested, support, draws = _chunk_draws(source, lens, config, spec)
     prior = support.prior
-    draws = draw_parameters(chunk_rng(config.seed, spec.index), spec.size, prior, source, config.nuisance)
     res = magnify_draws(lens, source.z, centre, draws, config.settings, cosmo, config.nuisance,
                         cache_key=cache_key, timings=timings, log_mhi_range=prior.support(),
                         q_min=source_q_min(source), tabulation=config.tabulation)

@@ -13,7 +13,7 @@ from ..errors import InputError
 from ..outputs import check_output_dir
 from ..simset import DRAW_DIM
 from ..sources import load_source
-from .chunk import config_hash, simulate_chunk
+from .chunk import config_hash, prepare_chunks, simulate_chunk
 from .config import SimulationConfig, chunk_plan
 from .files import chunk_is_valid, chunk_path, write_chunk
 from .lenses import load_lens_cached, resolve_realisations
@@ -40,9 +40,14 @@ def simulate(source, lens_spec, config: SimulationConfig | None = None, z_lens: 
     plan = chunk_plan(cfg.n, cfg.chunk, reals)
     chash = config_hash(src, spec_str, z_lens, cfg, reals)
     parts = []
+    prepared = set()
     for spec in plan:
         lm = lens if lens is not None else load_lens_cached(lens_spec, z_lens, spec.realisation)
         ck = (id(lm),) if lens is not None else (spec_str, z_lens, spec.realisation)
+        if spec.realisation not in prepared:  # every grid of this lens model's chunks, traced in threads
+            prepared.add(spec.realisation)
+            prepare_chunks(src, lm, cfg, [s for s in plan if s.realisation == spec.realisation], cache_key=ck,
+                           timings=timings)
         parts.append(simulate_chunk(src, lm, cfg, spec, lens_spec=spec_str, n_chunks=len(plan), chash=chash,
                                     cache_key=ck, timings=timings))
     return _concat(parts)
@@ -101,9 +106,14 @@ def simulate_to_dir(source, lens_spec: str, config: SimulationConfig, out_dir, *
                 res.skipped.append(s.index)
                 continue
         todo.append(s)
+    prepared = set()
     for s in todo:
         lm = load_lens_cached(spec_str, z_lens, s.realisation)
         timings["load_s"] = timings.get("load_s", 0.0) + (time.perf_counter() - t0)
+        if s.realisation not in prepared:  # the grids of the chunks still to do, traced in threads
+            prepared.add(s.realisation)
+            prepare_chunks(src, lm, config, [c for c in todo if c.realisation == s.realisation],
+                           cache_key=(spec_str, z_lens, s.realisation), timings=timings)
         ds = simulate_chunk(src, lm, config, s, lens_spec=spec_str, n_chunks=len(plan), chash=chash,
                             cache_key=(spec_str, z_lens, s.realisation), timings=timings)
         write_chunk(ds, res.paths[s.index])

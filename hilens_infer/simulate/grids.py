@@ -346,6 +346,56 @@ def _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_k
     return lens, tab, cache_key
 
 
+def _plan(lens, z, centre, draws, st, cosmo, nuisance, cache_key, timings, log_mhi_range, q_min, tabulation,
+          rc_range):
+    """What :func:`magnify_draws` traces for ``draws``: (disk parameters, r_d [arcsec], kpc per arcsec, the lens
+    traced (its table or itself), the table record, the grid cache key, the grids [(level, draw indices, r_d max
+    [arcsec], "level" or "overflow")])."""
+    nz = nuisance or NuisancePriors()
+    p = hi_disk_params(draws["log_mhi"], draws["r_c"], draws["inc_deg"], draws["pa_deg"], centre[0], centre[1],
+                       z, cosmo)
+    p = {k: np.asarray(v, dtype=float) for k, v in p.items()}
+    rd = p["r_d_arcsec"]
+    if not np.all(np.isfinite(rd)):
+        bad = int(np.argmax(~np.isfinite(rd)))
+        raise InputError(f"no HI disk solution for draw {bad} (log M_HI = {draws['log_mhi'][bad]:.3f}, "
+                         f"R_c = {draws['r_c'][bad]:.3g})")
+    kpa = float(cosmo.kpc_per_arcsec(z))
+    lm = np.asarray(draws["log_mhi"], float)
+    lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
+    rd_hi = _rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nz, rc_range))[1] / kpa
+    q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
+    lens, tab, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
+    level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
+    plan = []
+    for k in np.unique(level):
+        sel = np.nonzero(level == k)[0]
+        rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
+        plan.append((int(k), sel[rd[sel] <= rd_max], rd_max, "level"))
+        over = sel[rd[sel] > rd_max]
+        if over.size:  # beyond what the prior puts on this level: a grid made for exactly these draws
+            plan.append((int(k), over, float(rd[over].max()), "overflow"))
+    return p, rd, kpa, lens, tab, cache_key, [j for j in plan if j[1].size]
+
+
+def prepare_for_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
+                      cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None, *, cache_key,
+                      log_mhi_range=None, q_min: float | None = None, tabulation: LensTabulation | None = None,
+                      rc_range=None, timings: dict | None = None) -> int:
+    """Build now (in :func:`_grid_workers` threads) every level grid :func:`magnify_draws` will use for ``draws``
+    with the same arguments, so that later calls on any subset of them (the chunks of an ensemble) find them in
+    memory; returns the number of grids. Grids made for single draws beyond their level ("overflow") are left to
+    those calls."""
+    st = settings or GridSettings()
+    cosmo = cosmology or default_cosmology()
+    _, _, _, lens, _, cache_key, plan = _plan(lens, z, centre, draws, st, cosmo, nuisance, cache_key, timings,
+                                              log_mhi_range, q_min, tabulation, rc_range)
+    jobs = [(st.at_level(k), hi_disk_radius_arcsec(r_max, st.tail_fraction), cache_key)
+            for k, _, r_max, what in plan if what == "level"]
+    _grids_for(lens, z, centre, jobs, cosmo, timings, None)
+    return len(jobs)
+
+
 def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | None = None,
                   cosmology: Cosmology | None = None, nuisance: NuisancePriors | None = None,
                   cache_key=None, timings: dict | None = None, log_mhi_range=None,
@@ -376,38 +426,15 @@ def magnify_draws(lens, z: float, centre, draws: dict, settings: GridSettings | 
     """
     st = settings or GridSettings()
     cosmo = cosmology or default_cosmology()
-    nz = nuisance or NuisancePriors()
-    p = hi_disk_params(draws["log_mhi"], draws["r_c"], draws["inc_deg"], draws["pa_deg"], centre[0], centre[1],
-                       z, cosmo)
-    p = {k: np.asarray(v, dtype=float) for k, v in p.items()}
-    rd = p["r_d_arcsec"]
-    if not np.all(np.isfinite(rd)):
-        bad = int(np.argmax(~np.isfinite(rd)))
-        raise InputError(f"no HI disk solution for draw {bad} (log M_HI = {draws['log_mhi'][bad]:.3f}, "
-                         f"R_c = {draws['r_c'][bad]:.3g})")
-    kpa = float(cosmo.kpc_per_arcsec(z))
+    p, rd, kpa, lens, tab, cache_key, plan = _plan(lens, z, centre, draws, st, cosmo, nuisance, cache_key, timings,
+                                                   log_mhi_range, q_min, tabulation, rc_range)
     n = rd.size
-    lm = np.asarray(draws["log_mhi"], float)
-    lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
-    rd_hi = _rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nz, rc_range))[1] / kpa
-    q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
-    lens, tab, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
-    level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
     mu = np.full(n, np.nan)
     info = []
     t0, c0 = time.perf_counter(), time.process_time()
     k_before = compile_stats()
     g_before = (timings or {}).get("grid_s", 0.0)
     gc_before = (timings or {}).get("grid_cpu_s", 0.0)
-    plan = []  # (level, draws, rd_max, kind): every grid this call uses
-    for k in np.unique(level):
-        sel = np.nonzero(level == k)[0]
-        rd_max = _level_rd_max(int(k), rd_hi, q_lo, st) * (1 + 1e-9)
-        plan.append((int(k), sel[rd[sel] <= rd_max], rd_max, "level"))
-        over = sel[rd[sel] > rd_max]
-        if over.size:  # beyond what the prior puts on this level: a grid made for exactly these draws
-            plan.append((int(k), over, float(rd[over].max()), "overflow"))
-    plan = [j for j in plan if j[1].size]
     built = _grids_for(lens, z, centre, [(st.at_level(k), hi_disk_radius_arcsec(r_max, st.tail_fraction),
                                           cache_key if what == "level" else None) for k, _, r_max, what in plan],
                        cosmo, timings, grid_cache)
