@@ -212,29 +212,21 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=Non
 _AHEAD: set = set()
 
 
-def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation: LensTabulation | None = None) -> list:
-    """Start compiling, each in a background thread, the kernels a simulation behind ``lens`` at source redshift
-    ``z`` will need: the lens's tracer, the disk-parameter kernel and the ray-table evaluator (once per process;
-    per lens and redshift for the tracer; not for a lens ``tabulation`` will replace by its table). Returns the
-    threads started.
+def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation: LensTabulation | None = None):
+    """Start compiling, in one background thread, the lens's tracer and then the ray-table evaluator, the kernels a
+    simulation behind ``lens`` at source redshift ``z`` needs besides the disk-parameter kernel (once per process;
+    the tracer per lens and redshift, and not for a lens ``tabulation`` will replace by its table). Returns the
+    thread, or None when there is nothing to compile.
 
-    Why: a first call otherwise compiles them one after the other on its critical path (~1.2 s on two cores),
-    although the tracer is not needed before the mass support, and the evaluator not before the grids are traced
-    (~2 s). XLA compiles outside the GIL, and a call of a kernel whose compile is in flight waits for it instead of
-    compiling again, so this only moves compiles off the critical path. A failed warm-up is ignored: the real
-    call raises its own error."""
+    Why: a first call otherwise compiles them one after the other on its critical path (~1.2 s on two cores).
+    Meanwhile the calling thread compiles the disk-parameter kernel (the mass support needs it first), and the
+    evaluator, needed only once the grids are traced (~2 s), compiles beside the grid phase. XLA compiles outside
+    the GIL, and a call of a kernel whose compile is in flight waits for it instead of compiling again, so this
+    only moves compiles off the critical path. A failed warm-up is ignored: the real call raises its own error."""
     from ..raytrace import warm_up
-    from ..raytrace.hidisk import _PARAM_BLOCK, _disk_params_kernel
-    from ..raytrace.tracer import _TRACE_CHUNK, _chunked, _Tracer
+    from ..raytrace.tracer import _TRACE_CHUNK, _chunked
 
     jobs = []
-    if "eval32" not in _AHEAD:
-        _AHEAD.add("eval32")
-        jobs.append(warm_up)
-    if "disk_params" not in _AHEAD:
-        _AHEAD.add("disk_params")
-        ones = np.ones(_PARAM_BLOCK)
-        jobs.append(lambda: [np.asarray(v) for v in _disk_params_kernel(ones * 9.0, ones, ones, ones, ones * 0.0)])
     try:
         tab = should_tabulate(lens, LensTabulation() if tabulation is None else tabulation)
         # made here: the cached jitted function is created on the caller's thread (one compile, not one per thread)
@@ -247,17 +239,22 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
         fp = lens.footprint() if hasattr(lens, "footprint") else None
         x0, y0 = (0.5 * (fp[0] + fp[1]), 0.5 * (fp[2] + fp[3])) if fp is not None else (0.0, 0.0)
         jobs.append(lambda: _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0)))
-    threads = []
-    for job in jobs:
-        def run(job=job):
+    if "eval32" not in _AHEAD:
+        _AHEAD.add("eval32")
+        jobs.append(warm_up)
+    if not jobs:
+        return None
+
+    def run():
+        for job in jobs:
             try:
                 job()
             except Exception:  # noqa: BLE001 -- see the docstring
                 pass
-        t = threading.Thread(target=run, name="hilens-compile-ahead", daemon=True)
-        t.start()
-        threads.append(t)
-    return threads
+
+    t = threading.Thread(target=run, name="hilens-compile-ahead", daemon=True)
+    t.start()
+    return t
 
 
 def _grid_workers() -> int:
