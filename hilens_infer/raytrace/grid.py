@@ -284,7 +284,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         """The cells (I, J) of ``cells_mask``, traced in batches of ~:data:`_TRACE_BATCH_RAYS` rays: which of their
         pixels have a sub-ray in the circle (n_cells, m m), rays in the circle per cell, the float32 mean offset of
         each pixel's sub-rays from the centre (for the critical-curve test; None without refinement) and the
-        sub-rays' beta of the pixels kept (n_kept, s^2), in cell-major order. Only the kept rays outlive a batch."""
+        sub-rays' beta of the pixels kept (n_kept, s^2) with their lattice indices (n_kept, 2; int32), in cell-major
+        order. Only what is kept outlives a batch."""
         I, J = np.nonzero(cells_mask)
         I = I + Imin
         J = J + Jmin
@@ -293,7 +294,7 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         cell_in = np.empty(n, np.int64)
         mx = np.empty((n, m * m), np.float32) if want_crit else None
         my = np.empty((n, m * m), np.float32) if want_crit else None
-        kx, ky = [], []
+        kx, ky, kij = [], [], []
         for b0 in range(0, n, batch):
             b1 = min(n, b0 + batch)
             fi, fj = pixel_indices(I[b0:b1], J[b0:b1])
@@ -309,7 +310,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
                 my[b0:b1] = (ry.mean(2) - ys).astype(np.float32)
             kx.append(rx[k])
             ky.append(ry[k])
-        return I, J, keep, cell_in, mx, my, kx, ky
+            kij.append(np.stack([fi.reshape(k.shape)[k], fj.reshape(k.shape)[k]], axis=1).astype(np.int32))
+        return I, J, keep, cell_in, mx, my, kx, ky, kij
 
     parts = [trace_cells(sel)]
     total_in = int(parts[0][3].sum())
@@ -345,12 +347,16 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
 
     crit = None
     if want_crit and keep.any():
-        crit = _crosses_critical_blocks(I, J, np.concatenate([q[4] for q in parts]).reshape(-1, m, m),
-                                        np.concatenate([q[5] for q in parts]).reshape(-1, m, m))
+        mx = np.concatenate([q[4] for q in parts]).reshape(-1, m, m)
+        my = np.concatenate([q[5] for q in parts]).reshape(-1, m, m)
+        parts = [q[:4] + (None, None) + q[6:] for q in parts]  # the per-part means: freed with mx, my below
+        crit = _crosses_critical_blocks(I, J, mx, my)
+        del mx, my
         crit = crit.reshape(keep.shape)[keep]
-    fi, fj = (f.reshape(keep.shape) for f in pixel_indices(I, J))
-    ij = np.stack([fi[keep], fj[keep]], axis=1)
+    # lattice indices (int32: |i|, |j| < 2^31 pixels) and rays of the kept pixels, each list freed once joined
+    ij = np.concatenate([a for q in parts for a in q[8]])
     rx = np.concatenate([a for q in parts for a in q[6]])
+    parts = [q[:6] + (None,) + q[7:8] for q in parts]
     ry = np.concatenate([a for q in parts for a in q[7]])
     del parts
 

@@ -272,10 +272,39 @@ def _grid_workers() -> int:
     return n
 
 
+def _grid_trimmed(*args):
+    """:func:`_grid` in a worker thread, then the freed heap returned to the system: each thread allocates from its
+    own malloc arena, and glibc keeps what a finished build freed there (the builds' transients added up to ~100 MB
+    of resident memory that was no longer used)."""
+    try:
+        return _grid(*args)
+    finally:
+        _malloc_trim()
+
+
+def _malloc_trim() -> None:
+    """glibc's malloc_trim(0) (every arena); nothing elsewhere."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            import ctypes
+            import ctypes.util
+
+            _LIBC = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+            _LIBC.malloc_trim.argtypes = [ctypes.c_size_t]
+        except (OSError, AttributeError):
+            _LIBC = False
+    if _LIBC:
+        _LIBC.malloc_trim(0)
+
+
+_LIBC = None
+
+
 def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
     :func:`_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
-    threads, the costliest (finest pixel) first. Each grid is a pure function of its arguments, so the results do not
+    threads, the costliest (finest pixel) first, then from the coarsest. Each grid is a pure function of its arguments, so the results do not
     depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the phase's wall and process CPU seconds,
     the counts are summed over the grids."""
     workers = min(_grid_workers(), len(jobs))
@@ -286,10 +315,13 @@ def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     _Tracer(lens, z, cosmo)  # the lens's jitted tracer is made on this thread: one compiled kernel, not one per thread
     t0, c0 = time.perf_counter(), time.process_time()
     local = [{} for _ in jobs]
-    order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
+    # the finest (costliest) grid first, then the others from the coarsest: the second finest comes last, so the two
+    # largest builds overlap least (peak memory) for about the same span
+    by_pixel = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
+    order = by_pixel[:1] + by_pixel[1:][::-1]
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hilens-grid") as ex:
-        futs = {i: ex.submit(_grid, lens, z, centre, jobs[i][1], jobs[i][0], cosmo, jobs[i][2], local[i], grid_cache)
-                for i in order}
+        futs = {i: ex.submit(_grid_trimmed, lens, z, centre, jobs[i][1], jobs[i][0], cosmo, jobs[i][2], local[i],
+                             grid_cache) for i in order}
         out = [futs[i].result() for i in range(len(jobs))]
     if timings is not None:
         for d in local:
