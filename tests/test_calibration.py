@@ -168,15 +168,16 @@ def test_relative_uncertainty_curves(fake, tmp_path):
 
 
 def test_forward_model_fresh_draws_match_single_disk_tracing():
-    """ForwardModel.draw (simulation grids) gives the mu of magnify_hi_disk for the same disk, and S_HI."""
+    """ForwardModel.draw (simulation grids) gives the mu of magnify_hi_disk for the same disk, and S_HI, within the
+    tracer's accuracy (default settings: FAST_GRID_SETTINGS trades up to a few % on nearly edge-on disks, e.g.
+    3.3 % at i = 86.5 deg here, for speed; calibration studies share them between simulation and mocks)."""
     from hilens_infer.raytrace import magnify_hi_disk
     from hilens_infer.simulate import SimulationConfig
     from hilens_infer.sources import Source
 
     spec = "sis:theta_e=20,ra=39.97134,dec=-1.58226"
     src = Source(name="sis-test", z=1.0, ra_deg=39.97134 + 8.0 / 3600, dec_deg=-1.58226 + 3.0 / 3600)
-    fm = C.ForwardModel(src, spec, SimulationConfig(prior="uniform:9,9.5", settings=C.FAST_GRID_SETTINGS),
-                        z_lens=0.375)
+    fm = C.ForwardModel(src, spec, SimulationConfig(prior="uniform:9,9.5"), z_lens=0.375)
     d = fm.draw(C.fresh_key(0), np.array([9.1, 9.3, 9.45]))
     assert set(d) >= {"log_mhi", "r_c", "inc_deg", "pa_deg", "mu", "flux_jyhz"}
     for i in range(3):

@@ -22,8 +22,8 @@ from ..simulate import SimulationConfig, draw_parameters, load_lens_cached, magn
 from ..sources import Source, load_source
 from .util import _log_c
 
-#: folded into the study seed so that fresh draws never reuse a simulation chunk's key
-#: (chunks use ``fold_in(PRNGKey(seed), k)`` with small k; this tag is far beyond any chunk index)
+#: folded into the study seed so that fresh draws never reuse a simulation chunk's random numbers (chunks use
+#: NumPy's ``SeedSequence(seed, spawn_key=(k,))``; fresh draws seed NumPy from this JAX key's data instead)
 FRESH_KEY_TAG = 0x5BC0FFEE & 0x7FFFFFFF
 #: ray-tracer settings of the demo, the notebooks' quick mode and the calibration tests: the default
 #: GridSettings except that nearly edge-on disks need only 1/8 of a pixel across their projected scale
@@ -31,7 +31,8 @@ FRESH_KEY_TAG = 0x5BC0FFEE & 0x7FFFFFFF
 #: pixels up to 4x coarser than the default. Calibration studies are unaffected because the simulations and
 #: the fresh mocks share the settings. Measured against the default for the demo source at i = 85-89 deg
 #: (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %; next to a caustic cusp of the SIE + shear test lens at
-#: i = 80-90 deg (log M_HI 9) it reaches 1.4 % (session 3), so it is not the default.
+#: i = 80-90 deg (log M_HI 9) it reaches 1.4 % (session 3), and 3.3 % for an SIS's image at i = 86.5 deg
+#: (tests/test_calibration.py, session 6), so it is not the default.
 FAST_GRID_SETTINGS = GridSettings(min_pixels_per_thickness=0.125)
 
 
