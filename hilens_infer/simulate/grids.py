@@ -28,6 +28,7 @@ simulate submodule.
 """
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import functools
 import math
@@ -254,7 +255,19 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
 
     t = threading.Thread(target=run, name="hilens-compile-ahead", daemon=True)
     t.start()
+    _AHEAD_THREADS.append(t)
     return t
+
+
+_AHEAD_THREADS: list = []
+
+
+@atexit.register
+def _join_compile_ahead() -> None:
+    """At exit, wait for a compile still running in the background (an early error can end a process mid-compile):
+    a daemon thread inside XLA while the interpreter tears JAX down could crash the exit."""
+    for t in _AHEAD_THREADS:
+        t.join(timeout=60.0)
 
 
 def _grid_workers() -> int:
