@@ -74,6 +74,7 @@ def test_marginal_and_noncentred_agree_and_recover_hidden_relation():
         assert abs(sa[k]["median"] - sb[k]["median"]) < 3 * 1.25 * se + 1e-3, (k, sa[k], sb[k])
         assert sa[k]["lo95"] - 1.5 * sd < true < sa[k]["hi95"] + 1.5 * sd, (k, sa[k])
     assert P.summarize(a)["n_divergent"] == 0
+    assert "gamma" not in sa  # without fit_gamma the redshift slope is fixed at 0 (absent)
     src = P.summarize(a)["sources"]
     assert len(src) == 20 and {"log_mhi_median", "log_mu_lo68", "log_mu_hi95"} <= set(src[0])
 
@@ -167,7 +168,8 @@ def test_forecast_widths_shrink_with_hours():
 def test_redshift_term_gamma_is_recovered_when_asked_for():
     """With ``fit_gamma`` the redshift slope of log M_HI = alpha + beta (m - 10) + gamma log10(1 + z) is sampled: a
     hidden gamma = 1.5 over z = 0.2-3 (40 sources, S/N 8) lies within the 95 % band widened by 1.5 sd (the same
-    allowance as the recovery test above; measured 1.54 [0.97, 2.17]); without it gamma is fixed at 0 (absent)."""
+    allowance as the recovery test above; measured 1.54 [0.97, 2.17]); without it gamma is fixed at 0 (absent:
+    asserted on the recovery test's fit above, which needs no fit of its own)."""
     n = 40
     z = np.linspace(0.2, 3.0, n)
     s = P.mock_sample(jax.random.PRNGKey(5), [EMUS[j % 3] for j in range(n)], z, (9.3, 0.8, 0.2, 1.5), snr=8.0,
@@ -178,4 +180,3 @@ def test_redshift_term_gamma_is_recovered_when_asked_for():
     sd = 0.5 * (g["hi68"] - g["lo68"])
     assert g["lo95"] - 1.5 * sd < 1.5 < g["hi95"] + 1.5 * sd and sd < 0.6, g
     assert sm["n_divergent"] == 0
-    assert "gamma" not in P.summarize(P.fit_population(_sample(10), num_warmup=100, num_samples=100))["population"]
