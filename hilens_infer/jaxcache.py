@@ -116,3 +116,76 @@ def compile_stats() -> dict:
         s = dict(_STATS)
     return {"compiles": s["backend_compiles"] - s["cache_hits"], "cache_hits": s["cache_hits"],
             "compile_s": s["compile_s"] + s["trace_s"] + s["lower_s"]}
+
+
+# ---- kernels stored traced -------------------------------------------------------------------------------------
+_STORED: dict = {}
+_STORED_LOCK = threading.Lock()
+_SOURCE_HASH: list = []
+
+
+def _source_hash() -> str:
+    """SHA-256 of every .py file of the package (the kernels' code and everything they import from it)."""
+    if not _SOURCE_HASH:
+        import hashlib
+
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for p in sorted(root.rglob("*.py")):
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+        _SOURCE_HASH.append(h.hexdigest())
+    return _SOURCE_HASH[0]
+
+
+def stored_kernel(name: str, fn, *example_args):
+    """``fn`` (a jitted function of fixed-shape arrays) for arguments shaped like ``example_args``, served through a
+    ``jax.export`` serialization kept in the compilation cache's folder (``exported/``).
+
+    Why: a warm persistent cache still makes JAX trace and lower the Python of every kernel to form the cache key
+    (0.2-0.3 s per kernel, under the GIL, so it cannot overlap other work); a deserialized export needs neither,
+    and its compile is then a cache read. The first process exports (the trace jit would do anyway), writes the
+    file atomically and calls the export, so both processes run the same program. Keyed by ``name``, the package's
+    source hash, the JAX version, backend and x64 flag, and the arguments' shapes and dtypes. Falls back to ``fn``
+    itself when the cache is off, ``flatbuffers`` (JAX's serialization) is missing, or anything fails."""
+    import hashlib
+    import json
+
+    import numpy as np
+
+    sig = tuple((tuple(np.shape(a)), str(getattr(a, "dtype", np.asarray(a).dtype))) for a in example_args)
+    memo = (name, sig)
+    hit = _STORED.get(memo)
+    if hit is not None:
+        return hit
+    with _STORED_LOCK:
+        hit = _STORED.get(memo)
+        if hit is not None:
+            return hit
+        out = fn
+        d = _STATE.get("dir")
+        if d is not None:
+            try:
+                from jax import export
+
+                desc = {"name": name, "source": _source_hash(), "jax": jax.__version__,
+                        "backend": jax.default_backend(), "x64": bool(jax.config.jax_enable_x64), "args": [list(s) for s in sig]}
+                key = hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
+                path = Path(d) / "exported" / f"{name}-{key[:32]}.bin"
+                exp = None
+                if path.exists():
+                    try:
+                        exp = export.deserialize(bytearray(path.read_bytes()))
+                    except Exception:  # noqa: BLE001 -- a damaged file is exported again
+                        exp = None
+                if exp is None:
+                    exp = export.export(fn)(*example_args)
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
+                    tmp.write_bytes(exp.serialize())
+                    os.replace(tmp, path)
+                out = jax.jit(exp.call)
+            except Exception:  # noqa: BLE001 -- no flatbuffers, an unwritable folder, an export JAX refuses
+                out = fn
+        _STORED[memo] = out
+        return out

@@ -37,6 +37,22 @@ def _disk_params_kernel(log_mhi, r_c, inc_deg, pa_deg, off):
     return (solve_rd_kpc(log_mhi, r_c, off), 10.0**log_mhi, jnp.deg2rad(inc_deg), jnp.deg2rad(pa_deg))
 
 
+_KERNEL: dict = {}
+
+
+def _disk_params():
+    """:func:`_disk_params_kernel` as a stored kernel for blocks of :data:`_PARAM_BLOCK` draws
+    (``jaxcache.stored_kernel``: a later process reads its traced program instead of tracing it again); the same
+    program either way."""
+    hit = _KERNEL.get(_PARAM_BLOCK)
+    if hit is None:
+        from ..jaxcache import stored_kernel
+
+        z = np.zeros(_PARAM_BLOCK)
+        hit = _KERNEL[_PARAM_BLOCK] = stored_kernel("disk_params", _disk_params_kernel, z, z, z, z, z)
+    return hit
+
+
 def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):
     """(broadcast shape, (r_d [kpc], mass [Msun], inc [rad], PA [rad])) of draws, NumPy, through
     :func:`_disk_params_kernel` in padded blocks of :data:`_PARAM_BLOCK` (one compiled shape for every count)."""
@@ -53,9 +69,10 @@ def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):
 
     cols = [pad(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)]
     res = [np.empty(m) for _ in range(4)]
+    kernel = _disk_params()
     for b0 in range(0, m, _PARAM_BLOCK):  # whole blocks: one compiled shape for every draw count
         sl = slice(b0, b0 + _PARAM_BLOCK)
-        for dst, v in zip(res, _disk_params_kernel(*(c[sl] for c in cols))):
+        for dst, v in zip(res, kernel(*(c[sl] for c in cols))):
             dst[sl] = np.asarray(v)
     return shape, tuple(v[:n].reshape(shape) for v in res)
 

@@ -203,7 +203,7 @@ class RayTable:
                          axis=1)
         q_all[:, 0] -= cx
         q_all[:, 1] -= cy
-        fn = _eval_chunk32 if precision == "float32" else _eval_chunk64
+        fn = _evaluator32() if precision == "float32" else _eval_chunk64
         chunks = self._arrays(precision)
         acc = np.zeros(rd.size)
         for c, (bx, by, w) in enumerate(chunks):
@@ -224,7 +224,7 @@ def warm_up(max_rays: int | None = None, precision: str = "float32") -> float:
     cache after the first process): one kernel serves every table, so ``max_rays`` (kept for old callers) is
     not used."""
     t0 = time.perf_counter()
-    fn = _eval_chunk32 if precision == "float32" else _eval_chunk64
+    fn = _evaluator32() if precision == "float32" else _eval_chunk64
     dt = jnp.float32 if precision == "float32" else jnp.float64
     q = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 1.0, 0.5, 0.5]), (_EVAL_BATCH, 1))
     z = jax.device_put(np.zeros(_CHUNK, dtype=dt))
@@ -276,6 +276,22 @@ def sum_rays64(x, y, w, params) -> float:
         cnt[0] = k
         tot += float(np.asarray(_eval_chunk64(*parts, q, cnt))[0])
     return tot
+
+
+_EVAL32: dict = {}
+
+
+def _evaluator32():
+    """:func:`_eval_chunk32` as a stored kernel for chunks of :data:`_CHUNK` rays (``jaxcache.stored_kernel``: a
+    later process reads its traced program instead of tracing it again); the same program either way."""
+    hit = _EVAL32.get(_CHUNK)
+    if hit is None:
+        from ..jaxcache import stored_kernel
+
+        z = np.zeros(_CHUNK, np.float32)
+        hit = _EVAL32[_CHUNK] = stored_kernel("eval_chunk32", _eval_chunk32, z, z, z, np.zeros((_EVAL_BATCH, 7)),
+                                              np.zeros(_EVAL_BATCH, np.int32))
+    return hit
 
 
 @jax.jit

@@ -317,9 +317,9 @@ _LIBC = None
 def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
     :func:`_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
-    threads, the costliest (finest pixel) first, then from the coarsest. Each grid is a pure function of its arguments, so the results do not
-    depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the phase's wall and process CPU seconds,
-    the counts are summed over the grids."""
+    threads, the costliest (finest pixel) first, then from the coarsest. Each grid is a pure function of its
+    arguments, so the results do not depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the
+    phase's wall and process CPU seconds, the counts are summed over the grids."""
     workers = min(_grid_workers(), len(jobs))
     if workers <= 1:
         return [_grid(lens, z, centre, r, st_k, cosmo, key, timings, grid_cache) for st_k, r, key in jobs]
