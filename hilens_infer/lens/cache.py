@@ -253,28 +253,36 @@ def _load(path: Path, key: str, x: np.ndarray, y: np.ndarray):
     return ax, ay
 
 
-def _store(path: Path, key: str, x, y, ax, ay, description: dict) -> bool:
-    """Write atomically (temporary file in the same directory + os.replace); False (and a warning) on failure."""
-    tmp = None
+def write_npz_atomic(path: Path, **arrays) -> None:
+    """``np.savez`` of ``arrays`` to ``path`` atomically: a temporary file in the same folder, flushed to disk, then
+    ``os.replace``-d onto the name, so a reader never sees a half-written file. Raises OSError (the temporary file
+    removed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{path.stem[:16]}.", suffix=".tmp")
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=str(path.parent), prefix=f".{key[:16]}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, ax=ax, ay=ay, x=x, y=y, key=np.str_(key), description=np.str_(_canonical_json(description)))
+            np.savez(fh, **arrays)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
-        tmp = None
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _store(path: Path, key: str, x, y, ax, ay, description: dict) -> bool:
+    """Write atomically (:func:`write_npz_atomic`); False (and a warning) on failure."""
+    try:
+        write_npz_atomic(path, ax=ax, ay=ay, x=x, y=y, key=np.str_(key),
+                         description=np.str_(_canonical_json(description)))
         return True
     except OSError as exc:
         warnings.warn(f"deflection cache: could not write {path} ({exc}); result not cached", stacklevel=3)
         return False
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
 
 
 def cached_deflection_grid(model, x_arcsec_1d, y_arcsec_1d, cache_dir=None, z_source: float | None = None,

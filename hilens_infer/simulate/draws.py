@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..sources import Source
-from .priors import MassPrior, NuisancePriors, generator
+from .priors import MassPrior, NuisancePriors, spawn
 
 #: what the chunk attribute ``key_derivation`` says
 KEY_DERIVATION = ("numpy PCG64(SeedSequence(seed, spawn_key=(chunk,))), then spawn(4): mass, R_c, i, PA "
@@ -43,8 +43,7 @@ def draw_parameters(rng, n: int, prior: MassPrior, source: Source | None = None,
     so the orientation draws do not change when only the mass prior changes.
     """
     nz = nuisance or NuisancePriors()
-    g_m, g_rc, g_inc, g_pa = (np.random.Generator(np.random.PCG64(s))
-                              for s in generator(rng).bit_generator.seed_seq.spawn(4))
+    g_m, g_rc, g_inc, g_pa = spawn(rng, 4)
     out = prior.sample(g_m, n)
     out["r_c"] = np.exp(nz.ln_rc_mean + nz.ln_rc_sd * g_rc.standard_normal(n))
     if source is not None and source.inc_deg is not None:

@@ -35,7 +35,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 import weakref
 import zipfile
@@ -45,7 +44,7 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from ..lens.cache import cosmology_fingerprint, model_hash
+from ..lens.cache import cosmology_fingerprint, model_hash, write_npz_atomic
 from ..raytrace import RayTable
 
 #: layout of the .npz files
@@ -164,17 +163,10 @@ def save(key: str, desc: dict, summary: dict, table: RayTable) -> bool:
     meta = {"key": key, "description": desc, "n": int(t["n"]), "shell": float(t["shell"]),
             "centre_arcsec": list(table.centre_arcsec), "radius_arcsec": table.radius_arcsec,
             "tail_fraction": table.tail_fraction, "summary": summary}
-    tmp = None
     try:
-        d.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}-", suffix=".npz.tmp", dir=d)
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, x=t["x"], y=t["y"], w_index=wi.astype(np.uint8).reshape(-1), w_values=wv.astype(np.float32),
-                     shell_counts=t["shell_counts"], meta=np.array(json.dumps(meta, sort_keys=True)))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, d / f"{key}.npz")
-        tmp = None
+        write_npz_atomic(d / f"{key}.npz", x=t["x"], y=t["y"], w_index=wi.astype(np.uint8).reshape(-1),
+                         w_values=wv.astype(np.float32), shell_counts=t["shell_counts"],
+                         meta=np.array(json.dumps(meta, sort_keys=True)))
     except OSError as exc:
         if not _WARNED["unwritable"]:
             warnings.warn(f"hilens_infer: the grid store {d} cannot be written ({exc}); level grids are traced in "
@@ -182,12 +174,6 @@ def save(key: str, desc: dict, summary: dict, table: RayTable) -> bool:
                           RuntimeWarning, stacklevel=3)
             _WARNED["unwritable"] = True
         return False
-    finally:
-        if tmp is not None:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
     trim(d)
     return True
 

@@ -50,6 +50,11 @@ def generator(rng) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64(np.random.SeedSequence([int(v) for v in data.ravel()])))
 
 
+def spawn(rng, k: int) -> list:
+    """``k`` independent Generators spawned from ``rng``'s SeedSequence (anything :func:`generator` takes)."""
+    return [np.random.Generator(np.random.PCG64(s)) for s in generator(rng).bit_generator.seed_seq.spawn(int(k))]
+
+
 #: ln R_c ~ Normal(LN_RC_MEAN, LN_RC_SD) (METHOD.md "Per-source simulation ensembles")
 LN_RC_MEAN = -0.1
 LN_RC_SD = 0.3
@@ -200,7 +205,7 @@ class MassPrior:
         if self.kind == "normal":
             z = truncnorm.rvs((lo - self.a) / self.b, (hi - self.a) / self.b, size=n, random_state=rng)
             return {"log_mhi": self.a + self.b * np.asarray(z, float)}
-        r1, r2 = (np.random.Generator(np.random.PCG64(s)) for s in rng.bit_generator.seed_seq.spawn(2))
+        r1, r2 = spawn(rng, 2)
         log_ms = self.a + self.b * r1.standard_normal(n)
         mean, sc = (np.asarray(v, float) for v in self.relation(log_ms))
         z = np.asarray(truncnorm.rvs((lo - mean) / sc, (hi - mean) / sc, size=n, random_state=r2), float)
