@@ -22,13 +22,17 @@ from ``jax.monitoring`` events; the benchmarks and tests take differences of two
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
 import threading
 import uuid
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 
 import jax
+import numpy as np
 
 _OFF = ("0", "off", "false", "no")
 _STATE = {"dir": None, "reason": "not initialised"}
@@ -118,17 +122,19 @@ def compile_stats() -> dict:
             "compile_s": s["compile_s"] + s["trace_s"] + s["lower_s"]}
 
 
-# ---- kernels stored traced -------------------------------------------------------------------------------------
-_STORED: dict = {}
+# ---- kernels stored compiled ----------------------------------------------------------------------------------
+_STORED: "OrderedDict[tuple, object]" = OrderedDict()
+_STORED_LIMIT = 32
 _STORED_LOCK = threading.Lock()
 _SOURCE_HASH: list = []
+_MACHINE: list = []
+#: bump when the file layout of a stored executable changes
+_EXECUTABLE_FORMAT = 1
 
 
 def _source_hash() -> str:
     """SHA-256 of every .py file of the package (the kernels' code and everything they import from it)."""
     if not _SOURCE_HASH:
-        import hashlib
-
         h = hashlib.sha256()
         root = Path(__file__).resolve().parent
         for p in sorted(root.rglob("*.py")):
@@ -138,54 +144,113 @@ def _source_hash() -> str:
     return _SOURCE_HASH[0]
 
 
-def stored_kernel(name: str, fn, *example_args):
-    """``fn`` (a jitted function of fixed-shape arrays) for arguments shaped like ``example_args``, served through a
-    ``jax.export`` serialization kept in the compilation cache's folder (``exported/``).
+def _machine() -> dict:
+    """What an XLA executable is compiled for besides its program: JAX and jaxlib versions, backend and its
+    platform version, device kind, XLA flags, and on the CPU the processor's model and instruction-set flags (XLA
+    compiles for the host's features: a cache folder shared by unlike machines must not mix them)."""
+    if not _MACHINE:
+        import platform
 
-    Why: a warm persistent cache still makes JAX trace and lower the Python of every kernel to form the cache key
-    (0.2-0.3 s per kernel, under the GIL, so it cannot overlap other work); a deserialized export needs neither,
-    and its compile is then a cache read. The first process exports (the trace jit would do anyway), writes the
-    file atomically and calls the export, so both processes run the same program. Keyed by ``name``, the package's
-    source hash, the JAX version, backend and x64 flag, and the arguments' shapes and dtypes. Falls back to ``fn``
-    itself when the cache is off, ``flatbuffers`` (JAX's serialization) is missing, or anything fails."""
-    import hashlib
-    import json
+        import jaxlib
 
-    import numpy as np
+        dev = jax.devices()[0]
+        d = {"jax": jax.__version__, "jaxlib": jaxlib.__version__, "backend": jax.default_backend(),
+             "platform_version": str(getattr(dev.client, "platform_version", "")), "device_kind": dev.device_kind,
+             "xla_flags": os.environ.get("XLA_FLAGS", ""), "machine": platform.machine()}
+        if d["backend"] == "cpu":
+            cpu = ""
+            try:
+                with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as fh:
+                    cpu = "".join(ln for ln in fh if ln.startswith(("model name", "flags")) or ln.startswith("Features"))
+            except OSError:
+                cpu = platform.processor()
+            d["cpu_sha256"] = hashlib.sha256(cpu.encode()).hexdigest()
+        _MACHINE.append(d)
+    return _MACHINE[0]
 
-    sig = tuple((tuple(np.shape(a)), str(getattr(a, "dtype", np.asarray(a).dtype))) for a in example_args)
-    memo = (name, sig)
-    hit = _STORED.get(memo)
-    if hit is not None:
-        return hit
+
+def _signature(args) -> tuple:
+    """Pytree structure, shapes and dtypes of ``args`` (what a compiled executable accepts)."""
+    leaves, tree = jax.tree_util.tree_flatten(args)
+    return (str(tree),) + tuple((tuple(np.shape(a)), str(getattr(a, "dtype", np.asarray(a).dtype))) for a in leaves)
+
+
+def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
+    """``fn`` (a jitted function) compiled for arguments shaped like ``example_args`` (same pytree structure,
+    shapes and dtypes: call the result only with such arguments), its executable kept in the compilation cache's
+    folder (``executables/``) so that a later process loads it instead of tracing, lowering and compiling again.
+
+    Why: with a warm persistent cache JAX still traces and lowers the Python of every kernel to form the cache key
+    (0.1-0.3 s per kernel, mostly under the GIL, which also slows every other thread); loading a serialized
+    executable takes ~20 ms. The first process compiles through ``fn.lower(...).compile()`` (the compile jit would
+    run anyway), writes the file atomically and returns that executable, so both processes run the same program.
+
+    Keyed by ``name``, the package's source hash, the arguments' signature, the x64 flag, the machine the
+    executable was compiled for (:func:`_machine`) and ``key`` (a JSON-able dict of everything else the traced
+    program depends on: a caller whose function closes over numbers must describe them there). A file is used
+    only if its stored description equals the wanted one. Falls back to ``fn`` itself when the cache is off or
+    anything fails (an unwritable folder, a damaged file, a backend that cannot serialize)."""
+    sig = _signature(example_args)
+    extra = json.dumps(key, sort_keys=True, default=str) if key is not None else ""
+    d = _STATE.get("dir")
+    memo = (name, sig, extra, str(d))
     with _STORED_LOCK:
         hit = _STORED.get(memo)
         if hit is not None:
+            _STORED.move_to_end(memo)
             return hit
         out = fn
-        d = _STATE.get("dir")
         if d is not None:
             try:
-                from jax import export
-
-                desc = {"name": name, "source": _source_hash(), "jax": jax.__version__,
-                        "backend": jax.default_backend(), "x64": bool(jax.config.jax_enable_x64), "args": [list(s) for s in sig]}
-                key = hashlib.sha256(json.dumps(desc, sort_keys=True).encode()).hexdigest()
-                path = Path(d) / "exported" / f"{name}-{key[:32]}.bin"
-                exp = None
-                if path.exists():
-                    try:
-                        exp = export.deserialize(bytearray(path.read_bytes()))
-                    except Exception:  # noqa: BLE001 -- a damaged file is exported again
-                        exp = None
-                if exp is None:
-                    exp = export.export(fn)(*example_args)
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
-                    tmp.write_bytes(exp.serialize())
-                    os.replace(tmp, path)
-                out = jax.jit(exp.call)
-            except Exception:  # noqa: BLE001 -- no flatbuffers, an unwritable folder, an export JAX refuses
+                out = _load_or_compile(Path(d), name, fn, example_args, sig, extra)
+            except Exception:  # noqa: BLE001 -- see the docstring: the jitted function is always right
                 out = fn
         _STORED[memo] = out
+        while len(_STORED) > _STORED_LIMIT:
+            _STORED.popitem(last=False)
         return out
+
+
+def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
+    import pickle
+
+    from jax.experimental import serialize_executable as se
+
+    desc = {"format": _EXECUTABLE_FORMAT, "name": name, "source": _source_hash(), "machine": _machine(),
+            "x64": bool(jax.config.jax_enable_x64), "args": list(sig), "key": extra}
+    text = json.dumps(desc, sort_keys=True)
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    path = folder / "executables" / f"{name}-{digest[:32]}.bin"
+    if path.exists():
+        try:
+            stored_text, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            if stored_text == text:
+                loaded = se.deserialize_and_load(payload, in_tree, out_tree)
+                jax.block_until_ready(loaded(*example_args))  # a file that loads but cannot run is not used
+                return loaded
+        except Exception:  # noqa: BLE001 -- a damaged or foreign file: compiled again and overwritten
+            pass
+
+    # compiled under a module name never used before: XLA:CPU cannot re-serialize an executable that JAX read from
+    # its persistent cache (the copy loads, then fails at run time), and a new name keeps that cache from answering
+    def stored(*args):
+        return fn(*args)
+
+    stored.__name__ = stored.__qualname__ = f"hilens_{name.replace('-', '_')}_{uuid.uuid4().hex}"
+    compiled = jax.jit(stored).lower(*example_args).compile()
+    # written only if the serialization loads and gives the executable's own numbers on the example arguments
+    try:
+        payload, in_tree, out_tree = se.serialize(compiled)
+        want = jax.tree_util.tree_leaves(compiled(*example_args))
+        got = jax.tree_util.tree_leaves(se.deserialize_and_load(payload, in_tree, out_tree)(*example_args))
+        same = len(want) == len(got) and all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                                             for a, b in zip(want, got))
+    except Exception:  # noqa: BLE001 -- not serializable here: this process uses it, the next compiles again
+        same = False
+    if not same:
+        return compiled
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    tmp.write_bytes(pickle.dumps((text, payload, in_tree, out_tree), protocol=pickle.HIGHEST_PROTOCOL))
+    os.replace(tmp, path)
+    return compiled

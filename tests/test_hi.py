@@ -370,3 +370,30 @@ def test_hidisk_bad_args():
         d.surface_density_args(5.0, mass=-1.0)
     with pytest.raises(InputError, match="x0_arcsec"):
         d.surface_density_args(5.0, x0_arcsec=float("nan"))
+
+
+def test_numpy_rd_solver_is_the_jax_solver():
+    """solve_rd_kpc_numpy (the simulations' per-draw set-up, no compile) runs the same steps as the jitted
+    solve_rd_kpc: the two agree to 1e-12 (they differ only by the libraries' exp/log rounding, ~1e-13 measured;
+    1e-7 next to the tangent case, where the root is ill-conditioned), NaN exactly where no root exists, including
+    offsets at and just past the tangent case."""
+    from hilens_infer.hi import solve_rd_kpc_numpy
+
+    rng = np.random.default_rng(5)
+    lm = np.concatenate([rng.uniform(7.0, 11.5, 3000), np.full(6, 9.0)])
+    rc = np.concatenate([np.exp(rng.normal(-0.1, 0.6, 3000)), np.full(6, 0.9)])
+    lim = float(max_log_dhi_offset(9.0, 0.9))
+    off = np.concatenate([rng.normal(0.0, 0.06, 3000), lim + np.array([-1e-3, -1e-9, 0.0, 1e-9, 1e-3, 0.2])])
+    want = np.asarray(solve_rd_kpc(lm, rc, off))
+    got = solve_rd_kpc_numpy(lm, rc, off)
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == want.shape
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert np.isnan(want).sum() > 500 and np.isfinite(want).sum() > 1500  # both branches are exercised
+    rel = np.abs(got / want - 1.0)
+    ok = np.isfinite(want)
+    assert np.max(rel[:3000][ok[:3000]]) < 1e-12
+    # at the tangent (double root) t moves by sqrt(d ln K): 1e-16 of rounding in ln K moves r_d by ~1e-8
+    assert np.max(rel[3000:][ok[3000:]]) < 1e-7
+    # broadcasting and scalars as the JAX solver
+    assert solve_rd_kpc_numpy(9.5, 0.9).shape == ()
+    assert solve_rd_kpc_numpy(np.array([9.0, 10.0]), 0.9).shape == (2,)

@@ -1,6 +1,7 @@
-"""Stored kernels (jaxcache.stored_kernel): the exported program gives the jitted function's numbers bit for bit,
-is read back by a later process (simulated by clearing the memo), survives a damaged file by exporting again, and
-is not used when the compilation cache is off."""
+"""Stored kernels (jaxcache.stored_kernel): the stored executable gives the jitted function's numbers bit for bit,
+is loaded back by a later process (simulated by clearing the memo) without compiling, survives a damaged or foreign
+file by compiling again, keys on what the caller says the program depends on, and is not used when the compilation
+cache is off."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,28 +27,101 @@ def folder(tmp_path, monkeypatch):
     jaxcache._STORED.update(saved)
 
 
-def test_stored_kernel_is_the_same_program_and_is_read_back(folder):
+def _files(folder, name="test-kernel"):
+    return sorted((folder / "executables").glob(f"{name}-*.bin"))
+
+
+def test_stored_kernel_is_the_same_program_and_is_loaded_back(folder):
     x = np.linspace(0.1, 2.0, 4096)
     want = float(_kernel(x, np.int32(7)))
     f = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(7))
     assert f is not _kernel
-    files = list((folder / "exported").glob("test-kernel-*.bin"))
+    files = _files(folder)
     assert len(files) == 1
     assert float(f(x, np.int32(7))) == want  # bit for bit
     assert float(f(x * 1.5, np.int32(3))) == float(_kernel(x * 1.5, np.int32(3)))  # a function of its data
-    jaxcache._STORED.clear()  # a later process: the file is deserialized, not exported again
+    jaxcache._STORED.clear()  # a later process: the executable is loaded, nothing is compiled or written
     mtime = files[0].stat().st_mtime_ns
+    jaxcache.listen()
+    before = jaxcache.compile_stats()
     g = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(7))
     assert float(g(x, np.int32(7))) == want and files[0].stat().st_mtime_ns == mtime
+    after = jaxcache.compile_stats()
+    assert after["compiles"] == before["compiles"] and after["cache_hits"] == before["cache_hits"]
     jaxcache._STORED.clear()
-    files[0].write_bytes(b"not a serialized export")  # damaged: exported again and rewritten
+    files[0].write_bytes(b"not a stored executable")  # damaged: compiled again and rewritten
     h = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(7))
-    assert float(h(x, np.int32(7))) == want and files[0].read_bytes() != b"not a serialized export"
-    # another shape is another kernel (and another file)
+    assert float(h(x, np.int32(7))) == want and files[0].read_bytes() != b"not a stored executable"
+    # another shape is another executable (and another file)
     jaxcache.stored_kernel("test-kernel", _kernel, x[:100], np.int32(7))
-    assert len(list((folder / "exported").glob("test-kernel-*.bin"))) == 2
+    assert len(_files(folder)) == 2
+
+
+def test_stored_kernel_keys_on_what_the_caller_declares(folder):
+    """Two closures over different numbers, told apart only by ``key``, get two executables with their own
+    numbers: a key that omitted them would serve one program for both (the failure ``key`` exists to prevent)."""
+    x = np.linspace(0.1, 2.0, 256)
+    outs, want = [], []
+    for scale in (1.0, 3.0):
+        fn = jax.jit(lambda v, s=scale: jnp.sum(v * s))
+        k = jaxcache.stored_kernel("test-closure", fn, x, key={"scale": scale})
+        outs.append(float(k(x)))
+        want.append(float(fn(x)))
+    assert outs == want and want[1] == pytest.approx(3.0 * want[0], rel=1e-15)
+    assert len(_files(folder, "test-closure")) == 2
+
+
+def test_stored_kernel_ignores_a_file_made_for_another_description(folder):
+    """A file whose stored description differs from the wanted one (another machine, JAX or source version writing
+    under a colliding name) is not loaded: the kernel is compiled for this one and the file replaced."""
+    import pickle
+
+    x = np.linspace(0.1, 2.0, 512)
+    jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(2))
+    (path,) = _files(folder)
+    text, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+    path.write_bytes(pickle.dumps((text.replace('"jax"', '"jax-other"'), payload, in_tree, out_tree)))
+    jaxcache._STORED.clear()
+    g = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(2))
+    assert float(g(x, np.int32(2))) == float(_kernel(x, np.int32(2)))
+    assert pickle.loads(path.read_bytes())[0] == text
 
 
 def test_stored_kernel_is_the_function_itself_when_the_cache_is_off(folder, monkeypatch):
     monkeypatch.setitem(jaxcache._STATE, "dir", None)
     assert jaxcache.stored_kernel("test-kernel-off", _kernel, np.ones(8), np.int32(1)) is _kernel
+
+
+def test_map_tracer_runs_a_stored_executable_with_the_jitted_numbers(folder, monkeypatch):
+    """A deflection map's tracer chunks go through a stored executable keyed by the model's hash: the same source
+    positions as the plain jitted tracer, bit for bit; another map (other numbers) gets its own executable."""
+    import jax.numpy as jnp
+
+    from hilens_infer.lens.deflection_map import DeflectionMapLens
+    from hilens_infer.lens.parametric import parse_lens_spec
+    from hilens_infer.raytrace import tracer as T
+
+    sis = parse_lens_spec("sis:theta_e=10", 0.375)
+    wcs = sis.frame.grid_wcs(81, 81, 0.5)
+    g = (np.arange(81) - 40.0) * 0.5
+    GX, GY = np.meshgrid(-g, g)
+    ae, an = (np.asarray(v) for v in sis.deflection_arcsec(jnp.asarray(GX), jnp.asarray(GY)))
+    rng = np.random.default_rng(3)
+    x, y = rng.uniform(-15, 15, 70000), rng.uniform(-15, 15, 70000)  # two chunks, the second padded
+
+    def trace(lens):
+        T._JITS.clear()
+        return T._Tracer(lens, 1.0, None).points(x, y)
+
+    lens = DeflectionMapLens.from_arrays(-ae, an, wcs, 0.375)
+    monkeypatch.setitem(jaxcache._STATE, "dir", None)
+    want = trace(lens)
+    monkeypatch.setitem(jaxcache._STATE, "dir", folder)
+    got = trace(lens)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    assert len(_files(folder, "tracer")) == 1
+    other = DeflectionMapLens.from_arrays(-1.1 * ae, 1.1 * an, wcs, 0.375)
+    bx, _ = trace(other)
+    assert len(_files(folder, "tracer")) == 2
+    assert not np.array_equal(bx, got[0])
+    T._JITS.clear()

@@ -293,6 +293,33 @@ def test_single_plane_deflections_equal_direct_tracing():
     assert sum(1 for k in R._COARSE if k[0] == id(memo) and k[1] == "alpha") == n_alpha
 
 
+def test_coarse_lattice_cut_from_a_larger_one_is_the_same_trace():
+    """A search box inside a lattice traced before (the mass support's whole footprint) is cut from it: the cell
+    boxes equal those of tracing the smaller lattice itself, bit for bit (every box is cut from one lattice of
+    cells anchored at 0, so each corner is the same number traced by the same elementwise kernel)."""
+    from hilens_infer.lens.deflection_map import DeflectionMapLens
+    from hilens_infer.lens.parametric import parse_lens_spec
+    from hilens_infer.raytrace import tracer as T
+
+    sis = parse_lens_spec("sis:theta_e=10", 0.375)
+    wcs = sis.frame.grid_wcs(201, 201, 0.5)
+    g = (np.arange(201) - 100.0) * 0.5
+    GX, GY = np.meshgrid(-g, g)
+    ae, an = (np.asarray(v) for v in sis.deflection_arcsec(jnp.asarray(GX), jnp.asarray(GY)))
+    lens = DeflectionMapLens.from_arrays(-ae, an, wcs, 0.375)
+    tr = T._Tracer(lens, 1.0, None)
+    big = T._search_lattice(lens, 0.0, 0.3, 1.0)[:4]
+    full = T._coarse_footprints(tr, 1.0, *big)
+    sub = (big[0] + 7, big[1] - 11, big[2] + 3, big[3] - 5)
+    cut = T._coarse_footprints(tr, 1.0, *sub)
+    for k in [k for k in T._COARSE if k[0] == id(lens)]:
+        del T._COARSE[k]
+    direct = T._coarse_footprints(tr, 1.0, *sub)
+    assert cut.shape == direct.shape == (4, sub[1] - sub[0], sub[3] - sub[2])
+    assert np.array_equal(cut, direct)
+    assert np.array_equal(full[:, 7:full.shape[1] - 11, 3:full.shape[2] - 5], direct)
+
+
 def test_critical_pixels_found_across_coarse_cells():
     # SIS: the critical curve is the Einstein circle; every pixel whose centre lies within ~1 pixel of it
     # must be flagged (and none far from it), whichever coarse cell its neighbours belong to

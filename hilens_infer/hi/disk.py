@@ -72,18 +72,19 @@ _N_ITER_PEAK = 50  # safeguarded Newton steps for t*; quadratic once close, bise
 _N_ITER_ROOT = 64  # ... for the root: a near-double root (K ~ h(t*)) converges only linearly (halving)
 
 
-def profile_norm(r_c):
+def profile_norm(r_c, xp=jnp):
     """Integral of the profile shape over the plane in units of r_d^2 (dimensionless).
 
     N(R_c) = 2 pi int_0^inf x exp(-x) / (1 + R_c exp(-1.6 x)) dx.
 
     N -> 2 pi as R_c -> 0. The exactly normalised profile is M_HI / (N r_d^2) * shape
     (shape from Obreschkow et al. 2009, ApJ 698, 1467). Fixed 64-node rescaled Gauss-Laguerre rule
-    (relative error < 1e-12 for 0 < R_c <= 100). jnp, broadcasts over ``r_c``.
+    (relative error < 1e-12 for 0 < R_c <= 100). Broadcasts over ``r_c``; ``xp`` the array module (``jax.numpy``,
+    default, or ``numpy``).
     """
-    r_c = jnp.asarray(r_c, dtype=float)
-    x = jnp.asarray(_GL_X)
-    return jnp.sum(jnp.asarray(_GL_WX) / (1.0 + r_c[..., None] * jnp.exp(-_H2_EXP * x)), axis=-1)
+    r_c = xp.asarray(r_c, dtype=float)
+    x = xp.asarray(_GL_X)
+    return xp.sum(xp.asarray(_GL_WX) / (1.0 + r_c[..., None] * xp.exp(-_H2_EXP * x)), axis=-1)
 
 
 def as_written_mass_ratio(r_c):
@@ -131,76 +132,91 @@ def sigma_hi_as_written_msun_per_kpc2(r_kpc, log_mhi, r_c, r_d_kpc):
 
 
 # ---- r_d solver ------------------------------------------------------------------------------------------
-def _ln_h(t, r_c):
+# Written once for two array modules (``xp``): jax.numpy (solve_rd_kpc: jit-, vmap-, grad-able) and NumPy
+# (solve_rd_kpc_numpy: the per-draw set-up of simulations, no compile). Same steps, same iteration counts; the
+# two differ only by the libraries' exp/log rounding (relative 1e-13, tests/test_hi.py).
+def _ln_h(t, r_c, xp=jnp):
     """ln h(t) = 2 ln t - t - ln(1 + R_c e^{-1.6 t}); h = t^2 x shape(t), the size condition's left side."""
-    return 2.0 * jnp.log(t) - t - jnp.log1p(r_c * jnp.exp(-_H2_EXP * t))
+    return 2.0 * xp.log(t) - t - xp.log1p(r_c * xp.exp(-_H2_EXP * t))
 
 
-def _dln_h(t, r_c):
+def _dln_h(t, r_c, xp=jnp):
     """d ln h/dt = 2/t - 1 + 1.6 q, q = R_c e^{-1.6t}/(1 + R_c e^{-1.6t}); strictly decreasing in t."""
-    e = r_c * jnp.exp(-_H2_EXP * t)
+    e = r_c * xp.exp(-_H2_EXP * t)
     return 2.0 / t - 1.0 + _H2_EXP * e / (1.0 + e)
 
 
-def _d2ln_h(t, r_c):
+def _d2ln_h(t, r_c, xp=jnp):
     """d^2 ln h/dt^2 = -2/t^2 - 2.56 q (1 - q) < 0 (ln h strictly concave)."""
-    e = r_c * jnp.exp(-_H2_EXP * t)
+    e = r_c * xp.exp(-_H2_EXP * t)
     q = e / (1.0 + e)
     return -2.0 / t**2 - _H2_EXP**2 * q * (1.0 - q)
 
 
-def _decreasing_root(g, dg, lo, hi, t0, n_iter):
+def _decreasing_root(g, dg, lo, hi, t0, n_iter, xp=jnp):
     """Root of a strictly decreasing g with g(lo) >= 0 >= g(hi): Newton, falling back to bisection.
 
-    Fixed iteration count (jit/vmap-friendly); the bracket shrinks on every step, so it cannot diverge.
+    Fixed iteration count (jit/vmap-friendly, and every element's steps independent of the others'); the bracket
+    shrinks on every step, so it cannot diverge.
     """
 
     def body(_, state):
         lo, hi, t = state
         gt = g(t)
-        lo = jnp.where(gt > 0.0, t, lo)
-        hi = jnp.where(gt > 0.0, hi, t)
+        lo = xp.where(gt > 0.0, t, lo)
+        hi = xp.where(gt > 0.0, hi, t)
         tn = t - gt / dg(t)
         inside = (tn > lo) & (tn < hi)  # also False for NaN (dg = 0)
-        return lo, hi, jnp.where(inside, tn, 0.5 * (lo + hi))
+        return lo, hi, xp.where(inside, tn, 0.5 * (lo + hi))
 
+    if xp is np:
+        state = (lo, hi, t0)
+        for i in range(n_iter):
+            state = body(i, state)
+        return state[2]
     _, _, t = jax.lax.fori_loop(0, n_iter, body, (lo, hi, t0))
     return t
 
 
-def _peak_t(r_c):
+def _peak_t(r_c, xp=jnp):
     """t* = argmax h(t): root of 2/t - 1 + 1.6 q(t) in the exact bracket [2, max(4, ln(3.2 R_c)/1.6)].
 
     Lower end: q > 0 makes the derivative positive for t <= 2. Upper end: for t >= 4, 2/t - 1 <= -1/2, and
     t >= ln(3.2 R_c)/1.6 gives 1.6 q < 1.6 R_c e^{-1.6t} <= 1/2, so the derivative is negative.
     """
-    lo = jnp.full_like(r_c, 2.0)
-    hi = jnp.maximum(4.0, jnp.log(3.2 * r_c) / _H2_EXP)
-    return _decreasing_root(lambda t: _dln_h(t, r_c), lambda t: _d2ln_h(t, r_c), lo, hi, 0.5 * (lo + hi),
-                            _N_ITER_PEAK)
+    lo = xp.full_like(r_c, 2.0)
+    hi = xp.maximum(4.0, xp.log(3.2 * r_c) / _H2_EXP)
+    return _decreasing_root(lambda t: _dln_h(t, r_c, xp), lambda t: _d2ln_h(t, r_c, xp), lo, hi, 0.5 * (lo + hi),
+                            _N_ITER_PEAK, xp)
 
 
-def _t_upper(ln_k, r_c):
+def _t_upper(ln_k, r_c, xp=jnp):
     """A t >= the larger root with ln h decreasing there.
 
     ln h(t) <= 2 ln t - t <= -(1 - 2/e) t (since ln t <= t/e), so t >= -ln K/(1 - 2/e) gives ln h <= ln K;
     max with the upper end of the t* bracket keeps it right of t*.
     """
     t_k = -ln_k / (1.0 - 2.0 / math.e)
-    return jnp.maximum(jnp.maximum(t_k, 4.0), jnp.log(3.2 * r_c) / _H2_EXP + 1e-3)
+    return xp.maximum(xp.maximum(t_k, 4.0), xp.log(3.2 * r_c) / _H2_EXP + 1e-3)
+
+
+def _larger_root_t(ln_k, r_c, xp=jnp):
+    """Larger root t of ln h(t) = ln K (NaN when ln K > max ln h)."""
+    t_star = _peak_t(r_c, xp)
+    lo = t_star
+    hi = _t_upper(ln_k, r_c, xp)
+    # start at the right end: on a concave decreasing function Newton from the right never overshoots the root
+    t = _decreasing_root(lambda t: _ln_h(t, r_c, xp) - ln_k, lambda t: _dln_h(t, r_c, xp), lo, hi, hi, _N_ITER_ROOT,
+                         xp)
+    # 1e-12 slack: an offset exactly at max_log_dhi_offset (the tangent case, t = t*) must not round to NaN
+    exists = _ln_h(t_star, r_c, xp) >= ln_k - 1e-12
+    return xp.where(exists, t, xp.nan)
 
 
 @jax.custom_jvp
 def _solve_t(ln_k, r_c):
-    """Larger root t of ln h(t) = ln K (NaN when ln K > max ln h); implicit-function derivatives."""
-    t_star = _peak_t(r_c)
-    lo = t_star
-    hi = _t_upper(ln_k, r_c)
-    # start at the right end: on a concave decreasing function Newton from the right never overshoots the root
-    t = _decreasing_root(lambda t: _ln_h(t, r_c) - ln_k, lambda t: _dln_h(t, r_c), lo, hi, hi, _N_ITER_ROOT)
-    # 1e-12 slack: an offset exactly at max_log_dhi_offset (the tangent case, t = t*) must not round to NaN
-    exists = _ln_h(t_star, r_c) >= ln_k - 1e-12
-    return jnp.where(exists, t, jnp.nan)
+    """:func:`_larger_root_t` in JAX, with implicit-function derivatives."""
+    return _larger_root_t(ln_k, r_c, jnp)
 
 
 @_solve_t.defjvp
@@ -214,10 +230,10 @@ def _solve_t_jvp(primals, tangents):
     return t, (d_ln_k - dlnh_drc * d_r_c) / _dln_h(t, r_c)
 
 
-def _ln_k(log_mhi, r_c, log_dhi_offset):
+def _ln_k(log_mhi, r_c, log_dhi_offset, xp=jnp):
     """ln K = ln[N(R_c) (D_HI/2)^2 Sigma_D / M_HI] (kpc, Msun), computed in logs to avoid overflow."""
-    ln_half_d = jnp.log(hi_diameter_kpc(log_mhi, log_dhi_offset) / 2.0)
-    return jnp.log(profile_norm(r_c)) + 2.0 * ln_half_d + _LN_SIGMA_D - _LN10 * log_mhi
+    ln_half_d = xp.log(hi_diameter_kpc(log_mhi, log_dhi_offset, xp) / 2.0)
+    return xp.log(profile_norm(r_c, xp)) + 2.0 * ln_half_d + _LN_SIGMA_D - _LN10 * log_mhi
 
 
 @jax.jit  # jitted so that eager calls do not re-trace the fixed-step loops; still vmap-/grad-able
@@ -237,6 +253,18 @@ def solve_rd_kpc(log_mhi, r_c, log_dhi_offset=0.0):
                                              jnp.asarray(log_dhi_offset, dtype=float))
     t = _solve_t(_ln_k(log_mhi, r_c, off), r_c)
     return hi_diameter_kpc(log_mhi, off) / (2.0 * t)
+
+
+def solve_rd_kpc_numpy(log_mhi, r_c, log_dhi_offset=0.0) -> np.ndarray:
+    """:func:`solve_rd_kpc` in NumPy (kpc; NumPy float64 in and out, NaN where no root): the same steps, no JAX
+    dispatch and nothing to compile, for the per-draw set-up of simulations (a fresh process would otherwise spend
+    ~1 s compiling the solver's two loops). Agrees with :func:`solve_rd_kpc` to ~1e-13 (the libraries' exp/log
+    rounding); not differentiable."""
+    log_mhi, r_c, off = np.broadcast_arrays(np.asarray(log_mhi, dtype=np.float64), np.asarray(r_c, dtype=np.float64),
+                                            np.asarray(log_dhi_offset, dtype=np.float64))
+    with np.errstate(all="ignore"):  # Newton steps at dg = 0 and log(R_c <= 0) give NaN/inf that the steps reject
+        t = _larger_root_t(_ln_k(log_mhi, r_c, off, np), r_c, np)
+        return np.asarray(hi_diameter_kpc(log_mhi, off, np) / (2.0 * t), dtype=np.float64)
 
 
 @jax.jit

@@ -26,7 +26,7 @@ SIGMA_DHI_MSUN_PER_PC2 = 1.0
 SIGMA_DHI_MSUN_PER_KPC2 = 1.0e6
 
 
-def hi_diameter_kpc(log_mhi, log_dhi_offset=0.0):
+def hi_diameter_kpc(log_mhi, log_dhi_offset=0.0, xp=jnp):
     """HI diameter D_HI in kpc, where the face-on HI surface density falls to 1 Msun/pc^2.
 
     log10(D_HI/kpc) = 0.506 log10(M_HI/Msun) - 3.293 + log_dhi_offset   (Wang et al. 2016, MNRAS 460, 2143).
@@ -36,8 +36,9 @@ def hi_diameter_kpc(log_mhi, log_dhi_offset=0.0):
     log_mhi : log10(M_HI / Msun).
     log_dhi_offset : offset from the mean relation in dex; draw it from Normal(0, WANG16_SCATTER_DEX)
         to include the relation's ~0.06 dex scatter (0 gives the mean relation).
+    xp : the array module, ``jax.numpy`` (default) or ``numpy`` (no JAX dispatch: per-draw set-up code).
     """
-    log_mhi = jnp.asarray(log_mhi, dtype=float)
+    log_mhi = xp.asarray(log_mhi, dtype=float)
     return 10.0 ** (WANG16_SLOPE * log_mhi + WANG16_INTERCEPT + log_dhi_offset)
 
 

@@ -38,6 +38,7 @@ import json
 import os
 import tempfile
 import time
+import weakref
 import warnings
 from pathlib import Path
 
@@ -143,6 +144,31 @@ def _canonical_json(obj) -> str:
 def model_hash(model) -> str:
     """SHA-256 (hex) of the canonical JSON of :func:`model_fingerprint` (stable across sessions)."""
     return hashlib.sha256(_canonical_json(model_fingerprint(model)).encode()).hexdigest()
+
+
+_HASH_MEMO: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+_HASH_MEMO_BY_ID: dict = {}
+
+
+def model_hash_memo(model) -> str | None:
+    """:func:`model_hash` of ``model``, memoised per object (hashing a 1500^2 map pair takes ~50 ms); None for a
+    model without a fingerprint. Lens models are immutable, so the memo cannot go stale."""
+    try:
+        hit = _HASH_MEMO.get(model)
+    except TypeError:  # not weak-referenceable: memo by id, checked by identity
+        ent = _HASH_MEMO_BY_ID.get(id(model))
+        hit = ent[1] if ent is not None and ent[0] is model else None
+    if hit is not None:
+        return hit or None
+    try:
+        h = model_hash(model)
+    except (InputError, TypeError, AttributeError):
+        h = ""
+    try:
+        _HASH_MEMO[model] = h
+    except TypeError:
+        _HASH_MEMO_BY_ID[id(model)] = (model, h)
+    return h or None
 
 
 def _axis(name, v) -> np.ndarray:

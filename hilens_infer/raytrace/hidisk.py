@@ -5,8 +5,6 @@ Imports ``cosmology`` and (lazily) ``hi.disk``; no other raytrace submodule.
 """
 from __future__ import annotations
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
@@ -25,62 +23,16 @@ def hi_disk_radius_arcsec(r_d_arcsec: float, tail_fraction: float = 1e-4) -> flo
     return float(x * r_d_arcsec)
 
 
-#: draws per call of the disk-parameter kernel: every draw count is padded to whole blocks (one compiled shape)
-_PARAM_BLOCK = 1024
-
-
-@jax.jit
-def _disk_params_kernel(log_mhi, r_c, inc_deg, pa_deg, off):
-    """r_d [kpc], mass [Msun], inclination and PA [rad] of one block of draws (1-D arrays of _PARAM_BLOCK)."""
-    from ..hi.disk import solve_rd_kpc
-
-    return (solve_rd_kpc(log_mhi, r_c, off), 10.0**log_mhi, jnp.deg2rad(inc_deg), jnp.deg2rad(pa_deg))
-
-
-_KERNEL: dict = {}
-
-
-def _disk_params():
-    """:func:`_disk_params_kernel` as a stored kernel for blocks of :data:`_PARAM_BLOCK` draws
-    (``jaxcache.stored_kernel``: a later process reads its traced program instead of tracing it again); the same
-    program either way."""
-    hit = _KERNEL.get(_PARAM_BLOCK)
-    if hit is None:
-        from ..jaxcache import stored_kernel
-
-        z = np.zeros(_PARAM_BLOCK)
-        hit = _KERNEL[_PARAM_BLOCK] = stored_kernel("disk_params", _disk_params_kernel, z, z, z, z, z)
-    return hit
-
-
 def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):
-    """(broadcast shape, (r_d [kpc], mass [Msun], inc [rad], PA [rad])) of draws, NumPy, through
-    :func:`_disk_params_kernel` in padded blocks of :data:`_PARAM_BLOCK` (one compiled shape for every count)."""
-    shape = np.broadcast_shapes(*(np.shape(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)))
-    n = int(np.prod(shape, dtype=np.int64))
-    m = max(1, -(-n // _PARAM_BLOCK)) * _PARAM_BLOCK
+    """(broadcast shape, (r_d [kpc], mass [Msun], inc [rad], PA [rad])) of draws, NumPy float64.
 
-    def pad(v):
-        a = np.broadcast_to(np.asarray(v, dtype=np.float64), shape).ravel()
-        out = np.empty(m)
-        out[:n] = a
-        out[n:] = a[-1] if n else 1.0  # copies of a real draw: no NaN from the padding
-        return out
+    NumPy, not a jitted kernel: this is per-draw set-up (microseconds per draw), and a kernel's compile (~1 s for
+    the r_d solver's two loops) would sit on the critical path of a fresh process, before any grid can be sized."""
+    from ..hi.disk import solve_rd_kpc_numpy
 
-    cols = [pad(v) for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)]
-    res = [np.empty(m) for _ in range(4)]
-    kernel = _disk_params()
-    for b0 in range(0, m, _PARAM_BLOCK):  # whole blocks: one compiled shape for every draw count
-        sl = slice(b0, b0 + _PARAM_BLOCK)
-        for dst, v in zip(res, kernel(*(c[sl] for c in cols))):
-            dst[sl] = np.asarray(v)
-    return shape, tuple(v[:n].reshape(shape) for v in res)
-
-
-def solve_rd_kpc_blocks(log_mhi, r_c, log_dhi_offset=0.0) -> np.ndarray:
-    """r_d [kpc] of disks (``hi.disk.solve_rd_kpc``, NumPy in and out) through the block kernel of
-    :func:`hi_disk_params`: any count, no compile of its own."""
-    return _disk_arrays(log_mhi, r_c, 0.0, 0.0, log_dhi_offset)[1][0]
+    lm, rc, inc, pa, off = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
+                                                 for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)))
+    return lm.shape, (solve_rd_kpc_numpy(lm, rc, off), 10.0**lm, np.deg2rad(inc), np.deg2rad(pa))
 
 
 def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source: float,
@@ -90,8 +42,7 @@ def hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, x0_arcsec, y0_arcsec, z_source
     log_mhi: log10 M_HI/Msun; r_c: H2/HI pressure ratio R_c; inc_deg: inclination (0 face on);
     pa_deg: position angle of the projected major axis, deg East of North; x0, y0: source-plane
     centre (arcsec, lens frame). The mass unit of the result is Msun (so densities are Msun/arcsec^2).
-    Returns NumPy float64 arrays of the arguments' broadcast shape. The draws go through one jitted kernel in
-    padded blocks of 1024, so new draw counts do not compile again.
+    Returns NumPy float64 arrays of the arguments' broadcast shape, computed in NumPy (nothing to compile).
     """
     cosmo = cosmology or default_cosmology()
     shape, (r_d_kpc, mass, inc, pa) = _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)

@@ -67,8 +67,13 @@ def _jitted(lens, z_source=None, cosmology=None):
             return m.deflection_arcsec(x, y) if z_source is None else m.source_positions(x, y, z_source, cosmology)
 
         inner = jax.jit(call)
+        stored = _stored_key(lens, z_source, cosmology)
 
         def fn(x, y):
+            if stored is not None and np.shape(x) == (_TRACE_CHUNK,) and np.shape(y) == (_TRACE_CHUNK,):
+                from ..jaxcache import stored_kernel
+
+                return stored_kernel("tracer", inner, leaves, x, y, key=stored)(leaves, x, y)
             return inner(leaves, x, y)
     elif z_source is None:
         fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
@@ -78,6 +83,25 @@ def _jitted(lens, z_source=None, cosmology=None):
     while len(_JITS) > _JIT_LIMIT:
         _JITS.popitem(last=False)
     return fn
+
+
+def _stored_key(lens, z_source, cosmology) -> dict | None:
+    """What a lens's compiled tracer depends on besides its argument shapes (``jaxcache.stored_kernel``): the
+    class, the SHA-256 of the model's numbers (``lens.cache.model_hash``: the maps and every static parameter
+    the trace reads), and for a source-plane trace the redshift and cosmology. None (plain jit) for a lens with no
+    fingerprint: its program could depend on numbers nothing describes."""
+    from ..lens.cache import cosmology_fingerprint, model_hash_memo
+
+    h = model_hash_memo(lens)
+    if h is None:
+        return None
+    try:
+        d = {"class": f"{type(lens).__module__}.{type(lens).__qualname__}", "model": h}
+        if z_source is not None:
+            d.update(z_source=float(z_source), cosmology=cosmology_fingerprint(cosmology))
+        return d
+    except Exception:  # noqa: BLE001 -- no fingerprint (InputError) or one that cannot be formed
+        return None
 
 
 def _shooter(lens, z_source: float, cosmology: Cosmology | None):
@@ -149,8 +173,8 @@ class _Tracer:
         return _finite(bx, by) if finite else (bx, by)
 
 
-#: coarse-lattice footprints per (lens, z, cosmology, cell, box) (LRU): shared by every pixel level of one
-#: source, so a source's levels trace the search box once
+#: traced coarse lattices per (lens, z, cosmology, cell, box) (LRU): a box inside one traced before is cut from it, so
+#: a source's mass support (the whole footprint) and its pixel levels (the search box) trace the lattice once
 _COARSE: "OrderedDict[tuple, tuple]" = OrderedDict()
 _COARSE_LIMIT = 8
 _COARSE_LOCK = threading.Lock()
@@ -195,23 +219,36 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
     EX, EY = np.meshgrid(ex, ey, indexing="ij")
     CX = 0.5 * (EX[:-1, :-1] + EX[1:, 1:])
     CY = 0.5 * (EY[:-1, :-1] + EY[1:, 1:])
-    x = np.concatenate([EX.ravel(), CX.ravel()])
-    y = np.concatenate([EY.ravel(), CY.ravel()])
-    box = (round(cp, 12), Imin, Imax, Jmin, Jmax)
     if tracer.eff is not None:
-        key = (id(tracer.lens), "alpha") + box
+        base = (id(tracer.lens), "alpha", round(cp, 12))
     else:
-        key = (id(tracer.lens), tracer.z_source, id(tracer.cosmology)) + box
+        base = (id(tracer.lens), tracer.z_source, id(tracer.cosmology), round(cp, 12))
     with _COARSE_LOCK:  # the level grids of one source are traced in threads and share this lattice: trace it once
-        hit = _COARSE.get(key)
-        if hit is not None and hit[0] is tracer.lens and hit[1] is tracer.cosmology:
-            _COARSE.move_to_end(key)
-            a, b = hit[2]
-        else:
+        a = b = None
+        # any lattice traced before with this cell and a box holding this one (every box is cut from the same lattice
+        # of cells anchored at 0, so a point's coordinates and its trace are the same numbers whatever the box)
+        for key, (lens, cosmo, (i0, i1, j0, j1), arrays) in reversed(_COARSE.items()):
+            if (key[:-1] == base and lens is tracer.lens and (tracer.eff is not None or cosmo is tracer.cosmology)
+                    and i0 <= Imin and Imax <= i1 and j0 <= Jmin and Jmax <= j1):
+                _COARSE.move_to_end(key)
+                ci, cj = slice(Imin - i0, Imax - i0 + 1), slice(Jmin - j0, Jmax - j0 + 1)
+                mi, mj = slice(Imin - i0, Imax - i0), slice(Jmin - j0, Jmax - j0)
+                a = np.concatenate([arrays[0][ci, cj].ravel(), arrays[2][mi, mj].ravel()])
+                b = np.concatenate([arrays[1][ci, cj].ravel(), arrays[3][mi, mj].ravel()])
+                break
+        if a is None:
+            x = np.concatenate([EX.ravel(), CX.ravel()])
+            y = np.concatenate([EY.ravel(), CY.ravel()])
             a, b = _chunked(tracer._fn, x, y)
-            _COARSE[key] = (tracer.lens, tracer.cosmology, (a, b))
+            nc = EX.size
+            arrays = (a[:nc].reshape(EX.shape), b[:nc].reshape(EX.shape), a[nc:].reshape(CX.shape),
+                      b[nc:].reshape(CX.shape))
+            _COARSE[base + ((Imin, Imax, Jmin, Jmax),)] = (tracer.lens, tracer.cosmology, (Imin, Imax, Jmin, Jmax),
+                                                           arrays)
             while len(_COARSE) > _COARSE_LIMIT:
                 _COARSE.popitem(last=False)
+    x = np.concatenate([EX.ravel(), CX.ravel()])
+    y = np.concatenate([EY.ravel(), CY.ravel()])
     bx, by = (x - tracer.eff * a, y - tracer.eff * b) if tracer.eff is not None else (a, b)
     bx, by = _finite(bx, by)
     nc = EX.size

@@ -15,7 +15,7 @@ from ..simset import DRAW_DIM
 from ..sources import Source
 from .config import ChunkSpec, SimulationConfig
 from .draws import KEY_DERIVATION, chunk_rng, draw_parameters
-from .grids import compile_ahead, magnify_draws, prepare_for_draws, source_q_min
+from .grids import magnify_draws, prepare_for_draws, source_q_min
 from .lenses import lens_label
 from .support import mass_support
 
@@ -45,9 +45,7 @@ def _table_record(rec, config: SimulationConfig) -> dict:
 
 
 def _chunk_draws(source: Source, lens, config: SimulationConfig, spec: ChunkSpec):
-    """(source-plane centre [arcsec], requested prior, mass support, draws) of one chunk; starts compiling the
-    kernels in the background first (they compile while the mass support and the grids are made)."""
-    compile_ahead(lens, source.z, config.cosmo, config.tabulation)
+    """(source-plane centre [arcsec], requested prior, mass support, draws) of one chunk (NumPy, a few ms)."""
     requested = config.mass_prior(source)
     centre = source.source_offsets(lens, config.cosmo, config.position)
     support = mass_support(lens, source.z, centre, requested, config.settings, config.nuisance, config.cosmo,

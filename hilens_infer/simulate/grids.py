@@ -42,11 +42,10 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from ..hi.disk import Q_MIN
+from ..hi.disk import Q_MIN, solve_rd_kpc_numpy
 from ..jaxcache import compile_stats
 from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
 from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
-from ..raytrace.hidisk import solve_rd_kpc_blocks
 from ..raytrace.tracer import _shooter, _Tracer
 from ..sources import Source
 from . import gridstore
@@ -69,7 +68,7 @@ def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tup
     m = np.linspace(lo, hi, 17)
     lr = np.linspace(ln_rc_lo, ln_rc_hi, 17)
     M, L = np.meshgrid(m, lr)
-    rd = solve_rd_kpc_blocks(M.ravel(), np.exp(L.ravel()))  # the disk-parameter kernel: no compile of its own
+    rd = solve_rd_kpc_numpy(M.ravel(), np.exp(L.ravel()))  # NumPy: nothing to compile before the grids
     rd = rd[np.isfinite(rd)]
     if rd.size == 0:
         raise InputError(f"no Obreschkow disk solution for log M_HI in [{lo}, {hi}]")
@@ -328,10 +327,8 @@ def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     _Tracer(lens, z, cosmo)  # the lens's jitted tracer is made on this thread: one compiled kernel, not one per thread
     t0, c0 = time.perf_counter(), time.process_time()
     local = [{} for _ in jobs]
-    # the finest (costliest) grid first, then the others from the coarsest: the second finest comes last, so the two
-    # largest builds overlap least (peak memory) for about the same span
-    by_pixel = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
-    order = by_pixel[:1] + by_pixel[1:][::-1]
+    # costliest first (finest pixel first): the longest build starts at once and the short ones fill in after
+    order = sorted(range(len(jobs)), key=lambda i: jobs[i][0].pixel_arcsec)
     with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="hilens-grid") as ex:
         futs = {i: ex.submit(_grid_trimmed, lens, z, centre, jobs[i][1], jobs[i][0], cosmo, jobs[i][2], local[i],
                              grid_cache) for i in order}
@@ -397,6 +394,9 @@ def _plan(lens, z, centre, draws, st, cosmo, nuisance, cache_key, timings, log_m
     p = hi_disk_params(draws["log_mhi"], draws["r_c"], draws["inc_deg"], draws["pa_deg"], centre[0], centre[1],
                        z, cosmo)
     p = {k: np.asarray(v, dtype=float) for k, v in p.items()}
+    # only now, not before the mass support: the set-up above is NumPy on this thread, which a tracing thread
+    # holding the GIL slows ~10x (and two compiles at once on two cores took as long as one after the other)
+    compile_ahead(lens, z, cosmo, tabulation)
     rd = p["r_d_arcsec"]
     if not np.all(np.isfinite(rd)):
         bad = int(np.argmax(~np.isfinite(rd)))

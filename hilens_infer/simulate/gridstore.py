@@ -36,7 +36,6 @@ import hashlib
 import json
 import os
 import warnings
-import weakref
 import zipfile
 from pathlib import Path
 
@@ -44,7 +43,7 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from ..lens.cache import cosmology_fingerprint, model_hash, write_npz_atomic
+from ..lens.cache import cosmology_fingerprint, model_hash_memo, write_npz_atomic
 from ..raytrace import RayTable
 
 #: layout of the .npz files
@@ -56,8 +55,6 @@ DEFAULT_CAP_MB = 2048
 _OFF = ("0", "off", "false", "no")
 _WARNED = {"unwritable": False}
 #: model_hash per lens object (hashing a 1500^2 map's arrays takes ~50 ms): weak keys, so lenses are not kept alive
-_LENS_HASH: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
-_LENS_HASH_BY_ID: dict = {}
 
 
 def grid_store_dir() -> Path | None:
@@ -82,32 +79,12 @@ def _cap_bytes() -> int:
     return int(mb * 1e6)
 
 
-def _lens_hash(lens) -> str | None:
-    """:func:`model_hash` of ``lens``, memoised per object; None for a lens without a fingerprint."""
-    try:
-        hit = _LENS_HASH.get(lens)
-    except TypeError:  # not weak-referenceable: memo by id, checked by identity
-        ent = _LENS_HASH_BY_ID.get(id(lens))
-        hit = ent[1] if ent is not None and ent[0] is lens else None
-    if hit is not None:
-        return hit or None
-    try:
-        h = model_hash(lens)
-    except (InputError, TypeError, AttributeError):
-        h = ""
-    try:
-        _LENS_HASH[lens] = h
-    except TypeError:
-        _LENS_HASH_BY_ID[id(lens)] = (lens, h)
-    return h or None
-
-
 def store_key(lens, z_source: float, centre_arcsec, radius_arcsec: float, settings, cosmology) -> tuple | None:
     """(key, description) of a level grid (module docstring), or None when the store is off or the lens has no
     fingerprint. ``settings``: the grid's GridSettings with its search box already sized."""
     if grid_store_dir() is None:
         return None
-    lh = _lens_hash(lens)
+    lh = model_hash_memo(lens)
     if lh is None:
         return None
     desc = {"format": STORE_FORMAT, "builder": BUILDER_VERSION, "lens_sha256": lh, "z_source": float(z_source),
