@@ -131,6 +131,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=1000, help="draws per call (default 1000)")
     ap.add_argument("--size", type=int, default=1500, help="map side in pixels of 0.2 arcsec (default 1500)")
     ap.add_argument("--keep", default=None, help="folder for the maps and the cache (default: a temporary one)")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="run the four cases this many times (fresh caches each time) and also print the median "
+                         "ratios: on a shared machine single runs scatter by ~20 %% (default 1)")
     ap.add_argument("--verbose", action="store_true", help="list the compiled functions of (a) and (b)")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--maps", default=None, help=argparse.SUPPRESS)
@@ -152,28 +155,38 @@ def main() -> None:
     files = write_hff_maps(sis, maps, "sis", 0.2, nx=args.size, ny=args.size, overwrite=True)
     print(f"SIS maps {args.size}^2 px of 0.2\" written in {time.perf_counter() - t0:.1f} s ({maps})")
     spec = f"{files['x-arcsec-deflect']},{files['y-arcsec-deflect']}"
-    tag = f"{os.getpid()}-{int(time.time())}"
-    cache, store = base / f"jax-cache-{tag}", base / f"grid-store-{tag}"
-    ra = _run_case("a", spec, args.n, str(cache), str(store))
-    rb = _run_case("b", spec, args.n, str(cache), str(store))
-    rb0 = _run_case("b", spec, args.n, str(cache), str(base / f"grid-store-empty-{tag}"))
-    rc = _run_case("c", spec, args.n, str(cache), str(store))
-    c = rc["steady"]
-    print(f"{args.n} draws, Great-Arc-like source behind the SIS map, default GridSettings, fresh processes:")
-    print(_row("(a) first call, empty caches", ra["first"], ra["peak_rss_mb"]))
-    print(_row("(b) first call, warm caches", rb["first"], rb["peak_rss_mb"]))
-    print(_row("    (b, grid store empty)", rb0["first"], rb0["peak_rss_mb"]))
-    print(_row("(c) steady state (median of 3)", c, rc["peak_rss_mb"]))
-    print("    (c) calls: " + ", ".join(f"{r['wall_s']:.3f} s" for r in rc["reps"]) +
-          f"; its first call {rc['first']['wall_s']:.2f} s")
-    ratio_a, ratio_b = ra["first"]["wall_s"] / c["wall_s"], rb["first"]["wall_s"] / c["wall_s"]
-    print(f"ratios: (a)/(c) = {ratio_a:.1f} (target <= 10)   (b)/(c) = {ratio_b:.1f} (target <= 3)   "
-          f"per draw (c): {1e3 * c['wall_s'] / args.n:.3f} ms")
-    print(f"same numbers in (a) and (b): mean mu {ra['first']['mu_mean']:.10g} / {rb['first']['mu_mean']:.10g} / "
-          f"{rb0['first']['mu_mean']:.10g}")
-    if args.verbose:
-        for label, r in (("a", ra), ("b", rb)):
-            print(f"compiled in ({label}) [name, compiles or cache reads, backend seconds]: {r['compiled']}")
+    ratios = []
+    for rep in range(max(1, args.repeat)):
+        tag = f"{os.getpid()}-{int(time.time())}-{rep}"
+        cache, store = base / f"jax-cache-{tag}", base / f"grid-store-{tag}"
+        ra = _run_case("a", spec, args.n, str(cache), str(store))
+        rb = _run_case("b", spec, args.n, str(cache), str(store))
+        rb0 = _run_case("b", spec, args.n, str(cache), str(base / f"grid-store-empty-{tag}"))
+        rc = _run_case("c", spec, args.n, str(cache), str(store))
+        c = rc["steady"]
+        head = f" (run {rep + 1} of {args.repeat})" if args.repeat > 1 else ""
+        print(f"{args.n} draws, Great-Arc-like source behind the SIS map, default GridSettings, fresh processes{head}:")
+        print(_row("(a) first call, empty caches", ra["first"], ra["peak_rss_mb"]))
+        print(_row("(b) first call, warm caches", rb["first"], rb["peak_rss_mb"]))
+        print(_row("    (b, grid store empty)", rb0["first"], rb0["peak_rss_mb"]))
+        print(_row("(c) steady state (median of 3)", c, rc["peak_rss_mb"]))
+        print("    (c) calls: " + ", ".join(f"{r['wall_s']:.3f} s" for r in rc["reps"]) +
+              f"; its first call {rc['first']['wall_s']:.2f} s")
+        ratio_a, ratio_b = ra["first"]["wall_s"] / c["wall_s"], rb["first"]["wall_s"] / c["wall_s"]
+        ratios.append((ratio_a, ratio_b, max(ra["peak_rss_mb"], rb["peak_rss_mb"], rc["peak_rss_mb"])))
+        print(f"ratios: (a)/(c) = {ratio_a:.1f} (target <= 10)   (b)/(c) = {ratio_b:.1f} (target <= 3)   "
+              f"per draw (c): {1e3 * c['wall_s'] / args.n:.3f} ms")
+        print(f"same numbers in (a) and (b): mean mu {ra['first']['mu_mean']:.10g} / {rb['first']['mu_mean']:.10g} / "
+              f"{rb0['first']['mu_mean']:.10g}")
+        if args.verbose:
+            for label, r in (("a", ra), ("b", rb)):
+                print(f"compiled in ({label}) [name, compiles or cache reads, backend seconds]: {r['compiled']}")
+    if len(ratios) > 1:
+        ra_s, rb_s, rss = (sorted(v) for v in zip(*ratios))
+        mid = len(ratios) // 2
+        print(f"over {len(ratios)} runs: median (a)/(c) = {ra_s[mid]:.1f} (range {ra_s[0]:.1f}-{ra_s[-1]:.1f}), "
+              f"median (b)/(c) = {rb_s[mid]:.1f} (range {rb_s[0]:.1f}-{rb_s[-1]:.1f}), largest peak RSS "
+              f"{rss[-1]:.0f} MB")
     if tmp is not None:
         tmp.cleanup()
 

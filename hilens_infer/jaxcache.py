@@ -16,12 +16,19 @@ compile (``jax_persistent_cache_min_compile_time_secs = 0``): ours take 0.02-0.5
 is not size-capped (JAX's cap needs the ``filelock`` package, not a dependency): ~5 MB for a simulation's
 kernels, tens of MB after many versions and lens shapes; deleting it is always safe.
 
+Stored executables. :func:`stored_kernel` keeps a hot kernel's compiled executable in ``<cache>/executables/``
+(``jax.experimental.serialize_executable``), keyed by the package's source hash, the machine and whatever the
+caller says the program depends on: a later process loads it in ~20 ms, where even a warm JAX cache traces and
+lowers the Python again for its key (0.1-0.3 s per kernel, under the GIL). Used for the ray-table evaluator and the
+deflection-map tracers.
+
 Compile counter. :func:`compile_stats` returns running totals of XLA compilations in this process (and their
 seconds: tracing, lowering to MLIR and the backend compile, or the persistent-cache read that replaces it),
 from ``jax.monitoring`` events; the benchmarks and tests take differences of two snapshots.
 """
 from __future__ import annotations
 
+import atexit
 import hashlib
 import json
 import os
@@ -238,19 +245,43 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
 
     stored.__name__ = stored.__qualname__ = f"hilens_{name.replace('-', '_')}_{uuid.uuid4().hex}"
     compiled = jax.jit(stored).lower(*example_args).compile()
-    # written only if the serialization loads and gives the executable's own numbers on the example arguments
+    # kept on disk from a background thread (~50 ms: serialize, check, write), off the caller's critical path
+    t = threading.Thread(target=_save, args=(path, text, compiled, example_args), name="hilens-store-kernel",
+                         daemon=True)
+    t.start()
+    _SAVING.append(t)
+    return compiled
+
+
+_SAVING: list = []
+
+
+def _save(path: Path, text: str, compiled, example_args) -> None:
+    """Write ``compiled`` to ``path`` (atomically), only if its serialization loads and gives the executable's own
+    numbers on the example arguments; anything failing leaves no file (the next process compiles again)."""
+    import pickle
+
+    from jax.experimental import serialize_executable as se
+
     try:
         payload, in_tree, out_tree = se.serialize(compiled)
         want = jax.tree_util.tree_leaves(compiled(*example_args))
         got = jax.tree_util.tree_leaves(se.deserialize_and_load(payload, in_tree, out_tree)(*example_args))
-        same = len(want) == len(got) and all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
-                                             for a, b in zip(want, got))
-    except Exception:  # noqa: BLE001 -- not serializable here: this process uses it, the next compiles again
-        same = False
-    if not same:
-        return compiled
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    tmp.write_bytes(pickle.dumps((text, payload, in_tree, out_tree), protocol=pickle.HIGHEST_PROTOCOL))
-    os.replace(tmp, path)
-    return compiled
+        if len(want) != len(got) or not all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                                            for a, b in zip(want, got)):
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
+        tmp.write_bytes(pickle.dumps((text, payload, in_tree, out_tree), protocol=pickle.HIGHEST_PROTOCOL))
+        os.replace(tmp, path)
+    except Exception:  # noqa: BLE001 -- not serializable here, or an unwritable folder: nothing is stored
+        pass
+
+
+def wait_for_stored_kernels(timeout_s: float = 60.0) -> None:
+    """Wait until the executables being written in the background are on disk (tests, and at exit)."""
+    while _SAVING:
+        _SAVING.pop().join(timeout=timeout_s)
+
+
+atexit.register(wait_for_stored_kernels)

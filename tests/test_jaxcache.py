@@ -28,6 +28,7 @@ def folder(tmp_path, monkeypatch):
 
 
 def _files(folder, name="test-kernel"):
+    jaxcache.wait_for_stored_kernels()  # written in the background
     return sorted((folder / "executables").glob(f"{name}-*.bin"))
 
 
@@ -51,6 +52,7 @@ def test_stored_kernel_is_the_same_program_and_is_loaded_back(folder):
     jaxcache._STORED.clear()
     files[0].write_bytes(b"not a stored executable")  # damaged: compiled again and rewritten
     h = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(7))
+    jaxcache.wait_for_stored_kernels()
     assert float(h(x, np.int32(7))) == want and files[0].read_bytes() != b"not a stored executable"
     # another shape is another executable (and another file)
     jaxcache.stored_kernel("test-kernel", _kernel, x[:100], np.int32(7))
@@ -83,6 +85,7 @@ def test_stored_kernel_ignores_a_file_made_for_another_description(folder):
     path.write_bytes(pickle.dumps((text.replace('"jax"', '"jax-other"'), payload, in_tree, out_tree)))
     jaxcache._STORED.clear()
     g = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(2))
+    jaxcache.wait_for_stored_kernels()
     assert float(g(x, np.int32(2))) == float(_kernel(x, np.int32(2)))
     assert pickle.loads(path.read_bytes())[0] == text
 

@@ -214,15 +214,17 @@ _AHEAD: set = set()
 
 def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation: LensTabulation | None = None):
     """Start compiling, in one background thread, the lens's tracer and then the ray-table evaluator, the kernels a
-    simulation behind ``lens`` at source redshift ``z`` needs besides the disk-parameter kernel (once per process;
-    the tracer per lens and redshift, and not for a lens ``tabulation`` will replace by its table). Returns the
-    thread, or None when there is nothing to compile.
+    simulation behind ``lens`` at source redshift ``z`` needs (once per process; the tracer per lens and redshift,
+    and not for a lens ``tabulation`` will replace by its table). Returns the thread, or None when there is nothing
+    to compile.
 
-    Why: a first call otherwise compiles them one after the other on its critical path (~1.2 s on two cores).
-    Meanwhile the calling thread compiles the disk-parameter kernel (the mass support needs it first), and the
-    evaluator, needed only once the grids are traced (~2 s), compiles beside the grid phase. XLA compiles outside
-    the GIL, and a call of a kernel whose compile is in flight waits for it instead of compiling again, so this
-    only moves compiles off the critical path. A failed warm-up is ignored: the real call raises its own error."""
+    Why: the evaluator is needed only once the grids are traced (~1.5-2 s later), so it compiles beside the grid
+    phase instead of on the critical path. Called once the calling thread's NumPy set-up is done (a tracing thread
+    holding the GIL slowed that ~10x); the tracer is usually compiled already by then (the mass support traces the
+    footprint lattice), and two compiles at once on two cores took as long as one after the other. XLA compiles
+    outside the GIL, and a call of a kernel whose compile is in flight waits for it instead of compiling again, so
+    this only moves compiles off the critical path. A failed warm-up is ignored: the real call raises its own
+    error."""
     from ..raytrace import warm_up
     from ..raytrace.tracer import _TRACE_CHUNK, _chunked
 
