@@ -189,8 +189,9 @@ def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
 
     Why: with a warm persistent cache JAX still traces and lowers the Python of every kernel to form the cache key
     (0.1-0.3 s per kernel, mostly under the GIL, which also slows every other thread); loading a serialized
-    executable takes ~20 ms. The first process compiles through ``fn.lower(...).compile()`` (the compile jit would
-    run anyway), writes the file atomically and returns that executable, so both processes run the same program.
+    executable takes ~20 ms. The first process compiles ``fn`` (under a module name of its own, see
+    :func:`_load_or_compile`), returns that executable and writes its file atomically from a background thread once
+    a deserialized copy reproduces its numbers, so both processes run the same program.
 
     Keyed by ``name``, the package's source hash, the arguments' signature, the x64 flag, the machine the
     executable was compiled for (:func:`_machine`) and ``key`` (a JSON-able dict of everything else the traced

@@ -249,22 +249,26 @@ def solve_rd_kpc(log_mhi, r_c, log_dhi_offset=0.0):
     Returns NaN where no root exists, i.e. where ``log_dhi_offset > max_log_dhi_offset(log_mhi, r_c)``: no disk
     of this shape reaches 1 Msun/pc^2 at D_HI/2 there. ``log_mhi`` = log10(M_HI/Msun), ``r_c`` > 0.
     """
-    log_mhi, r_c, off = jnp.broadcast_arrays(jnp.asarray(log_mhi, dtype=float), jnp.asarray(r_c, dtype=float),
-                                             jnp.asarray(log_dhi_offset, dtype=float))
-    t = _solve_t(_ln_k(log_mhi, r_c, off), r_c)
-    return hi_diameter_kpc(log_mhi, off) / (2.0 * t)
+    return _rd_kpc(log_mhi, r_c, log_dhi_offset, jnp, _solve_t)
 
 
 def solve_rd_kpc_numpy(log_mhi, r_c, log_dhi_offset=0.0) -> np.ndarray:
     """:func:`solve_rd_kpc` in NumPy (kpc; NumPy float64 in and out, NaN where no root): the same steps, no JAX
     dispatch and nothing to compile, for the per-draw set-up of simulations (a fresh process would otherwise spend
     ~1 s compiling the solver's two loops). Agrees with :func:`solve_rd_kpc` to ~1e-13 (the libraries' exp/log
-    rounding); not differentiable."""
-    log_mhi, r_c, off = np.broadcast_arrays(np.asarray(log_mhi, dtype=np.float64), np.asarray(r_c, dtype=np.float64),
-                                            np.asarray(log_dhi_offset, dtype=np.float64))
+    rounding), ~1e-8 next to the tangent case where the double root is ill-conditioned; not differentiable."""
     with np.errstate(all="ignore"):  # Newton steps at dg = 0 and log(R_c <= 0) give NaN/inf that the steps reject
-        t = _larger_root_t(_ln_k(log_mhi, r_c, off, np), r_c, np)
-        return np.asarray(hi_diameter_kpc(log_mhi, off, np) / (2.0 * t), dtype=np.float64)
+        return np.asarray(_rd_kpc(log_mhi, r_c, log_dhi_offset, np, lambda k, r: _larger_root_t(k, r, np)),
+                          dtype=np.float64)
+
+
+def _rd_kpc(log_mhi, r_c, log_dhi_offset, xp, larger_root):
+    """r_d = (D_HI/2)/t [kpc] with t = ``larger_root``(ln K, R_c), the arguments broadcast (module ``xp``); D_HI from
+    Wang et al. 2016 (MNRAS 460, 2143), h(t) = K the size condition on the Obreschkow et al. 2009 profile (module
+    docstring)."""
+    log_mhi, r_c, off = xp.broadcast_arrays(*(xp.asarray(v, dtype=float) for v in (log_mhi, r_c, log_dhi_offset)))
+    t = larger_root(_ln_k(log_mhi, r_c, off, xp), r_c)
+    return hi_diameter_kpc(log_mhi, off, xp) / (2.0 * t)
 
 
 @jax.jit

@@ -283,7 +283,8 @@ _EVAL32: dict = {}
 
 def _evaluator32():
     """:func:`_eval_chunk32` as a stored kernel for chunks of :data:`_CHUNK` rays (``jaxcache.stored_kernel``: a
-    later process reads its traced program instead of tracing it again); the same program either way."""
+    later process loads its compiled executable instead of tracing and compiling it again); memoised here so that a
+    call does not rebuild the example arrays."""
     hit = _EVAL32.get(_CHUNK)
     if hit is None:
         from ..jaxcache import stored_kernel

@@ -67,14 +67,17 @@ def _jitted(lens, z_source=None, cosmology=None):
             return m.deflection_arcsec(x, y) if z_source is None else m.source_positions(x, y, z_source, cosmology)
 
         inner = jax.jit(call)
-        stored = _stored_key(lens, z_source, cosmology)
+        resolved: list = []  # the chunk kernel, resolved on the first chunk (a stored executable, or inner itself)
 
         def fn(x, y):
-            if stored is not None and np.shape(x) == (_TRACE_CHUNK,) and np.shape(y) == (_TRACE_CHUNK,):
-                from ..jaxcache import stored_kernel
+            if np.shape(x) != (_TRACE_CHUNK,) or np.shape(y) != (_TRACE_CHUNK,):
+                return inner(leaves, x, y)
+            if not resolved:
+                from ..jaxcache import persistent_cache_status, stored_kernel
 
-                return stored_kernel("tracer", inner, leaves, x, y, key=stored)(leaves, x, y)
-            return inner(leaves, x, y)
+                key = _stored_key(lens, z_source, cosmology) if persistent_cache_status()["dir"] else None
+                resolved.append(inner if key is None else stored_kernel("tracer", inner, leaves, x, y, key=key))
+            return resolved[0](leaves, x, y)
     elif z_source is None:
         fn = jax.jit(lambda x, y: lens.deflection_arcsec(x, y))
     else:
@@ -95,13 +98,13 @@ def _stored_key(lens, z_source, cosmology) -> dict | None:
     h = model_hash_memo(lens)
     if h is None:
         return None
-    try:
-        d = {"class": f"{type(lens).__module__}.{type(lens).__qualname__}", "model": h}
-        if z_source is not None:
+    d = {"class": f"{type(lens).__module__}.{type(lens).__qualname__}", "model": h}
+    if z_source is not None:
+        try:
             d.update(z_source=float(z_source), cosmology=cosmology_fingerprint(cosmology))
-        return d
-    except Exception:  # noqa: BLE001 -- no fingerprint (InputError) or one that cannot be formed
-        return None
+        except (AttributeError, TypeError, ValueError):  # a cosmology astropy cannot describe: plain jit
+            return None
+    return d
 
 
 def _shooter(lens, z_source: float, cosmology: Cosmology | None):
@@ -224,7 +227,7 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
     else:
         base = (id(tracer.lens), tracer.z_source, id(tracer.cosmology), round(cp, 12))
     with _COARSE_LOCK:  # the level grids of one source are traced in threads and share this lattice: trace it once
-        a = b = None
+        traced = None  # (corner a, corner b, centre a, centre b): the tracer's output at EX/EY and CX/CY
         # any lattice traced before with this cell and a box holding this one (every box is cut from the same lattice
         # of cells anchored at 0, so a point's coordinates and its trace are the same numbers whatever the box)
         for key, (lens, cosmo, (i0, i1, j0, j1), arrays) in reversed(_COARSE.items()):
@@ -233,27 +236,23 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
                 _COARSE.move_to_end(key)
                 ci, cj = slice(Imin - i0, Imax - i0 + 1), slice(Jmin - j0, Jmax - j0 + 1)
                 mi, mj = slice(Imin - i0, Imax - i0), slice(Jmin - j0, Jmax - j0)
-                a = np.concatenate([arrays[0][ci, cj].ravel(), arrays[2][mi, mj].ravel()])
-                b = np.concatenate([arrays[1][ci, cj].ravel(), arrays[3][mi, mj].ravel()])
+                traced = (arrays[0][ci, cj], arrays[1][ci, cj], arrays[2][mi, mj], arrays[3][mi, mj])
                 break
-        if a is None:
-            x = np.concatenate([EX.ravel(), CX.ravel()])
-            y = np.concatenate([EY.ravel(), CY.ravel()])
-            a, b = _chunked(tracer._fn, x, y)
+        if traced is None:
+            a, b = _chunked(tracer._fn, np.concatenate([EX.ravel(), CX.ravel()]),
+                            np.concatenate([EY.ravel(), CY.ravel()]))
             nc = EX.size
-            arrays = (a[:nc].reshape(EX.shape), b[:nc].reshape(EX.shape), a[nc:].reshape(CX.shape),
+            traced = (a[:nc].reshape(EX.shape), b[:nc].reshape(EX.shape), a[nc:].reshape(CX.shape),
                       b[nc:].reshape(CX.shape))
-            _COARSE[base + ((Imin, Imax, Jmin, Jmax),)] = (tracer.lens, tracer.cosmology, (Imin, Imax, Jmin, Jmax),
-                                                           arrays)
+            box = (Imin, Imax, Jmin, Jmax)
+            _COARSE[base + (box,)] = (tracer.lens, tracer.cosmology, box, traced)
             while len(_COARSE) > _COARSE_LIMIT:
                 _COARSE.popitem(last=False)
-    x = np.concatenate([EX.ravel(), CX.ravel()])
-    y = np.concatenate([EY.ravel(), CY.ravel()])
-    bx, by = (x - tracer.eff * a, y - tracer.eff * b) if tracer.eff is not None else (a, b)
-    bx, by = _finite(bx, by)
-    nc = EX.size
-    bxc, byc = bx[:nc].reshape(EX.shape), by[:nc].reshape(EX.shape)
-    bxm, bym = bx[nc:].reshape(CX.shape), by[nc:].reshape(CX.shape)
+    ac, bc, am, bm = traced
+    if tracer.eff is not None:
+        ac, bc, am, bm = EX - tracer.eff * ac, EY - tracer.eff * bc, CX - tracer.eff * am, CY - tracer.eff * bm
+    bxc, byc = _finite(ac, bc)
+    bxm, bym = _finite(am, bm)
     out = np.empty((4,) + CX.shape)
     for k, (c, mid) in enumerate(((bxc, bxm), (byc, bym))):
         st = (c[:-1, :-1], c[1:, :-1], c[:-1, 1:], c[1:, 1:], mid)

@@ -225,6 +225,10 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
     outside the GIL, and a call of a kernel whose compile is in flight waits for it instead of compiling again, so
     this only moves compiles off the critical path. A failed warm-up is ignored: the real call raises its own
     error."""
+    seen = (id(lens), float(z), id(cosmology), id(tabulation))
+    if seen in _AHEAD:  # every chunk's plan calls this: decided once per (lens, z, cosmology, tabulation); an id
+        return None  # reused by a later object only skips a warm-up (the kernel then compiles when first called)
+    _AHEAD.add(seen)
     from ..raytrace import warm_up
     from ..raytrace.tracer import _TRACE_CHUNK, _chunked
 
@@ -318,7 +322,7 @@ _LIBC = None
 def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
     :func:`_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
-    threads, the costliest (finest pixel) first, then from the coarsest. Each grid is a pure function of its
+    threads, costliest (finest pixel) first, so the threads end together. Each grid is a pure function of its
     arguments, so the results do not depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the
     phase's wall and process CPU seconds, the counts are summed over the grids."""
     workers = min(_grid_workers(), len(jobs))
