@@ -31,7 +31,7 @@ from .simulate import (SimulationConfig, chunk_is_valid, chunk_path, chunk_plan,
 from .sources import Source, load_source
 
 __all__ = ["CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run_task", "task_is_done",
-           "run_campaign", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV"]
+           "run_campaign", "run_tasks", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV"]
 
 #: environment of LocalCluster workers: one compute thread each (n_workers = cores), level grids traced in the
 #: worker's thread, and no grid store: a campaign traces each (source, model) once and keeps its chunk files
@@ -195,9 +195,22 @@ def run_campaign(sources: Sequence, lens_specs: Sequence[str], config: Simulatio
     ``out_dir`` for these sources are an error (nothing is overwritten). ``progress``: a tqdm bar
     over tasks. ``on_result``: called with each :class:`TaskResult` as it arrives.
     """
-    t0 = time.perf_counter()
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     tasks = plan_campaign(sources, lens_specs, config, out_dir, z_lens, resume)
+    return run_tasks(tasks, scheduler=scheduler, n_workers=n_workers, resume=resume, progress=progress,
+                     on_result=on_result)
+
+
+def run_tasks(tasks: Sequence[CampaignTask], *, scheduler: str | None = None, n_workers: int | None = None,
+              resume: bool = False, progress: bool = True, desc: str = "campaign",
+              on_result: Callable[[TaskResult], None] | None = None) -> CampaignReport:
+    """Run planned :class:`CampaignTask` objects (each with its own source, lens model, configuration and
+    folder) as :func:`run_campaign` does: finished tasks skipped with ``resume``, else existing chunk files of
+    these sources are an error; ``desc`` labels the progress bar. Returns a :class:`CampaignReport`."""
+    t0 = time.perf_counter()
+    tasks = list(tasks)
+    for d in sorted({t.out_dir for t in tasks}):
+        Path(d).mkdir(parents=True, exist_ok=True)
     skipped: list = []
     if resume:
         todo = []
@@ -206,14 +219,15 @@ def run_campaign(sources: Sequence, lens_specs: Sequence[str], config: Simulatio
     else:
         existing = _existing_chunks(tasks)
         if existing:
-            raise InputError(f"{len(existing)} chunk file(s) of these sources already in {out_dir} (e.g. "
+            raise InputError(f"{len(existing)} chunk file(s) of these sources already in {tasks[0].out_dir} (e.g. "
                              f"{existing[0].name}): pass --resume to continue, or choose another --out")
         todo = tasks
-    for p in Path(out_dir).glob(".*.tmp"):  # leftovers of killed writers (never valid files)
-        try:
-            p.unlink()
-        except OSError:
-            pass
+    for d in sorted({t.out_dir for t in tasks}):
+        for p in Path(d).glob(".*.tmp"):  # leftovers of killed writers (never valid files)
+            try:
+                p.unlink()
+            except OSError:
+                pass
     results: list = []
 
     def record(r: TaskResult):
@@ -225,14 +239,14 @@ def run_campaign(sources: Sequence, lens_specs: Sequence[str], config: Simulatio
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(tasks), initial=len(skipped), desc="campaign", unit="task")
+        bar = tqdm(total=len(tasks), initial=len(skipped), desc=desc, unit="task")
     try:
         if scheduler == "sync":
             for t in todo:
                 record(run_task(t))
                 if bar is not None:
                     bar.update(1)
-        else:
+        elif todo:
             _run_dask(todo, scheduler, n_workers, record, bar)
     finally:
         if bar is not None:

@@ -36,7 +36,7 @@ import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -46,7 +46,8 @@ from .hi.scaling import MADDOX2015, MaddoxRelation
 from .sources import Source, SourceImage, trace_to_source_plane, write_source
 
 __all__ = ["CLUSTER_REDSHIFTS", "REQUIRED_COLUMNS", "read_table", "HFFCatalogue", "read_hffds",
-           "SelectionCriteria", "SelectionResult", "select_sources", "write_selected", "format_counts"]
+           "SelectionCriteria", "SelectionResult", "Candidates", "hffds_candidates", "select_sources",
+           "select_candidates", "model_magnification", "write_selected", "format_counts"]
 
 #: HFF cluster redshifts (METHOD.md; MACS J0717 and J1149 from Lotz et al. 2017, ApJ 837, 97, Table 1)
 CLUSTER_REDSHIFTS = {"abell2744": 0.308, "abells1063": 0.348, "abell370": 0.375, "macs0416": 0.396,
@@ -234,6 +235,43 @@ class SelectionResult:
         return "\n".join(f"{self.cluster:<12} {k:<{w}} {v:6d}" for k, v in self.counts)
 
 
+@dataclass
+class Candidates:
+    """A catalogue in the selection's own terms: one entry per detection, whatever the file format.
+
+    Readers map their columns onto these arrays (each mapping is written down in the reader's docstring and in
+    docs/survey.md). ``path``: the file named in errors; ``ids`` (int); ``ra_deg``, ``dec_deg`` [deg];
+    ``z`` (the adopted redshift), ``z_lo``, ``z_hi`` (its 68 % interval), ``z_is_spec`` (bool);
+    ``log_mstar_app`` (apparent log10 M*_im [Msun], NaN when unknown) and ``log_mstar_err`` [dex];
+    ``masks``: the catalogue criteria as ordered ``(key, label, bool array)`` with keys ``"i"``, ``"ii"``,
+    ``"iv"``, ``"v"`` (the footprint (iii) and the redshift cut (vi) are the selection's own);
+    ``mu_catalogue``: a magnification column of the file (None: from the lens model); ``mu_err``
+    (per-row uncertainty of it, or None); ``system_names``: per-row name of a published multiple-image
+    system (None or "" where none), linking detections exactly as an image catalogue does; ``record``:
+    per-row dict of extra provenance kept in a selected source's ``[catalogue]`` table.
+    """
+
+    path: str
+    ids: np.ndarray
+    ra_deg: np.ndarray
+    dec_deg: np.ndarray
+    z: np.ndarray
+    z_lo: np.ndarray
+    z_hi: np.ndarray
+    z_is_spec: np.ndarray
+    log_mstar_app: np.ndarray
+    log_mstar_err: np.ndarray
+    masks: list
+    mu_catalogue: np.ndarray | None = None
+    mu_source: str = ""
+    mu_err: np.ndarray | None = None
+    system_names: list | None = None
+    record: Callable[[int], dict] | None = None
+
+    def __len__(self) -> int:
+        return int(self.ids.size)
+
+
 def _mu_column(cat: HFFCatalogue, crit: SelectionCriteria) -> str | None:
     if crit.mu_column == "model":
         return None
@@ -245,18 +283,62 @@ def _mu_column(cat: HFFCatalogue, crit: SelectionCriteria) -> str | None:
     return hits[0] if hits else None
 
 
-def _model_mu(lens, x, y, z, cosmo) -> np.ndarray:
-    """|point magnification| at image positions (arcsec, frame) for per-object redshifts."""
+def model_magnification(lens, x_arcsec, y_arcsec, z, cosmology: Cosmology | None = None) -> np.ndarray:
+    """|point magnification| of ``lens`` at image positions (``x_arcsec``, ``y_arcsec``: lens frame) for
+    per-object source redshifts ``z`` (one value or one per position); 1 / |det A| of the lens equation."""
     from .raytrace import point_magnification
 
+    cosmo = cosmology or default_cosmology()
+    x = np.atleast_1d(np.asarray(x_arcsec, float))
+    y = np.atleast_1d(np.asarray(y_arcsec, float))
+    zz = np.broadcast_to(np.asarray(z, float), x.shape)
     if hasattr(lens, "magnification_lenstool"):
-        xl, yl = lens.to_lenstool(np.asarray(x), np.asarray(y))
-        return np.abs(np.asarray(lens.magnification_lenstool(np.asarray(xl), np.asarray(yl), np.asarray(z), cosmo)))
-    out = np.empty(len(x))
-    for zz in np.unique(z):
-        m = z == zz
-        out[m] = np.abs(point_magnification(lens, np.asarray(x)[m], np.asarray(y)[m], float(zz), cosmo))
+        xl, yl = lens.to_lenstool(x, y)
+        return np.abs(np.asarray(lens.magnification_lenstool(np.asarray(xl), np.asarray(yl), zz, cosmo)))
+    out = np.empty(x.size)
+    for zv in np.unique(zz):
+        m = zz == zv
+        out[m] = np.abs(point_magnification(lens, x[m], y[m], float(zv), cosmo))
     return out
+
+
+def hffds_candidates(cat: HFFCatalogue, criteria: SelectionCriteria) -> Candidates:
+    """The HFF-DeepSpace files (Shipley et al. 2018) in the selection's terms (module docstring: (i) use_phot,
+    (ii) star_flag, (iv) id <= member_id_min, (v) spec-z or a narrow EAZY 68 % interval)."""
+    ids = cat["id"]
+    zspec = cat["z_spec"] if not cat.has("zout_z_spec") else np.where(cat["zout_z_spec"] > 0, cat["zout_z_spec"],
+                                                                         cat["z_spec"])
+    spec = zspec > 0
+    z = np.where(spec, zspec, cat["z_peak"])
+    l68, u68 = cat["l68"], cat["u68"]
+    with np.errstate(invalid="ignore"):
+        good_z = spec | ((u68 > 0) & (l68 >= 0) & (u68 - l68 < criteria.zphot_width_frac * u68))
+    zlo, zhi = _z_interval(z, zspec, l68, u68)
+    err = np.full(len(cat), float(criteria.mstar_err_dex))
+    if cat.has("l68_lmass") and cat.has("u68_lmass"):
+        lo, hi = cat["l68_lmass"], cat["u68_lmass"]
+        ok = hi > lo
+        ok &= lo > 0
+        err = np.where(ok, 0.5 * (hi - lo), err)
+    col = _mu_column(cat, criteria)
+    mu_err = None
+    if col is not None:
+        for c in ("mu_err", f"{col}_err"):
+            if cat.has(c):
+                mu_err = cat[c]
+                break
+    masks = [("i", "(i) use_phot = 1", cat["use_phot"] == 1),
+             ("ii", "(ii) star_flag = 0", cat["star_flag"] == 0),
+             ("iv", f"(iv) not a cluster member (id <= {criteria.member_id_min})", ids <= criteria.member_id_min),
+             ("v", "(v) spec-z, or photo-z with (u68 - l68) < 0.2 u68", good_z)]
+
+    def record(r: int) -> dict:
+        return {"file": Path(cat.paths["cat"]).name, "id": int(ids[r]), "z_kind": "spec" if spec[r] else "phot",
+                "l68": float(l68[r]), "u68": float(u68[r])}
+
+    return Candidates(cat.paths["cat"], ids, cat["ra"], cat["dec"], z, zlo, zhi, spec, cat["lmass"], err, masks,
+                      mu_catalogue=cat[col] if col is not None else None, mu_source=col or "", mu_err=mu_err,
+                      record=record)
 
 
 def _z_interval(z, zspec, l68, u68):
@@ -269,28 +351,49 @@ def _z_interval(z, zspec, l68, u68):
 def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster: str = "",
                    lens_spec: str | None = None, cosmology: Cosmology | None = None,
                    image_catalogue=None) -> SelectionResult:
-    """Apply criteria (i)-(vii) and the multiple-image merging (module docstring) to one field.
+    """Apply criteria (i)-(vii) and the multiple-image merging (module docstring) to one HFF-DeepSpace field.
 
     ``lens``: the LensModel (footprint, source-plane positions, mu_im when the catalogue has none);
     ``lens_spec``: recorded in the sources' files; ``image_catalogue``: optional Lenstool
     multiple-image catalogue (path or ImageCatalogue) of the field. Returns a :class:`SelectionResult`.
     """
+    return select_candidates(hffds_candidates(cat, criteria), lens, criteria, cluster, lens_spec, cosmology,
+                             image_catalogue)
+
+
+def select_candidates(cand: Candidates, lens, criteria: SelectionCriteria, cluster: str = "",
+                      lens_spec: str | None = None, cosmology: Cosmology | None = None,
+                      image_catalogue=None) -> SelectionResult:
+    """Criteria (i)-(vii) and the multiple-image merging (module docstring) on any catalogue's :class:`Candidates`.
+
+    The catalogue's own criteria (``cand.masks``: (i), (ii), (iv), (v)) are applied in roman order around
+    the selection's own (iii) inside ``lens``'s footprint (else a square of ``criteria.field_half_size_arcsec``)
+    and (vi) z > z_cluster + dz_min. Then mu_im (the catalogue's column, else ``lens``'s |point
+    magnification| at the image), M* = M*_im / mu_im, the relation's mean log M_HI and the predicted flux;
+    the merging of multiple images (source-plane friends of friends, named systems, ``image_catalogue``: one
+    multiple-image catalogue, path or :class:`~hilens_infer.images.ImageCatalogue`, or a list of them);
+    the detection with the largest intrinsic M* of each group; (vii) on it.
+    """
     from .images import ImageCatalogue, read_image_catalogue
 
     cosmo = cosmology or default_cosmology()
-    n = len(cat)
-    ids = cat["id"]
+    n = len(cand)
+    ids = cand.ids
     counts = [("all", n)]
     keep = np.ones(n, bool)
+    masks = {k: (label, np.asarray(m, bool)) for k, label, m in cand.masks}
+    missing = [k for k in ("i", "ii", "iv", "v") if k not in masks]
+    if missing or len(masks) != 4:
+        raise InputError(f"catalogue criteria must be (i), (ii), (iv) and (v), got {sorted(masks)} (missing: {missing})")
 
     def step(label, mask):
         nonlocal keep
         keep = keep & mask
         counts.append((label, int(keep.sum())))
 
-    step("(i) use_phot = 1", cat["use_phot"] == 1)
-    step("(ii) star_flag = 0", cat["star_flag"] == 0)
-    x, y = lens.frame.to_offsets(cat["ra"], cat["dec"])
+    step(*masks["i"])
+    step(*masks["ii"])
+    x, y = lens.frame.to_offsets(cand.ra_deg, cand.dec_deg)
     x, y = np.asarray(x, float), np.asarray(y, float)
     fp = lens.footprint() if hasattr(lens, "footprint") else None
     if fp is None:
@@ -298,14 +401,9 @@ def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster
         fp = (-h, h, -h, h)
     inside = (x >= fp[0]) & (x <= fp[1]) & (y >= fp[2]) & (y <= fp[3])
     step("(iii) inside the lens model's map", inside)
-    step(f"(iv) not a cluster member (id <= {criteria.member_id_min})", ids <= criteria.member_id_min)
-    zspec = cat["z_spec"] if not cat.has("zout_z_spec") else np.where(cat["zout_z_spec"] > 0, cat["zout_z_spec"],
-                                                                         cat["z_spec"])
-    z = np.where(zspec > 0, zspec, cat["z_peak"])
-    l68, u68 = cat["l68"], cat["u68"]
-    with np.errstate(invalid="ignore"):
-        good_z = (zspec > 0) | ((u68 > 0) & (l68 >= 0) & (u68 - l68 < criteria.zphot_width_frac * u68))
-    step("(v) spec-z, or photo-z with (u68 - l68) < 0.2 u68", good_z)
+    step(*masks["iv"])
+    step(*masks["v"])
+    z = np.asarray(cand.z, float)
     step(f"(vi) z > z_cluster + {criteria.dz_min:g} = {criteria.z_cluster + criteria.dz_min:g}",
          z > criteria.z_cluster + criteria.dz_min)
     table = {"all": n, "(i)-(iv)": counts[4][1], "(i)-(vi)": counts[6][1]}
@@ -313,33 +411,33 @@ def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster
     # magnification, intrinsic M*, predicted HI mass and flux (rows that survived (vi))
     rows = np.nonzero(keep)[0]
     mu = np.full(n, np.nan)
-    col = _mu_column(cat, criteria)
-    if col is not None:
-        mu[rows] = cat[col][rows]
-        mu_src = col
+    if cand.mu_catalogue is not None:
+        mu[rows] = np.asarray(cand.mu_catalogue, float)[rows]
+        mu_src = cand.mu_source or "catalogue"
     else:
         if rows.size:
-            mu[rows] = _model_mu(lens, x[rows], y[rows], z[rows], cosmo)
+            mu[rows] = model_magnification(lens, x[rows], y[rows], z[rows], cosmo)
         mu_src = "lens model (|point magnification| at the image)"
     if rows.size and not np.all(np.isfinite(mu[rows]) & (mu[rows] > 0)):
         bad = rows[~(np.isfinite(mu[rows]) & (mu[rows] > 0))][0]
-        raise FileFormatError(cat.paths["cat"], f"object id {int(ids[bad])}: magnification {mu[bad]!r} "
-                                                f"({mu_src}) is not a positive number")
-    lmass = cat["lmass"]
+        raise FileFormatError(cand.path, f"object id {int(ids[bad])}: magnification {mu[bad]!r} "
+                                         f"({mu_src}) is not a positive number")
+    lmass = np.asarray(cand.log_mstar_app, float)
     log_ms_int = lmass - np.log10(np.where(mu > 0, mu, np.nan))  # M* = M*_im / mu_im (METHOD.md)
     mhi_mean = np.asarray(criteria.relation(np.nan_to_num(log_ms_int, nan=0.0))[0], float)
     flux = np.full(n, np.nan)
     if rows.size:
         dl = np.asarray(cosmo.luminosity_distance_mpc(z[rows]), float)
         flux[rows] = mu[rows] * 10.0 ** mhi_mean[rows] / (49.7 * dl**2)  # S = mu M_HI / (49.7 D_L^2), METHOD.md
+    flux[~np.isfinite(log_ms_int)] = np.nan  # no stellar mass: no prediction, never kept by (vii)
 
     # source-plane positions and merging of multiple images (friends of friends)
     beta = np.full((n, 2), np.nan)
     for zz in np.unique(z[rows]):
         r = rows[z[rows] == zz]
-        beta[r] = trace_to_source_plane(lens, cat["ra"][r], cat["dec"][r], float(zz), cosmo,
+        beta[r] = trace_to_source_plane(lens, cand.ra_deg[r], cand.dec_deg[r], float(zz), cosmo,
                                         what=f"catalogue objects at z={zz:g}")
-    zlo, zhi = _z_interval(z, zspec, l68, u68)
+    zlo, zhi = np.asarray(cand.z_lo, float), np.asarray(cand.z_hi, float)
     parent = {int(i): int(i) for i in rows}
 
     def find(a):
@@ -362,13 +460,26 @@ def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster
         link = (d_kpc < criteria.merge_kpc) & (zl[:, None] <= zh[None, :]) & (zl[None, :] <= zh[:, None])
         for ia, ib in zip(*np.nonzero(np.triu(link, 1))):
             union(int(rows[ia]), int(rows[ib]))
-    if image_catalogue is not None and rows.size:
-        ic = image_catalogue if isinstance(image_catalogue, ImageCatalogue) else read_image_catalogue(image_catalogue)
-        cos_d = math.cos(math.radians(float(np.mean(cat["dec"][rows]))))
+    n_named = 0
+    if cand.system_names is not None and rows.size:
+        by_name: dict = {}
+        for r in rows:
+            nm = cand.system_names[int(r)]
+            if nm:
+                by_name.setdefault(nm, []).append(int(r))
+        for members in by_name.values():
+            n_named += len(members) > 1
+            for b in members[1:]:
+                union(members[0], b)
+    cats = [] if image_catalogue is None else (
+        list(image_catalogue) if isinstance(image_catalogue, (list, tuple)) else [image_catalogue])
+    for ic in cats if rows.size else []:
+        ic = ic if isinstance(ic, ImageCatalogue) else read_image_catalogue(ic)
+        cos_d = math.cos(math.radians(float(np.mean(cand.dec_deg[rows]))))
         for sid, ims in ic.systems().items():
             members = []
             for im in ims:
-                d = np.hypot((cat["ra"][rows] - im.ra_deg) * cos_d, cat["dec"][rows] - im.dec_deg) * 3600.0
+                d = np.hypot((cand.ra_deg[rows] - im.ra_deg) * cos_d, cand.dec_deg[rows] - im.dec_deg) * 3600.0
                 j = int(np.argmin(d))
                 if d[j] < criteria.match_arcsec:
                     members.append(int(rows[j]))
@@ -380,52 +491,47 @@ def select_sources(cat: HFFCatalogue, lens, criteria: SelectionCriteria, cluster
     kept = []
     merged = []
     for g in groups.values():
-        best = max(g, key=lambda r: (log_ms_int[r], -r))  # largest intrinsic M* (METHOD.md)
+        best = max(g, key=lambda r: (np.nan_to_num(log_ms_int[r], nan=-np.inf), -r))  # largest intrinsic M*
         kept.append(best)
         merged.append(sorted(g))
     order = np.argsort(kept)
     kept = np.array(kept, dtype=int)[order]
     merged = [merged[i] for i in order]
     counts.append(("merged multiple images", int(kept.size)))
-    ok = flux[kept] > criteria.flux_min_jyhz
+    with np.errstate(invalid="ignore"):
+        ok = flux[kept] > criteria.flux_min_jyhz
     kept = kept[ok]
     merged = [m for m, o in zip(merged, ok) if o]
     counts.append((f"(vii) predicted flux > {criteria.flux_min_jyhz:g} Jy Hz (final)", int(kept.size)))
     table["final"] = int(kept.size)
     arrays = {"z": z, "mu_im": mu, "log_mstar_int": log_ms_int, "log_mhi_pred": mhi_mean, "flux_pred_jyhz": flux,
-              "beta": beta, "x": x, "y": y, "mu_source": mu_src}
+              "beta": beta, "x": x, "y": y, "mu_source": mu_src, "named_systems_merged": n_named}
     res = SelectionResult(cluster or "field", counts, table, kept, merged, arrays)
-    res.sources = [_as_source(cat, res, r, g, lens, lens_spec, criteria, cluster) for r, g in zip(kept, merged)]
+    res.sources = [_as_source(cand, res, r, g, lens, lens_spec, cluster) for r, g in zip(kept, merged)]
     return res
 
 
-def _as_source(cat, res, r, group, lens, lens_spec, crit, cluster) -> Source:
+def _as_source(cand: Candidates, res, r, group, lens, lens_spec, cluster) -> Source:
     a = res.arrays
     ra, dec = lens.frame.to_radec(float(a["beta"][r, 0]), float(a["beta"][r, 1]))
-    err = crit.mstar_err_dex
-    if cat.has("l68_lmass") and cat.has("u68_lmass") and cat["u68_lmass"][r] > cat["l68_lmass"][r] > 0:
-        err = 0.5 * float(cat["u68_lmass"][r] - cat["l68_lmass"][r])
-    mu_err = 0.0
-    for c in ("mu_err", f"{a['mu_source']}_err"):
-        if cat.has(c):
-            mu_err = float(cat[c][r])
-            break
-    ids = cat["id"]
-    zspec = cat["z_spec"][r] > 0 or (cat.has("zout_z_spec") and cat["zout_z_spec"][r] > 0)
+    mu_err = 0.0 if cand.mu_err is None else float(cand.mu_err[r])
+    ids = cand.ids
     meta = {"lens_model": lens_spec or str(getattr(lens, "name", "")),
             "method": "ray-traced catalogue centroid (image with the largest intrinsic M* of its group)",
             "x_arcsec": float(a["beta"][r, 0]), "y_arcsec": float(a["beta"][r, 1]), "z_traced": float(a["z"][r])}
-    extra = {"catalogue": {"file": Path(cat.paths["cat"]).name, "id": int(ids[r]),
-                           "merged_ids": [int(ids[g]) for g in group], "z_kind": "spec" if zspec else "phot",
-                           "l68": float(cat["l68"][r]), "u68": float(cat["u68"][r]),
-                           "mu_source": str(a["mu_source"]), "log_mhi_pred": float(a["log_mhi_pred"][r]),
-                           "flux_pred_jyhz": float(a["flux_pred_jyhz"][r])}}
+    rec = {"file": Path(cand.path).name, "id": int(ids[r]), "z_kind": "spec" if cand.z_is_spec[r] else "phot",
+           "l68": float(cand.z_lo[r]), "u68": float(cand.z_hi[r])}
+    if cand.record is not None:
+        rec.update(cand.record(int(r)))
+    rec.update({"merged_ids": [int(ids[g]) for g in group], "mu_source": str(a["mu_source"]),
+                "log_mhi_pred": float(a["log_mhi_pred"][r]), "flux_pred_jyhz": float(a["flux_pred_jyhz"][r])})
     name = f"{cluster or 'field'}-{int(ids[r])}"
     return Source(name=name, z=float(a["z"][r]), cluster=cluster, ra_deg=float(ra), dec_deg=float(dec),
-                  images=(SourceImage(str(int(ids[r])), float(cat["ra"][r]), float(cat["dec"][r])),),
-                  position_meta=meta, log_mstar_image=float(cat["lmass"][r]), log_mstar_image_err=float(err),
-                  mu_image=float(a["mu_im"][r]), mu_image_err=mu_err, extra=extra,
-                  notes=f"selected from {Path(cat.paths['cat']).name} by hilens catalog select")
+                  images=(SourceImage(str(int(ids[r])), float(cand.ra_deg[r]), float(cand.dec_deg[r])),),
+                  position_meta=meta, log_mstar_image=float(cand.log_mstar_app[r]),
+                  log_mstar_image_err=float(cand.log_mstar_err[r]), mu_image=float(a["mu_im"][r]),
+                  mu_image_err=mu_err, extra={"catalogue": rec},
+                  notes=f"selected from {Path(cand.path).name} by hilens catalog select")
 
 
 def write_selected(result: SelectionResult, out_dir) -> list[Path]:

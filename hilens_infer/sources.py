@@ -329,7 +329,8 @@ _SM_META_KEYS = {"status", "reference", "notes"}
 _OR_KEYS = {"inc_deg", "inc_sigma_deg", "pa_deg", "pa_sigma_deg"}
 _OR_META_KEYS = {"pa_convention", "pa_published_deg", "pa_published_convention", "reference", "notes"}
 #: the catalogue record of a source selected by ``hilens catalog select`` (provenance only)
-_CAT_KEYS = {"file", "id", "merged_ids", "z_kind", "l68", "u68", "mu_source", "log_mhi_pred", "flux_pred_jyhz"}
+_CAT_KEYS = {"file", "id", "merged_ids", "z_kind", "l68", "u68", "mu_source", "log_mhi_pred", "flux_pred_jyhz",
+             "simbad_main_id", "z_reference"}
 _NUMBER = (int, float)
 
 

@@ -15,7 +15,7 @@ from ..errors import HilensError
 
 #: command-group modules, in the order they appear in ``hilens --help``
 COMMAND_MODULES = ("magnify", "lens", "simulate", "emulate", "systematics", "obstime", "demo", "calibrate",
-                   "population", "cache")
+                   "population", "survey", "cache")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -7,8 +7,10 @@ stellar mass" are the science these implement.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import jax.numpy as jnp
+import numpy as np
 
 from ..errors import InputError
 from ..validate import finite, in_range
@@ -151,3 +153,155 @@ def maddox_log_mhi(log_mstar, relation: MaddoxRelation | None = None):
     Outside ``relation.valid_log_mstar`` the mean is extrapolated linearly and the scatter held constant.
     """
     return (MADDOX2015 if relation is None else relation)(log_mstar)
+
+
+# ---- published M* -> M_HI tables (Calette et al. 2018; Brown et al. 2017) -----------------------------
+@dataclass(frozen=True)
+class TabulatedRelation:
+    """A published M* -> M_HI relation given as a table of log10(M_HI/M*) against log10 M*.
+
+    ``log_mstar``: table nodes [log10 Msun], strictly increasing; ``log_ratio``: log10(M_HI/M*) there;
+    ``scatter_dex``: the population's 1-sigma scatter of log M_HI at each node [dex]. Between nodes the ratio
+    and the scatter are interpolated linearly; outside the table they are held at the end values (M_HI
+    proportional to M* there), and ``valid_log_mstar`` records the table's range. ``name``, ``source``
+    (paper and file) and ``scatter_note`` (where the scatter comes from) travel into every output's metadata.
+    Same interface as :class:`MaddoxRelation` (``relation(log_mstar) -> (mean, scatter)``, ``describe()``).
+    """
+
+    name: str
+    log_mstar: tuple
+    log_ratio: tuple
+    scatter_dex: tuple
+    source: str
+    scatter_note: str = ""
+    verified: bool = True
+
+    def __post_init__(self):
+        xs = tuple(float(v) for v in self.log_mstar)
+        rs = tuple(float(v) for v in self.log_ratio)
+        ss = tuple(float(v) for v in self.scatter_dex)
+        object.__setattr__(self, "log_mstar", xs)
+        object.__setattr__(self, "log_ratio", rs)
+        object.__setattr__(self, "scatter_dex", ss)
+        if len(xs) < 2 or len(xs) != len(rs) or len(xs) != len(ss):
+            raise InputError(f"relation {self.name}: log_mstar, log_ratio and scatter_dex need >= 2 nodes of equal "
+                             f"length, got {len(xs)}, {len(rs)}, {len(ss)}")
+        for i, (x, r, s) in enumerate(zip(xs, rs, ss)):
+            finite(f"relation {self.name}: log_mstar[{i}]", x)
+            finite(f"relation {self.name}: log_ratio[{i}]", r)
+            in_range(f"relation {self.name}: scatter_dex[{i}]", s, 0.0, None, lo_open=True, unit="dex")
+        if any(b <= a for a, b in zip(xs[:-1], xs[1:])):
+            raise InputError(f"relation {self.name}: log_mstar must be strictly increasing, got {xs}")
+
+    @property
+    def valid_log_mstar(self) -> tuple:
+        """The log M* range the table covers [log10 Msun]."""
+        return (self.log_mstar[0], self.log_mstar[-1])
+
+    def __call__(self, log_mstar):
+        """(mean log10 M_HI, scatter in dex) at log10(M*/Msun) ``log_mstar`` (broadcasts; jnp)."""
+        x = jnp.asarray(log_mstar, dtype=float)
+        xs = jnp.asarray(self.log_mstar, dtype=float)
+        mean = x + jnp.interp(x, xs, jnp.asarray(self.log_ratio, dtype=float))
+        return mean, jnp.interp(x, xs, jnp.asarray(self.scatter_dex, dtype=float))
+
+    def describe(self) -> dict:
+        """Plain-dict description (for metadata of simulation sets, tables and reports)."""
+        return {"relation": self.name, "log_mstar": list(self.log_mstar), "log_mhi_over_mstar": list(self.log_ratio),
+                "scatter_dex": list(self.scatter_dex), "valid_log_mstar": list(self.valid_log_mstar),
+                "extrapolation": "log(M_HI/M*) and scatter held at the table's end values",
+                "source": self.source, "scatter_note": self.scatter_note, "verified": bool(self.verified)}
+
+
+def _read_columns(path, ncol: int) -> list:
+    from ..errors import FileFormatError, read_text_lines
+
+    rows = []
+    for lineno, raw in enumerate(read_text_lines(path), start=1):
+        s = raw.strip()
+        if not s or s.startswith("#"):
+            continue
+        toks = s.split()
+        if len(toks) != ncol:
+            raise FileFormatError(path, f"expected {ncol} numbers per row, got {len(toks)}", lineno)
+        try:
+            rows.append([float(t) for t in toks])
+        except ValueError:
+            raise FileFormatError(path, f"expected {ncol} numbers, got {s!r}", lineno) from None
+    if len(rows) < 2:
+        raise FileFormatError(path, f"expected at least 2 rows of {ncol} numbers, got {len(rows)}")
+    return rows
+
+
+def read_calette2018(path) -> TabulatedRelation:
+    """Calette et al. 2018 (PASA 35, e031; arXiv:1803.07692) late types: ``log_mstar mean lo_1sigma hi_1sigma``
+    of log10(M_HI/M*) (``../shared/data/hi_scaling/calette2018_ltg.dat``). The scatter is half the width between
+    the tabulated 1-sigma bounds of the distribution."""
+    rows = _read_columns(path, 4)
+    return TabulatedRelation(
+        "calette2018-ltg", tuple(r[0] for r in rows), tuple(r[1] for r in rows),
+        tuple(0.5 * (r[3] - r[2]) for r in rows),
+        source=f"Calette et al. 2018, PASA 35, e031 (late types, Chabrier IMF), table {Path(str(path)).name}",
+        scatter_note="half the distance between the tabulated 1-sigma bounds of log(M_HI/M*)")
+
+
+def read_brown2017(path, scatter_from: TabulatedRelation | None = None) -> TabulatedRelation:
+    """Brown et al. 2017 (MNRAS 466, 1275) stacked medians of all galaxies: ``log_mstar median lo hi`` of
+    log10(M_HI/M*) (``../shared/data/hi_scaling/brown2017_all.dat``; lo/hi bound the median, not the population).
+
+    Stacking gives no scatter, so the scatter is borrowed: that of ``scatter_from`` (a relation, e.g. Calette
+    et al. 2018 at the same M*), else 0.3 dex at every node (the Maddox-shaped default's low-mass value).
+    The choice is written into ``scatter_note``.
+    """
+    rows = _read_columns(path, 4)
+    xs = tuple(r[0] for r in rows)
+    if scatter_from is not None:
+        sc = tuple(float(v) for v in np.asarray(scatter_from(np.asarray(xs))[1]))
+        note = f"stacking gives no scatter: borrowed from {scatter_from.name} at the same M*"
+    else:
+        sc = tuple(0.3 for _ in xs)
+        note = "stacking gives no scatter: 0.3 dex assumed"
+    return TabulatedRelation("brown2017-all", xs, tuple(r[1] for r in rows), sc,
+                             source=f"Brown et al. 2017, MNRAS 466, 1275 (ALFALFA stacks of SDSS, all galaxies, "
+                                    f"medians), table {Path(str(path)).name}", scatter_note=note)
+
+
+#: names a relation can be given by (files under ``hi_scaling/`` of the shared data directory)
+RELATION_FILES = {"calette2018": "calette2018_ltg.dat", "brown2017": "brown2017_all.dat"}
+
+
+def relation_by_name(spec, data_dir=None):
+    """An M* -> M_HI relation from a name or a file.
+
+    ``"maddox2015"`` (the Maddox-shaped default, :data:`MADDOX2015`, numbers not verified), ``"calette2018"``,
+    ``"brown2017"`` (the tables in ``<data_dir>/hi_scaling/``; ``data_dir`` default: the shared data directory),
+    or the path of a table in either file's format (``calette`` or ``brown`` in its name tells which), or a
+    relation object (returned as is).
+    """
+    if isinstance(spec, (MaddoxRelation, TabulatedRelation)):
+        return spec
+    key = str(spec).strip()
+    low = key.lower()
+    if low in ("maddox2015", "maddox", "default"):
+        return MADDOX2015
+    if data_dir is None:
+        from ..sources import shared_data_dir
+
+        data_dir = shared_data_dir()
+    if low in RELATION_FILES:
+        path = Path(data_dir) / "hi_scaling" / RELATION_FILES[low]
+    else:
+        path = Path(key)
+        if not path.is_file():
+            raise InputError(f"M*-M_HI relation {spec!r}: expected maddox2015, {', '.join(RELATION_FILES)} or the path "
+                             f"of a table file")
+    if not path.is_file():
+        raise InputError(f"M*-M_HI relation {spec!r}: table {path} not found (is the shared data directory set? "
+                         f"HILENS_SHARED_DATA)")
+    name = path.name.lower()
+    if "brown" in name:
+        cal = Path(data_dir) / "hi_scaling" / RELATION_FILES["calette2018"]
+        return read_brown2017(path, read_calette2018(cal) if cal.is_file() else None)
+    if "calette" in name or "callette" in name:
+        return read_calette2018(path)
+    raise InputError(f"M*-M_HI relation file {path}: cannot tell its format (expected 'calette' or 'brown' in the name)")

@@ -1,0 +1,225 @@
+"""The survey's report: ``report.md`` and its figures (every number from the run's own tables).
+
+Figures (matplotlib; each function takes an ``ax`` or makes one, and returns the figure):
+
+* :func:`plot_mu_mhi_sample`: per cluster, every target's median mu_HI (68 % bar) against its median
+  predicted log M_HI, coloured by redshift;
+* :func:`plot_flux_redshift`: median predicted lensed flux (68 % bar) against redshift, all clusters, with the
+  selection's flux cut;
+* :func:`plot_targets_on_sky`: a cluster's targets on the sky (arcsec East/North of the selection model's
+  reference) over that model's critical curve for a source at z = 1.
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..simulate import lens_label, load_lens_cached
+
+__all__ = ["plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky", "write_report", "top_ranking_table"]
+
+
+def _ax(ax, size=(6.0, 4.5)):
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        fig, ax = plt.subplots(figsize=size)
+        return fig, ax
+    return ax.figure, ax
+
+
+def plot_mu_mhi_sample(rows, cluster: str, ax=None):
+    """Median mu_HI (16-84 % bars) against median log10 M_HI [Msun] of one cluster's targets, coloured by z."""
+    fig, ax = _ax(ax)
+    r = [d for d in rows if d["cluster"] == cluster]
+    if r:
+        x = np.array([d["log_mhi"] for d in r])
+        y = np.array([d["mu_hi_median"] for d in r])
+        xe = np.array([[d["log_mhi"] - d["log_mhi_lo68"], d["log_mhi_hi68"] - d["log_mhi"]] for d in r]).T
+        ye = np.array([[d["mu_hi_median"] - d["mu_hi_lo68"], d["mu_hi_hi68"] - d["mu_hi_median"]] for d in r]).T
+        ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="none", ecolor="0.7", lw=0.8, zorder=1)
+        sc = ax.scatter(x, y, c=[d["z"] for d in r], cmap="viridis", s=22, zorder=2)
+        fig.colorbar(sc, ax=ax, label="z")
+        ax.set_yscale("log")
+    ax.set_xlabel(r"predicted $\log_{10} M_{\rm HI}$ [M$_\odot$] (median, 68 %)")
+    ax.set_ylabel(r"$\mu_{\rm HI}$ (median, 68 %)")
+    ax.set_title(f"{cluster}: {len(r)} targets")
+    return fig
+
+
+def plot_flux_redshift(rows, flux_min_jyhz: float | None = None, ax=None):
+    """Median predicted lensed HI flux [Jy Hz] (16-84 % bars) against redshift, one colour per cluster."""
+    fig, ax = _ax(ax)
+    for cl in sorted({d["cluster"] for d in rows}):
+        r = [d for d in rows if d["cluster"] == cl]
+        z = np.array([d["z"] for d in r])
+        f = np.array([d["flux_jyhz_median"] for d in r])
+        fe = np.array([[d["flux_jyhz_median"] - d["flux_jyhz_lo68"], d["flux_jyhz_hi68"] - d["flux_jyhz_median"]]
+                       for d in r]).T
+        ax.errorbar(z, f, yerr=fe, fmt="o", ms=3.5, lw=0.7, label=f"{cl} ({len(r)})")
+    if flux_min_jyhz:
+        ax.axhline(flux_min_jyhz, color="k", ls=":", lw=0.8, label=f"selection cut {flux_min_jyhz:g} Jy Hz")
+    ax.set_yscale("log")
+    ax.set_xlabel("z")
+    ax.set_ylabel(r"predicted lensed $S_{\rm HI}$ [Jy Hz]")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def plot_targets_on_sky(rows, cluster: str, lens_spec: str, z_curve: float = 1.0, half_size_arcsec: float | None = None,
+                        ax=None, pixel_arcsec: float = 0.5):
+    """A cluster's targets (colour: log10 median flux [Jy Hz]) on the sky, in arcsec East/North of ``lens_spec``'s
+    reference point, over its critical curve for a source at ``z_curve``."""
+    from ..plots import critical_curves
+
+    fig, ax = _ax(ax, (6.0, 5.5))
+    lens = load_lens_cached(lens_spec)
+    r = [d for d in rows if d["cluster"] == cluster]
+    x, y = (np.asarray(v, float) for v in lens.frame.to_offsets(np.array([d["ra"] for d in r]),
+                                                                np.array([d["dec"] for d in r])))
+    h = half_size_arcsec or max(60.0, float(np.max(np.abs(np.concatenate([x, y]))) + 10.0) if r else 60.0)
+    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    reg = (-h, h, -h, h)
+    if fp is not None:
+        reg = (max(-h, fp[0]), min(h, fp[1]), max(-h, fp[2]), min(h, fp[3]))
+    crit, _ = critical_curves(lens, z_curve, reg, pixel_arcsec=pixel_arcsec)
+    for k, line in enumerate(crit):
+        ax.plot(line[:, 0], line[:, 1], color="crimson", lw=0.8, label=f"critical curve, z = {z_curve:g}" if k == 0 else None)
+    if r:
+        sc = ax.scatter(x, y, c=np.log10([d["flux_jyhz_median"] for d in r]), cmap="plasma", s=26, edgecolor="k",
+                        lw=0.3, zorder=3)
+        fig.colorbar(sc, ax=ax, label=r"$\log_{10} S_{\rm HI}$ [Jy Hz]")
+        for d, xi, yi in zip(r, x, y):
+            if d["rank"] <= 10:
+                ax.annotate(str(d["rank"]), (xi, yi), fontsize=7, xytext=(3, 3), textcoords="offset points")
+    ax.set_xlim(h, -h)  # East to the left
+    ax.set_ylim(-h, h)
+    ax.set_aspect("equal")
+    ax.set_xlabel('x [arcsec East]')
+    ax.set_ylabel('y [arcsec North]')
+    ax.set_title(f"{cluster}: targets over {lens_label(lens_spec)}")
+    ax.legend(fontsize=8, loc="lower left")
+    return fig
+
+
+def top_ranking_table(rows, ranking: dict, relations, top: int = 10) -> list:
+    """Markdown lines: the top ``top`` targets of each relation side by side, with each one's rank under the
+    others (how the choice of M* -> M_HI relation reorders the list)."""
+    lines = []
+    by_rel = {r: sorted(ranking, key=lambda n: ranking[n][r]["rank"])[:top] for r in relations}
+    head = "| rank | " + " | ".join(f"{r} (flux Jy Hz; rank under {', '.join(o for o in relations if o != r)})"
+                                    for r in relations) + " |"
+    lines += [head, "|---|" + "---|" * len(relations)]
+    for k in range(top):
+        cells = []
+        for r in relations:
+            if k >= len(by_rel[r]):
+                cells.append("")
+                continue
+            n = by_rel[r][k]
+            others = ", ".join(str(ranking[n][o]["rank"]) for o in relations if o != r)
+            cells.append(f"{n} ({ranking[n][r]['flux_jyhz_median']:.3g}; {others})")
+        lines.append(f"| {k + 1} | " + " | ".join(cells) + " |")
+    common = [len(set(by_rel[a]) & set(by_rel[b])) for i, a in enumerate(relations) for b in relations[i + 1:]]
+    pairs = [f"{a}/{b}" for i, a in enumerate(relations) for b in relations[i + 1:]]
+    lines.append("")
+    lines.append("Targets the top-%d lists share: %s." % (top, ", ".join(f"{p} {c}" for p, c in zip(pairs, common))))
+    return lines
+
+
+def _fmt(v, nd=3):
+    if isinstance(v, float):
+        return "-" if not math.isfinite(v) else f"{v:.{nd}g}"
+    return str(v)
+
+
+def write_report(res, cfg, out_dir, figures: bool = True) -> Path:
+    """Write ``report.md`` (and ``figures/*.png`` unless ``figures`` is False) for a :class:`~.run.SurveyResult`."""
+    from ..hi.scaling import relation_by_name
+
+    out = Path(out_dir)
+    figdir = out / "figures"
+    lines = ["# HI lensing survey", ""]
+    lines.append(f"{len(res.rows)} targets in {len(res.plans)} cluster field(s), ranked by the median predicted "
+                 f"lensed HI flux under the **{cfg.relation}** M*-M_HI relation; {cfg.n} ray-traced HI disks per "
+                 f"(target, lens model), seed {cfg.seed}. Tables: `targets.csv` / `targets.ecsv`, `ranking.csv`, "
+                 f"`counts.csv`. Method: docs/survey.md.")
+    lines.append("")
+    rel = relation_by_name(cfg.relation)
+    d = rel.describe()
+    if not d.get("verified", True):
+        lines.append(f"**Caveat: the {cfg.relation} relation's numbers are not verified** against the published "
+                     f"table ({d.get('source', '')}); the report's alternative relations are published tables.")
+        lines.append("")
+    lines += ["## Relations compared", ""]
+    for r in cfg.relations:
+        dd = relation_by_name(r).describe()
+        lines.append(f"- `{r}`: {dd.get('source', '')}" + (f"; {dd['scatter_note']}" if dd.get("scatter_note") else "")
+                     + ("" if dd.get("verified", True) else " (**not verified**)"))
+    lines += ["", "## Counts", ""]
+    for p in res.plans:
+        lines.append(f"**{p.input.cluster}** (selection through `{lens_label(p.input.selection_spec)}`; simulated "
+                     f"through {', '.join('`' + lens_label(s) + '`' for s in p.input.lens_specs)}):")
+        lines.append("")
+        lines.append("| step | kept |")
+        lines.append("|---|---|")
+        for label, v in p.selection.counts:
+            lines.append(f"| {label} | {v} |")
+        lines.append(f"| covered by at least one lens model | {len(p.sources)} |")
+        lines.append("")
+        for n in p.notes:
+            lines.append(f"- note: {n}")
+        if p.notes:
+            lines.append("")
+    lines += ["## Top ten per cluster", ""]
+    for p in res.plans:
+        r = [d for d in res.rows if d["cluster"] == p.input.cluster][:10]
+        lines.append(f"**{p.input.cluster}**")
+        lines.append("")
+        lines.append("| rank | name | z | log M* | log M_HI | mu_HI (16-84 %) | S_HI Jy Hz (16-84 %) | hours 5 sigma "
+                     "(band) | team mu (n, min-max) |")
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for d in r:
+            lines.append(f"| {d['rank']} | {d['name']} | {d['z']:.3f}{' (spec)' if d['z_is_spec'] else ''} | "
+                         f"{d['log_mstar']:.2f} | {d['log_mhi']:.2f} | {_fmt(d['mu_hi_median'])} "
+                         f"({_fmt(d['mu_hi_lo68'])}-{_fmt(d['mu_hi_hi68'])}) | {_fmt(d['flux_jyhz_median'])} "
+                         f"({_fmt(d['flux_jyhz_lo68'])}-{_fmt(d['flux_jyhz_hi68'])}) | {_fmt(d['hours_5sigma'])} "
+                         f"({d['band']}) | {d['mu_cat_n_teams']}, {_fmt(d['mu_cat_min'])}-{_fmt(d['mu_cat_max'])} |")
+        lines.append("")
+    lines += ["## How the relation changes the top ten", ""]
+    lines += top_ranking_table(res.rows, res.ranking, cfg.relations)
+    lines.append("")
+    if figures and res.rows:
+        import matplotlib.pyplot as plt
+
+        figdir.mkdir(parents=True, exist_ok=True)
+        lines += ["## Figures", ""]
+        fig = plot_flux_redshift(res.rows, cfg.flux_min_jyhz)
+        fig.savefig(figdir / "flux_vs_redshift.png", dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        lines.append("![predicted flux vs redshift](figures/flux_vs_redshift.png)")
+        for p in res.plans:
+            c = p.input.cluster
+            fig = plot_mu_mhi_sample(res.rows, c)
+            fig.savefig(figdir / f"mu_mhi_{c}.png", dpi=110, bbox_inches="tight")
+            plt.close(fig)
+            fig = plot_targets_on_sky(res.rows, c, p.input.selection_spec)
+            fig.savefig(figdir / f"sky_{c}.png", dpi=110, bbox_inches="tight")
+            plt.close(fig)
+            lines.append(f"![mu_HI vs M_HI, {c}](figures/mu_mhi_{c}.png) ![{c} on the sky](figures/sky_{c}.png)")
+        lines.append("")
+    lines += ["## Assumptions", "",
+              "- Observing time: METHOD.md's MeerKAT formula for an unresolved source (A_gal = 0, a lower bound for "
+              f"extended arcs), S/N {cfg.snr:g}, line width {cfg.width_kms:g} km/s, {cfg.antennas} antennas, the band "
+              "(L or UHF) needing the least time; '-' where no MeerKAT band reaches nu_obs (z > 1.45)"
+              + (f"; SEFD {cfg.sefd_jy:g} Jy given" if cfg.sefd_jy else "") + ".",
+              "- Lens models pooled with equal weights; each target uses the models whose field covers it.",
+              "- mu_HI from ray-traced HI disks (Obreschkow et al. 2009 profile, Wang et al. 2016 size) with PA, "
+              "inclination and R_c drawn from METHOD.md's priors."]
+    path = out / "report.md"
+    tmp = out / ".report.md.tmp"
+    tmp.write_text("\n".join(lines) + "\n")
+    tmp.replace(path)
+    return path
