@@ -8,7 +8,7 @@ nbformat = pytest.importorskip("nbformat")
 
 NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb", "04_lens_systematics.ipynb",
-             "05_population.ipynb"]
+             "05_population.ipynb", "06_survey.ipynb"]
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -42,11 +42,12 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
                                      resources={"metadata": {"path": str(NB_DIR)}})
     client.execute()
     text = _output_text(nb)
-    if name.startswith(("02", "04")):
+    if name.startswith(("02", "04", "06")):
         from hilens_infer.sources import shared_data_dir
 
         need = {"02": "hff_lenstool/abell370/cats_v4/best.par",
-                "04": "hff_williams_v4/hlsp_frontier_model_abell2744_williams_v4_x-arcsec-deflect.fits"}[name[:2]]
+                "04": "hff_williams_v4/hlsp_frontier_model_abell2744_williams_v4_x-arcsec-deflect.fits",
+                "06": "hff_pagul21/photometry_cluster_a370.csv"}[name[:2]]
         if not (shared_data_dir() / need).is_file():
             assert "SKIPPING this notebook" in text
             if os.environ.get("HILENS_REQUIRE_DATA") == "1":
@@ -56,6 +57,8 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
         assert "NUTS:" in text and "quadrature:" in text
     if name.startswith("04"):
         assert "image-set weights" in text and "max/min of the medians" in text and "width / equal" in text
+    if name.startswith("06"):
+        assert "targets ranked" in text and "top target" in text and "median ratio" in text
     if name.startswith("01"):
         assert "NUTS:" in text and "h for S/N = 5" in text
     if name.startswith("03"):

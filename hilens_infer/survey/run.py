@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,6 +36,8 @@ from ..lens.tabulated import LensTabulation
 from ..raytrace import GridSettings
 from ..simset import parse_prior_attr
 from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
+from ..simulate.priors import MassPrior
+from ..simulate.support import FootprintWarning, mass_support
 from ..sources import Source, write_source
 from .pagul import (PagulCriteria, PagulMagnifications, check_pair, pagul_candidates, read_pagul_magnifications,
                     read_pagul_photometry)
@@ -263,9 +266,18 @@ def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = Fa
     sources = []
     for row, src in kept:
         cov, mus = [], {}
+        m_sel = src.log_mstar_image - math.log10(src.mu_image)
+        qlo, qhi = proposal_for(rels, [m_sel], float(src.log_mstar_image_err or 0.0))
         for spec, lens in lenses.items():
             try:
-                src.source_offsets(lens, cosmo)
+                centre = src.source_offsets(lens, cosmo)
+                if hasattr(lens, "footprint") and lens.footprint() is not None:
+                    # a map too small for the smallest disks of the prior: the ensemble would refuse it (a
+                    # narrowed range is fine: the chunks record it, and the prediction reads it from them)
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore", FootprintWarning)
+                        mass_support(lens, src.z, centre, MassPrior("uniform", qlo, qhi), cfg.settings,
+                                     cosmology=cosmo, what=f"source {src.name}")
             except (FootprintError, HilensError) as exc:
                 uncovered.setdefault(src.name, {})[spec] = str(exc).splitlines()[0][:200]
                 continue
