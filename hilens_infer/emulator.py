@@ -36,7 +36,7 @@ import optax
 from jax.scipy.special import logsumexp, ndtr
 
 from . import __version__
-from .errors import FileFormatError, InputError
+from .errors import FileFormatError, InputError, read_text
 from .schema import check_keys
 from .simset import open_simsets, parse_prior_attr
 
@@ -308,6 +308,13 @@ class Emulator:
     provenance: dict = field(default_factory=dict)
     fit_info: dict = field(default_factory=dict)
 
+    def __post_init__(self):
+        """Check the arrays' shapes and values when the emulator is built (InputError naming the field), so that
+        a wrong one is refused here, not later as a NaN somewhere else."""
+        msg = _emulator_problem(self)
+        if msg:
+            raise InputError(f"Emulator: {msg}")
+
     # ---- provenance ----
     @property
     def mhi_range(self) -> tuple[float, float]:
@@ -435,25 +442,10 @@ class Emulator:
             lo, hi = (float(v) for v in m["mhi_range"])
             emu = cls(cl, cm, cs, knots, degree, lo, hi, float(m["y_loc"]), float(m["y_scale"]),
                       float(m["sd_floor_dex"]), dict(d.get("provenance", {})), dict(d.get("fit", {})))
+        except InputError as exc:
+            raise FileFormatError(where, str(exc).removeprefix("Emulator: ")) from None
         except (KeyError, TypeError, ValueError) as exc:
             raise FileFormatError(where, f"malformed emulator: {exc!r}") from None
-        nb = len(knots) - degree - 1
-        if cl.ndim != 2 or cl.shape != cm.shape or cl.shape != cs.shape or cl.shape[0] != nb:
-            raise FileFormatError(where, f"coefficient arrays must all be (n_basis={nb}, K); got "
-                                         f"{cl.shape}, {cm.shape}, {cs.shape}")
-        for name, a in (("coef_logit", cl), ("coef_mean", cm), ("coef_logsd", cs)):
-            if not np.all(np.isfinite(a)):
-                raise FileFormatError(where, f"{name} has non-finite values")
-        if not hi > lo:
-            raise FileFormatError(where, f"mhi_range must be increasing, got {(lo, hi)}")
-        if not (1 <= degree <= 5) or knots.ndim != 1 or np.any(np.diff(knots) < 0) or not np.all(np.isfinite(knots)):
-            raise FileFormatError(where, f"knots must be a finite non-decreasing vector and degree in 1..5, got "
-                                         f"degree {degree}")
-        for name, v in (("y_scale", float(m["y_scale"])), ("sd_floor_dex", float(m["sd_floor_dex"]))):
-            if not (math.isfinite(v) and v > 0):
-                raise FileFormatError(where, f"{name} must be finite and > 0, got {v!r}")
-        if not math.isfinite(float(m["y_loc"])):
-            raise FileFormatError(where, "y_loc must be finite")
         return emu
 
     @classmethod
@@ -463,10 +455,55 @@ class Emulator:
         if not path.is_file():
             raise FileFormatError(path, "emulator file not found")
         try:
-            d = json.loads(path.read_text())
+            d = json.loads(read_text(path, "an emulator JSON file (hilens emulate writes them)"))
         except json.JSONDecodeError as exc:
             raise FileFormatError(path, f"not valid JSON: {exc.msg}", line=exc.lineno) from None
         return cls.from_dict(d, path=path)
+
+
+def _emulator_problem(e: "Emulator") -> str | None:
+    """What is wrong with an Emulator's arrays and numbers (a sentence), or None; shared by the constructor and
+    :meth:`Emulator.from_dict`."""
+    try:
+        cl, cm, cs = (np.asarray(a, dtype=float) for a in (e.coef_logit, e.coef_mean, e.coef_logsd))
+        knots = np.asarray(e.knots, dtype=float)
+        degree = int(e.degree)
+        lo, hi = float(e.mhi_lo), float(e.mhi_hi)
+        y_loc, y_scale, floor = float(e.y_loc), float(e.y_scale), float(e.sd_floor)
+    except (TypeError, ValueError) as exc:
+        return f"arrays and numbers expected: {exc}"
+    if not (1 <= degree <= 5) or knots.ndim != 1 or np.any(np.diff(knots) < 0) or not np.all(np.isfinite(knots)):
+        return f"knots must be a finite non-decreasing vector and degree in 1..5, got degree {degree}"
+    nb = len(knots) - degree - 1
+    if cl.ndim != 2 or cl.shape != cm.shape or cl.shape != cs.shape or cl.shape[0] != nb or cl.shape[1] < 1:
+        return f"coefficient arrays must all be (n_basis={nb}, K); got {cl.shape}, {cm.shape}, {cs.shape}"
+    for name, a in (("coef_logit", cl), ("coef_mean", cm), ("coef_logsd", cs)):
+        if not np.all(np.isfinite(a)):
+            return f"{name} has non-finite values"
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        return f"mhi_range must be finite and increasing, got {(lo, hi)}"
+    for name, v in (("y_scale", y_scale), ("sd_floor_dex", floor)):
+        if not (math.isfinite(v) and v > 0):
+            return f"{name} must be finite and > 0, got {v!r}"
+    if not math.isfinite(y_loc):
+        return "y_loc must be finite"
+    if not isinstance(e.provenance, dict) or not isinstance(e.fit_info, dict):
+        return "provenance and fit_info must be dicts"
+    return None
+
+
+def check_emulator_redshift(where: str, emulators, z) -> None:
+    """Refuse a source redshift ``z`` that differs (by > 1e-6) from the ``z_source`` its emulators were fitted at
+    (their provenance); emulators without a recorded z_source are not checked. ``where`` starts the message
+    (e.g. ``"table.csv:3: source 'A'"``). Shared by ``reconstruct`` and the population table."""
+    z = float(z)
+    for e in emulators:
+        ze = e.z_source
+        if math.isfinite(ze) and abs(z - ze) > 1e-6:
+            lm = f" (lens model {e.lens_model!r})" if e.lens_model else ""
+            raise InputError(f"{where}: z = {z:g} differs from the z_source = {ze:g} its emulator{lm} was fitted "
+                             f"at (its provenance); the magnification depends on z: simulate and fit emulators at "
+                             f"z = {z:g}, or correct the redshift")
 
 
 #: the keys of an emulator file and of its "model" object (anything else is an error)

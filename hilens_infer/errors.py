@@ -34,3 +34,40 @@ def read_text_lines(path) -> list[str]:
             return fh.read().splitlines()
     except OSError as exc:
         raise FileFormatError(p, f"cannot read the file: {exc.strerror or exc}") from None
+
+
+def _binary_kind(raw: bytes) -> str:
+    """A phrase naming a known binary format from its first bytes ('' if none)."""
+    if raw[:4] == b"\x89HDF":
+        return "a netCDF-4/HDF5 file (a SimulationSet chunk, or a posterior)"
+    if raw[:3] == b"CDF":
+        return "a netCDF-3 file (a SimulationSet or a posterior)"
+    if raw[:4] == b"PK\x03\x04":
+        return "a zip archive (an .xlsx spreadsheet?)"
+    if raw[:6] == b"SIMPLE":
+        return "a FITS file"
+    return ""
+
+
+def read_text(path, expected: str) -> str:
+    """The text of ``path``: UTF-8 (a leading byte-order mark, as spreadsheets write it, skipped) or UTF-16 with
+    its byte-order mark. Anything else is a FileFormatError that says what the file looks like (a netCDF, a
+    FITS file, a spreadsheet) and that ``expected`` (e.g. ``"an emulator JSON file"``) was expected."""
+    p = str(path)
+    try:
+        with open(p, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise FileFormatError(p, f"cannot read the file: {exc.strerror or exc}") from None
+    if raw[:2] in (b"\xff\xfe", b"\xfe\xff"):
+        try:
+            return raw.decode("utf-16")
+        except UnicodeDecodeError as exc:
+            raise FileFormatError(p, f"not valid UTF-16 text (byte {exc.start}) although it starts with a UTF-16 "
+                                     f"byte-order mark; {expected} was expected") from None
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        what = _binary_kind(raw)
+        raise FileFormatError(p, (f"this is {what}, not {expected}" if what else
+                                  f"not a text file (byte {exc.start} is not UTF-8); {expected} was expected"))

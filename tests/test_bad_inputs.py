@@ -102,7 +102,7 @@ def case_hff_swapped(tmp, shared, capsys):
     shutil.copy(y, a)
     shutil.copy(x, b)
     from hilens_infer.lens.deflection_map import read_hff_maps
-    _raises(FileFormatError, r"look swapped: .*rms\(curl\)/rms\(div\)", lambda: read_hff_maps(a, b, 0.375,
+    _raises(FileFormatError, r"look swapped: .*median\|curl\|/median\|grad alpha\|", lambda: read_hff_maps(a, b, 0.375,
                                                                                                unit="arcsec"))
 
 
@@ -261,7 +261,7 @@ CASES = [
          "FileFormatError: the file ends without 'fini' (was: a model without the later potentials)",
          case_par_truncated, data=True),
     Case("hff-swapped", "HFF maps given as `Y.fits,X.fits` (by name, or renamed so names say nothing)",
-         "FileFormatError: swapped (file names; else rms(curl)/rms(div) 0.87 against 3e-6) (was: mu 2.55 for 16.6)",
+         "FileFormatError: swapped (file names; else median curl / median grad alpha 0.33 against 3e-6) (was: mu 2.55 for 16.6)",
          case_hff_swapped, data=True),
     Case("hff-single", "one HFF map: `--lens X.fits` or `X.fits,`",
          "InputError: maps come as a pair, with the pair to type when the y twin exists", case_hff_single_map, data=True),
@@ -318,7 +318,11 @@ def _doc_rows() -> dict:
 
 
 def test_doc_table_lists_every_case():
+    from test_bad_inputs_2 import CASES as CASES_2   # round two (issue 23)
+
     rows = _doc_rows()
-    assert set(rows) == {c.id for c in CASES}, "docs/bad-inputs.md and tests/test_bad_inputs.py list other cases"
-    for c in CASES:
+    cases = CASES + CASES_2
+    assert set(rows) == {c.id for c in cases}, ("docs/bad-inputs.md and tests/test_bad_inputs*.py list other "
+                                                "cases")
+    for c in cases:
         assert rows[c.id] == (c.input, c.gives), f"docs/bad-inputs.md row {c.id} differs from the test's case"

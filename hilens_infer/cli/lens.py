@@ -624,6 +624,10 @@ def _lenstool_model(spec: str):
 
     if str(spec).split("#", 1)[0].strip().endswith(".par"):
         return load_lens_model(spec)
+    if ".fits" in str(spec).lower() or "," in str(spec):
+        raise InputError(f"{spec!r} looks like an HFF deflection-map pair, not a Lenstool model: this command "
+                         f"reads Lenstool models (best.par[#K] or a Lenstool lens-catalogue name; "
+                         f"'hilens lens list' shows them)")
     model = load_lens(spec)
     if not isinstance(model, LenstoolModel):
         raise InputError(f"{spec!r} is a {type(model).__name__}, not a Lenstool model (this command reads Lenstool "
@@ -702,6 +706,7 @@ def run_check_images(args) -> int:
         json.dump({"model": res.model, "catalogue": res.catalogue, "barycentre": res.barycentre,
                    "cosmology": res.cosmology, "chi2_pos": res.chi2_pos, "sigma_pos": res.sigma_pos,
                    "sigma_pos_from": sigma_from, "systems": rows,
+                   **({"chi2_pos_note": _NO_SIGMA} if res.chi2_pos is None else {}),
                    "skipped": [{"id": i, "reason": why} for i, why in res.skipped]}, sys.stdout, indent=2)
         sys.stdout.write("\n")
         return 0
@@ -715,7 +720,7 @@ def run_check_images(args) -> int:
         print(f"{r['id']:>8} {r['z']:8.4f} {r['n_images']:8d} {r['rms_source_arcsec']:18.3f} "
               f"{r['rms_image_arcsec']:17.3f} {c2:>9}{note}")
     if res.chi2_pos is None:
-        print("# chi2_pos: n/a (no positional error: give --sigma-pos ARCSEC|catalogue or --setup PAR)")
+        print(f"# chi2_pos: n/a ({_NO_SIGMA})")
     else:
         print(f"# chi2_pos {res.chi2_pos:.2f} (sigma: {res.sigma_pos}; from {sigma_from})")
     for i, why in res.skipped:
@@ -764,6 +769,12 @@ def run_score_images(args, models=None) -> int:
         return 0
     print(tab.table())
     return 0
+
+
+#: why chi2_pos is null: said in the table and in the JSON
+_NO_SIGMA = ("the model's positional errors are unknown: no --sigma-pos, and no 'sigposArcsec' (or 'forme -10') "
+             "in the image block of --setup, of the model's .par or of a bestopt.par beside it; give --sigma-pos "
+             "ARCSEC|catalogue or --setup PAR")
 
 
 def _sigma_pos_source(args, model):

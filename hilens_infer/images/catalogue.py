@@ -51,12 +51,65 @@ class ImageCatalogue:
     images: list
     excluded: int = 0
 
+    def __post_init__(self):
+        """Refuse a system whose images give different redshifts, and an image far from all the others (an RA
+        written in hours, a sign lost); :func:`check_catalogue` (FileFormatError naming the file and line)."""
+        check_catalogue(self.path, self.images)
+
     def systems(self) -> dict:
         """{system label ("2"): [images]} in order of first appearance (label = root without the trailing '.')."""
         out: dict = {}
         for im in self.images:
             out.setdefault(_system_label(im.system_root), []).append(im)
         return out
+
+
+#: the largest distance [deg] of an image from the catalogue's median position: the multiple images of one
+#: cluster lie within a few arcmin (the shared catalogues: <= 1.5'); an RA in hours is ~10-300 deg off
+MAX_IMAGE_SPREAD_DEG = 0.5
+#: images of one system whose redshifts differ by more than this are refused (one source, one redshift)
+SYSTEM_Z_TOLERANCE = 1e-4
+
+
+def _where(im) -> str:
+    return f"line {im.line}" if getattr(im, "line", None) is not None and im.line > 0 else f"image {im.id!r}"
+
+
+def check_catalogue(path, images) -> None:
+    """Refuse images that cannot be one cluster's multiple images, before any tracing (FileFormatError naming
+    ``path`` and the line): images of one system (Lenstool's family key) at different redshifts, and an image more
+    than :data:`MAX_IMAGE_SPREAD_DEG` from the catalogue's median position (with the RA it would have if written
+    in hours)."""
+    systems: dict = {}
+    for im in images:
+        systems.setdefault(_system_label(im.system_root), []).append(im)
+    for label, ims in systems.items():
+        zs = [im.z for im in ims]
+        if max(zs) - min(zs) > SYSTEM_Z_TOLERANCE:
+            lo, hi = ims[zs.index(min(zs))], ims[zs.index(max(zs))]
+            raise FileFormatError(path, f"system {label!r}: image {lo.id!r} ({_where(lo)}) has z = {lo.z:g}, image "
+                                        f"{hi.id!r} ({_where(hi)}) z = {hi.z:g}; the images of one system share "
+                                        f"one source redshift: correct the catalogue", getattr(hi, "line", None))
+    if len(images) < 3:
+        return
+    import numpy as np
+
+    ra = np.array([im.ra_deg for im in images], dtype=float)
+    dec = np.array([im.dec_deg for im in images], dtype=float)
+    ra0 = float(np.median(ra))
+    dra = (np.mod(ra - ra0 + 180.0, 360.0) - 180.0)
+    dec0 = float(np.median(dec))
+    sep = np.hypot(dra * np.cos(np.deg2rad(dec0)), dec - dec0)
+    k = int(np.argmax(sep))
+    if sep[k] > MAX_IMAGE_SPREAD_DEG:
+        im = images[k]
+        hours = (f"; written in hours, its RA would be {im.ra_deg * 15.0 % 360.0:.6f} deg"
+                 if abs(im.ra_deg * 15.0 % 360.0 - ra0) * math.cos(math.radians(dec0)) < MAX_IMAGE_SPREAD_DEG
+                 else "")
+        raise FileFormatError(path, f"image {im.id!r} at (RA, Dec) = ({im.ra_deg:g}, {im.dec_deg:g}) deg is "
+                                    f"{sep[k]:.3g} deg from the other images (median ({ra0:.5f}, {dec0:.5f})): not "
+                                    f"an image of this cluster; RA and Dec must be in degrees{hours}",
+                              getattr(im, "line", None))
 
 
 def read_image_catalogue(path) -> ImageCatalogue:

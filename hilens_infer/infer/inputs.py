@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..emulator import Emulator, EmulatorWarning
+from ..emulator import Emulator, EmulatorWarning, check_emulator_redshift
 from ..errors import InputError
 from ..validate import finite
 from .priors import LogUniformPrior, MstarPrior
@@ -72,8 +72,8 @@ def _check_source(src: SourceInput, index: int):
     z = finite(f"{where}: z_source", z)
     if z <= 0:
         raise InputError(f"{where}: z_source must be > 0, got {z}")
-    if src.z_source is not None and np.isfinite(zs[0]) and abs(z - zs[0]) > 1e-6:
-        raise InputError(f"{where}: z_source={z} differs from the emulators' z_source={zs[0]}")
+    if src.z_source is not None:
+        check_emulator_redshift(where, emus, z)
     finite(f"{where}: flux_jyhz (Jy Hz)", src.flux_jyhz)
     sig = finite(f"{where}: sigma_jyhz (Jy Hz)", src.sigma_jyhz)
     if sig <= 0:

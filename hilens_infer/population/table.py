@@ -7,7 +7,10 @@ lens model), optional ``weights`` (lens-model weights separated by ``;``, summin
 ``flux_jyhz``, ``sigma_jyhz`` [Jy Hz] (a forced measurement, any sign, and its 1-sigma noise; for an upper limit
 the limit S_lim and the noise), ``upper_limit`` (true/false, 1/0), ``log_mstar_im``, ``err_log_mstar_im``
 [log10 Msun] (apparent stellar mass on the image and its error), ``mu_im``, ``err_mu_im`` (the stellar
-magnification and its error), ``z``. Imports emulator, schema and errors only.
+magnification and its error), ``z`` (must be the ``z_source`` the row's emulators were fitted at). One row per
+source: a source name given twice is an error (a repeated row would count one source twice). An upper limit's
+``flux_jyhz`` is the limit itself and must be > 0. The file is UTF-8 (a byte-order mark, as spreadsheets write
+it, is skipped) or UTF-16 with its byte-order mark. Imports emulator, schema and errors only.
 """
 from __future__ import annotations
 
@@ -18,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..emulator import Emulator
-from ..errors import FileFormatError, InputError
+from ..emulator import Emulator, check_emulator_redshift
+from ..errors import FileFormatError, InputError, read_text
 from ..schema import nearest_key_hint
 
 REQUIRED = ("source", "emulators", "flux_jyhz", "sigma_jyhz", "upper_limit", "log_mstar_im", "err_log_mstar_im",
@@ -69,6 +72,17 @@ class PopulationSample:
                 raise InputError(f"{what} must be > {lo:g}, got {a[i]!r} for source {self.names[i]}")
         if np.any(self.err_mu_im < 0):
             raise InputError(f"err_mu_im must be >= 0 (source {self.names[int(np.argmax(self.err_mu_im < 0))]})")
+        seen: dict = {}
+        for j, nm in enumerate(self.names):
+            if nm in seen:
+                raise InputError(f"source {nm!r} is given twice (entries {seen[nm]} and {j}): one entry per source, "
+                                 f"or a repeated source would count as more data")
+            seen[nm] = j
+        bad = self.upper_limit & ~(self.flux_jyhz > 0)
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            raise InputError(f"source {self.names[i]}: an upper limit's flux_jyhz is the limit S_lim and must be > 0, "
+                             f"got {self.flux_jyhz[i]!r}")
 
     @property
     def n(self) -> int:
@@ -104,59 +118,89 @@ def _num(path, line, col, text) -> float:
 
 
 def read_population_table(path) -> PopulationSample:
-    """Read a population CSV (module docstring); errors name the file, line and column."""
+    """Read a population CSV (module docstring); errors name the file, line and column.
+
+    Refused besides malformed values: a source given on two lines, a row whose ``z`` differs from the
+    ``z_source`` of its emulators, an upper limit whose limit is not > 0.
+    """
+    import io
+
     path = Path(path)
     if not path.is_file():
         raise FileFormatError(path, "population table not found")
     cache: dict = {}
     rows = []
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
+    first_line: dict = {}
+    reader = csv.DictReader(io.StringIO(read_text(path, "a population table (CSV, UTF-8)"), newline=""))
+    try:
         header = [h.strip() for h in (reader.fieldnames or [])]
-        if not header:
-            raise FileFormatError(path, "empty file: a header line with the columns " + ", ".join(REQUIRED) +
-                                  " is needed", line=1)
-        for h in header:
-            if h not in REQUIRED + OPTIONAL:
-                raise FileFormatError(path, f"unknown column {h!r}{nearest_key_hint(h, REQUIRED + OPTIONAL)}",
-                                      line=1)
-        missing = [c for c in REQUIRED if c not in header]
-        if missing:
-            raise FileFormatError(path, f"missing column(s) {', '.join(missing)}", line=1)
-        reader.fieldnames = header
-        for raw in reader:
-            line = reader.line_num
-            if None in raw or any(raw.get(c) is None for c in header):
-                raise FileFormatError(path, f"expected {len(header)} fields", line=line)
-            r = {k: v.strip() for k, v in raw.items()}
-            paths = [p.strip() for p in r["emulators"].split(";") if p.strip()]
-            if not paths:
-                raise FileFormatError(path, "column 'emulators': no emulator path", line=line)
-            emus, full = [], []
-            for p in paths:
-                fp = Path(p) if Path(p).is_absolute() else path.parent / p
-                if fp not in cache:
-                    if not fp.is_file():
-                        raise FileFormatError(path, f"column 'emulators': file {str(fp)!r} not found", line=line)
-                    cache[fp] = Emulator.load(fp)
-                emus.append(cache[fp])
-                full.append(str(fp))
-            w = None
-            if r.get("weights"):
-                w = np.array([_num(path, line, "weights", v) for v in r["weights"].split(";")])
-                if w.size != len(emus) or np.any(w < 0) or abs(w.sum() - 1) > 1e-6:
-                    raise FileFormatError(path, f"column 'weights': {len(emus)} weights >= 0 summing to 1 expected, "
-                                                f"got {r['weights']!r}", line=line)
-            up = _TRUE.get(r["upper_limit"].lower())
-            if up is None:
-                raise FileFormatError(path, f"column 'upper_limit': {r['upper_limit']!r} is not true/false", line=line)
-            nums = {c: _num(path, line, c, r[c]) for c in REQUIRED if c not in ("source", "emulators", "upper_limit")}
-            for c, lo in (("sigma_jyhz", 0.0), ("err_log_mstar_im", 0.0), ("mu_im", 0.0), ("z", 0.0)):
-                if not nums[c] > lo:
-                    raise FileFormatError(path, f"column {c!r} must be > {lo:g}, got {nums[c]!r}", line=line)
-            if nums["err_mu_im"] < 0:
-                raise FileFormatError(path, f"column 'err_mu_im' must be >= 0, got {nums['err_mu_im']!r}", line=line)
-            rows.append((r["source"] or f"row{line}", emus, w, up, nums, full))
+    except csv.Error as exc:
+        raise FileFormatError(path, f"not a CSV table: {exc}", line=1) from None
+    if not header:
+        raise FileFormatError(path, "empty file: a header line with the columns " + ", ".join(REQUIRED) +
+                              " is needed", line=1)
+    for h in header:
+        if h not in REQUIRED + OPTIONAL:
+            raise FileFormatError(path, f"unknown column {h!r}{nearest_key_hint(h, REQUIRED + OPTIONAL)}",
+                                  line=1)
+    if len(set(header)) != len(header):
+        dup = sorted({h for h in header if header.count(h) > 1})
+        raise FileFormatError(path, f"column(s) {', '.join(dup)} given twice", line=1)
+    missing = [c for c in REQUIRED if c not in header]
+    if missing:
+        raise FileFormatError(path, f"missing column(s) {', '.join(missing)}", line=1)
+    reader.fieldnames = header
+    while True:
+        try:
+            raw = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            raise FileFormatError(path, f"not a CSV row: {exc}", line=reader.line_num) from None
+        line = reader.line_num
+        if None in raw or any(raw.get(c) is None for c in header):
+            raise FileFormatError(path, f"expected {len(header)} fields", line=line)
+        r = {k: v.strip() for k, v in raw.items()}
+        name = r["source"] or f"row{line}"
+        if name in first_line:
+            raise FileFormatError(path, f"source {name!r} is given again (first on line {first_line[name]}): one "
+                                        f"row per source; a repeated row would count the source twice", line=line)
+        first_line[name] = line
+        paths = [p.strip() for p in r["emulators"].split(";") if p.strip()]
+        if not paths:
+            raise FileFormatError(path, "column 'emulators': no emulator path", line=line)
+        emus, full = [], []
+        for p in paths:
+            fp = Path(p) if Path(p).is_absolute() else path.parent / p
+            if fp not in cache:
+                if not fp.is_file():
+                    raise FileFormatError(path, f"column 'emulators': file {str(fp)!r} not found", line=line)
+                cache[fp] = Emulator.load(fp)
+            emus.append(cache[fp])
+            full.append(str(fp))
+        w = None
+        if r.get("weights"):
+            w = np.array([_num(path, line, "weights", v) for v in r["weights"].split(";")])
+            if w.size != len(emus) or np.any(w < 0) or abs(w.sum() - 1) > 1e-6:
+                raise FileFormatError(path, f"column 'weights': {len(emus)} weights >= 0 summing to 1 expected, "
+                                            f"got {r['weights']!r}", line=line)
+        up = _TRUE.get(r["upper_limit"].lower())
+        if up is None:
+            raise FileFormatError(path, f"column 'upper_limit': {r['upper_limit']!r} is not true/false", line=line)
+        nums = {c: _num(path, line, c, r[c]) for c in REQUIRED if c not in ("source", "emulators", "upper_limit")}
+        for c, lo in (("sigma_jyhz", 0.0), ("err_log_mstar_im", 0.0), ("mu_im", 0.0), ("z", 0.0)):
+            if not nums[c] > lo:
+                raise FileFormatError(path, f"column {c!r} must be > {lo:g}, got {nums[c]!r}", line=line)
+        if nums["err_mu_im"] < 0:
+            raise FileFormatError(path, f"column 'err_mu_im' must be >= 0, got {nums['err_mu_im']!r}", line=line)
+        if up and not nums["flux_jyhz"] > 0:
+            raise FileFormatError(path, f"column 'flux_jyhz': an upper limit's flux is the limit S_lim and must be "
+                                        f"> 0, got {nums['flux_jyhz']!r}", line=line)
+        try:
+            check_emulator_redshift(f"column 'z' of source {name!r}", emus, nums["z"])
+        except InputError as exc:
+            raise FileFormatError(path, str(exc), line=line) from None
+        rows.append((name, emus, w, up, nums, full))
     if not rows:
         raise FileFormatError(path, "no source rows after the header")
     col = lambda c: np.array([row[4][c] for row in rows])  # noqa: E731

@@ -31,21 +31,29 @@ from .model import _INTERPOLATIONS, _OUTSIDE, DeflectionMapLens, MapInfo
 _CHUNK_ROWS_READ = 512
 
 #: a deflection field is a gradient (alpha = grad psi of the lensing potential; Schneider, Ehlers & Falco 1992,
-#: Gravitational Lenses, ch. 5), so its curl vanishes; the pair is refused when rms(curl) / rms(div) exceeds this.
-#: Measured: the Williams v4 maps give 3e-6 as read and 0.81-0.87 with x and y swapped; a flipped sign or a
-#: swapped pair turns the curl into a shear component, of the order of kappa.
-GRADIENT_TOLERANCE = 0.05
+#: Gravitational Lenses, ch. 5), so its curl vanishes; the pair is refused when the robust ratio
+#: median|curl alpha| / median|grad alpha| (:func:`curl_ratio`) exceeds this. A median, not an rms: the
+#: finite-difference curl of a singular or cuspy centre (SIS, point mass) is large on the few pixels next to
+#: it, and an rms let those refuse valid analytic maps (an SIS as an HFF pair gave rms(curl)/rms(div) =
+#: 0.058-0.094 at 500-6000 px). Measured (tests/test_bad_inputs_2.py, case ``hff-analytic``): Williams v4
+#: maps 3e-6, analytic SIS / point-mass / NFW maps (cored or not, 500-6000 px, float32/64, Dec 0-89) <= 2.1e-5;
+#: x and y swapped or one sign flipped: 0.33-0.90 (the curl becomes a shear component, of the order of
+#: grad alpha). 0.01 leaves a factor >= 30 on either side.
+GRADIENT_TOLERANCE = 0.01
 #: the curl check samples the map on at most this many pixels per axis (cost and memory bounded for any map)
 _CURL_SAMPLES = 800
 
 
-def curl_to_divergence(alpha_east, alpha_north, jacobian) -> float:
-    """rms(curl alpha) / rms(div alpha) of a deflection map (dimensionless; 0 for a gradient field).
+def curl_ratio(alpha_east, alpha_north, jacobian) -> float:
+    """median|curl alpha| / median|grad alpha| of a deflection map (dimensionless; ~0 for a gradient field).
 
     ``alpha_east``, ``alpha_north``: (ny, nx) deflections [arcsec] along the frame's East/North axes on the
     map's pixel grid; ``jacobian``: d(x, y)/d(pixel axis 1, 2) [arcsec/pixel]. Derivatives by central
     differences (``numpy.gradient``) on a strided sub-grid, 2-pixel border dropped; chain rule
-    grad f = J^-T df/dp. NaN when the map has no divergence and no curl (a constant field).
+    grad f = J^-T df/dp; |grad alpha| is the Frobenius norm of the 2x2 derivative matrix (so a pure shear
+    field such as a point mass, whose divergence vanishes, is measured as well). Medians, so that the few
+    pixels next to a singular centre, where finite differences fail, do not decide. NaN when the map has
+    no gradient at all (a constant field).
     """
     ae = np.asarray(alpha_east, dtype=float)
     an = np.asarray(alpha_north, dtype=float)
@@ -61,29 +69,32 @@ def curl_to_divergence(alpha_east, alpha_north, jacobian) -> float:
     dan_x = g[0, 0] * dan_p1 + g[0, 1] * dan_p2
     dan_y = g[1, 0] * dan_p1 + g[1, 1] * dan_p2
     sl = (slice(2, -2), slice(2, -2))
-    curl = float(np.sqrt(np.mean((dan_x - dae_y)[sl] ** 2)))
-    div = float(np.sqrt(np.mean((dae_x + dan_y)[sl] ** 2)))
-    if div == 0.0:
+    curl = float(np.median(np.abs(dan_x - dae_y)[sl]))
+    grad = float(np.median(np.sqrt(dae_x ** 2 + dae_y ** 2 + dan_x ** 2 + dan_y ** 2)[sl]))
+    if grad == 0.0:
         return float("nan") if curl == 0.0 else float("inf")
-    return curl / div
+    return curl / grad
+
+
+_RATIO = "median|curl|/median|grad alpha|"
 
 
 def _check_gradient(ae, an, jac, vm, px_path, py_path) -> None:
     """Refuse a pair whose deflection is not a gradient field, saying when the swapped pair would be one."""
-    r = curl_to_divergence(ae, an, jac)
+    r = curl_ratio(ae, an, jac)
     if not r > GRADIENT_TOLERANCE:
         return
     # the same files read the other way round: pixel-axis components (A1, A2) -> (A2, A1)
     inv = np.linalg.inv(vm)
     a1 = inv[0, 0] * ae + inv[0, 1] * an
     a2 = inv[1, 0] * ae + inv[1, 1] * an
-    rs = curl_to_divergence(vm[0, 0] * a2 + vm[0, 1] * a1, vm[1, 0] * a2 + vm[1, 1] * a1, jac)
+    rs = curl_ratio(vm[0, 0] * a2 + vm[0, 1] * a1, vm[1, 0] * a2 + vm[1, 1] * a1, jac)
     if rs <= GRADIENT_TOLERANCE:
-        raise FileFormatError(px_path, f"the x and y maps look swapped: as given, rms(curl)/rms(div) of the "
+        raise FileFormatError(px_path, f"the x and y maps look swapped: as given, {_RATIO} of the "
                                        f"deflection = {r:.3g} (a deflection field is a gradient, so ~0 is expected), "
                                        f"with the files the other way round {rs:.3g}; give the x map first: "
                                        f"'{py_path},{px_path}'")
-    raise FileFormatError(px_path, f"the pair ({px_path}, {py_path}) is not a deflection field: rms(curl)/rms(div) = "
+    raise FileFormatError(px_path, f"the pair ({px_path}, {py_path}) is not a deflection field: {_RATIO} = "
                                    f"{r:.3g} (expected <= {GRADIENT_TOLERANCE}; a deflection is the gradient of the "
                                    f"lensing potential); check the files, their units and signs")
 
@@ -288,7 +299,7 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
     interpolation, outside:
         See :class:`DeflectionMapLens`.
     check_gradient:
-        Refuse a pair that is not a gradient field (rms(curl)/rms(div) > :data:`GRADIENT_TOLERANCE`): the x and
+        Refuse a pair that is not a gradient field (median|curl|/median|grad alpha| > :data:`GRADIENT_TOLERANCE`, :func:`curl_ratio`): the x and
         y files swapped, a component with the wrong sign, or not deflections at all. File names that say the
         opposite axis (``y-...-deflect`` given as the x map) are refused too.
 

@@ -1,0 +1,338 @@
+"""Faulty or awkward inputs, round two (issue 23): each case is a row of ``docs/bad-inputs.md`` (its second table),
+kept the same as the table by ``test_bad_inputs.py::test_doc_table_lists_every_case``. Every case fails before
+any tracing or sampling, or checks that a valid input now gives the right result.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from hilens_infer.errors import FileFormatError, InputError
+from test_bad_inputs import Case, _cli_exit2, _raises
+
+_WX = "hff_williams_v4/hlsp_frontier_model_{}_williams_v4_{}-arcsec-deflect.fits"
+
+
+# ---- analytic HFF maps ----------------------------------------------------------------------
+def write_analytic_hff(d: Path, kind: str, n: int, pix: float, dec: float = -30.0, dtype=np.float32,
+                       core: float = 0.0, theta_e: float = 20.0, tag: str = "", swap: bool = False,
+                       flip: bool = False):
+    """An analytic lens (``sis``, ``pm`` point mass, ``nfw``-like) centred on an n x n HFF pair [arcsec along
+    the pixel axes]; a radial deflection a(r) (x, y) / r is a gradient whatever a(r). ``swap``/``flip``: the
+    x and y files exchanged, or the x component's sign flipped (not a deflection field)."""
+    c = (n - 1) / 2.0
+    j, i = np.mgrid[0:n, 0:n].astype(float)
+    x, y = (i - c) * pix, (j - c) * pix
+    r = np.hypot(x, y)
+    if kind == "sis":
+        s = np.sqrt(r ** 2 + core ** 2)
+        a = np.where(s > 0, theta_e / np.where(s > 0, s, 1.0), 0.0)
+    elif kind == "pm":
+        r2 = r ** 2 + core ** 2
+        a = np.where(r2 > 0, theta_e ** 2 / np.where(r2 > 0, r2, 1.0), 0.0)
+    else:  # cuspy NFW-like enclosed mass ~ r^2 log(1 + rs/r)... any smooth a(r) r is a gradient
+        rs = 60.0
+        rr = np.where(r > 0, r, 1.0)
+        a = np.where(r > 0, theta_e * np.log1p(rr / rs) * rs / rr / rr, 0.0)
+    ax, ay = a * x, a * y
+    if flip:
+        ax = -ax
+    if swap:
+        ax, ay = ay, ax
+    h = fits.Header()
+    h["CTYPE1"], h["CTYPE2"] = "RA---TAN", "DEC--TAN"
+    h["CRPIX1"], h["CRPIX2"] = c + 1, c + 1
+    h["CRVAL1"], h["CRVAL2"] = 40.0, dec
+    h["CDELT1"], h["CDELT2"] = -pix / 3600, pix / 3600
+    h["CUNIT1"], h["CUNIT2"] = "deg", "deg"
+    px, py = d / f"{kind}{tag}_a.fits", d / f"{kind}{tag}_b.fits"   # names that say nothing about the axis
+    fits.PrimaryHDU(ax.astype(dtype), header=h).writeto(px, overwrite=True)
+    fits.PrimaryHDU(ay.astype(dtype), header=h).writeto(py, overwrite=True)
+    return px, py
+
+
+def _ratios(fn):
+    """Run ``fn`` recording every curl_ratio the map reader computes; returns (result or exception, ratios)."""
+    from hilens_infer.lens.deflection_map import read as R
+    seen, orig = [], R.curl_ratio
+
+    def rec(*a, **k):
+        v = orig(*a, **k)
+        seen.append(v)
+        return v
+    R.curl_ratio = rec
+    try:
+        try:
+            out = fn()
+        except FileFormatError as exc:
+            out = exc
+    finally:
+        R.curl_ratio = orig
+    return out, seen
+
+
+ANALYTIC = [("sis", 500, 0.2, -30.0, np.float32, 0.0), ("sis", 1500, 0.06, -30.0, np.float32, 0.0),
+            ("sis", 3000, 0.03, 10.0, np.float32, 0.0), ("sis", 500, 0.2, -30.0, np.float32, 0.2),
+            ("pm", 500, 0.2, -30.0, np.float32, 0.0), ("pm", 800, 0.1, 80.0, np.float64, 0.0),
+            ("nfw", 500, 0.2, -30.0, np.float32, 0.0), ("nfw", 600, 0.1, 85.0, np.float64, 0.0),
+            ("sis", 501, 0.2, 0.0, np.float64, 0.0), ("sis", 500, 0.2, 89.0, np.float32, 0.0)]
+
+
+def _analytic_margin(tmp, cases):
+    from hilens_infer.lens.deflection_map import read_hff_maps
+    from hilens_infer.lens.deflection_map.read import GRADIENT_TOLERANCE as TOL
+    good, bad = [], []
+    for k, (kind, n, pix, dec, dt, core) in enumerate(cases):
+        pa = write_analytic_hff(tmp, kind, n, pix, dec, dt, core, tag=str(k))
+        out, r = _ratios(lambda: read_hff_maps(*pa, 0.375, unit="arcsec"))
+        assert not isinstance(out, Exception), (kind, n, dec, dt, core, out)
+        good.append(r[0])
+        for sw, fl in ((True, False), (False, True)):
+            pb = write_analytic_hff(tmp, kind, n, pix, dec, dt, core, tag=f"{k}x", swap=sw, flip=fl)
+            out, r = _ratios(lambda: read_hff_maps(*pb, 0.375, unit="arcsec"))
+            assert isinstance(out, FileFormatError) and re.search("swapped|not a deflection field", str(out)), out
+            bad.append(r[0])
+    # the margin on both sides: valid fields >= 100x below the threshold, swapped/flipped >= 10x above
+    assert max(good) < TOL / 100, good
+    assert min(bad) > 10 * TOL, bad
+
+
+def case_hff_analytic(tmp, shared, capsys):
+    _analytic_margin(tmp, ANALYTIC)
+
+
+def case_hff_real_swapped_margin(tmp, shared, capsys):
+    import shutil
+
+    from hilens_infer.lens.deflection_map import read_hff_maps
+    from hilens_infer.lens.deflection_map.read import GRADIENT_TOLERANCE as TOL
+    good, bad = [], []
+    for cl in ("abell370", "abells1063", "abell2744"):
+        x, y = (shared / _WX.format(cl, a) for a in "xy")
+        out, r = _ratios(lambda: read_hff_maps(x, y, 0.375))
+        assert not isinstance(out, Exception), out
+        good.append(r[0])
+        a, b = tmp / f"{cl}_a.fits", tmp / f"{cl}_b.fits"
+        shutil.copy(y, a)
+        shutil.copy(x, b)
+        out, r = _ratios(lambda: read_hff_maps(a, b, 0.375, unit="arcsec"))
+        assert isinstance(out, FileFormatError) and "look swapped" in str(out), out
+        bad.append(r[0])
+        with fits.open(x) as h:
+            fits.PrimaryHDU(-np.asarray(h[0].data), header=h[0].header).writeto(a, overwrite=True)
+        shutil.copy(y, b)
+        out, r = _ratios(lambda: read_hff_maps(a, b, 0.375, unit="arcsec"))
+        assert isinstance(out, FileFormatError) and "not a deflection field" in str(out), out
+        bad.append(r[0])
+    assert max(good) < TOL / 100 and min(bad) > 10 * TOL, (good, bad)
+
+
+@pytest.mark.slow
+def test_hff_analytic_6000px(tmp_path):
+    """The largest size the issue names (6000^2 px, float32, singular SIS and point mass): accepted, with the margin."""
+    _analytic_margin(tmp_path, [("sis", 6000, 0.03, -30.0, np.float32, 0.0)])
+
+
+# ---- population table -----------------------------------------------------------------------
+_HEADER = "source,emulators,flux_jyhz,sigma_jyhz,upper_limit,log_mstar_im,err_log_mstar_im,mu_im,err_mu_im,z\n"
+
+
+def _pop_table(tmp, rows=None, z_emu=1.0, encoding="utf-8", name="table.csv"):
+    from hilens_infer.population.simulate import gaussian_emulator
+    e = tmp / "emu.json"
+    if not e.exists():
+        gaussian_emulator(0.6, 0.2, z_source=z_emu, name="g").save(e)
+    rows = rows if rows is not None else ["A,emu.json,0.5,0.1,false,10.2,0.1,4.0,0.4,1.0",
+                                          "B,emu.json,0.3,0.1,false,9.8,0.1,4.0,0.4,1.0",
+                                          "C,emu.json,0.2,0.1,true,9.9,0.1,4.0,0.4,1.0"]
+    p = tmp / name
+    p.write_bytes((_HEADER + "\n".join(rows) + "\n").encode(encoding))
+    return p
+
+
+def case_pop_duplicate(tmp, shared, capsys):
+    from hilens_infer.population import read_population_table
+    a = "A,emu.json,0.5,0.1,false,10.2,0.1,4.0,0.4,1.0"
+    p = _pop_table(tmp, [a, "B,emu.json,0.3,0.1,false,9.8,0.1,4.0,0.4,1.0", a, a])
+    _raises(FileFormatError, r"table.csv:4: source 'A' is given again \(first on line 2\)",
+            lambda: read_population_table(p))
+    p = _pop_table(tmp, [a, "A,emu.json,0.3,0.1,false,9.8,0.1,4.0,0.4,1.0"])      # two rows, one source id
+    _raises(FileFormatError, r"table.csv:3: source 'A' is given again", lambda: read_population_table(p))
+    s = read_population_table(_pop_table(tmp))                                   # in memory too
+    _raises(InputError, r"source 'A' is given twice", lambda: s.subset([0, 1, 0]))
+
+
+def case_pop_z_mismatch(tmp, shared, capsys):
+    from hilens_infer.population import read_population_table
+    rows = [r.replace(",1.0", ",0.5") for r in ("A,emu.json,0.5,0.1,false,10.2,0.1,4.0,0.4,1.0",
+                                                "B,emu.json,0.3,0.1,false,9.8,0.1,4.0,0.4,1.0")]
+    p = _pop_table(tmp, rows)
+    _raises(FileFormatError, r"table.csv:2: column 'z' of source 'A': z = 0.5 differs from the z_source = 1 its "
+                             r"emulator .*was fitted at", lambda: read_population_table(p))
+
+
+def case_pop_negative_limit(tmp, shared, capsys):
+    from hilens_infer.population import read_population_table
+    p = _pop_table(tmp, ["A,emu.json,0.5,0.1,false,10.2,0.1,4.0,0.4,1.0",
+                         "B,emu.json,-0.3,0.1,true,9.8,0.1,4.0,0.4,1.0"])
+    _raises(FileFormatError, r"table.csv:3: column 'flux_jyhz': an upper limit's flux is the limit S_lim and must "
+                             r"be > 0, got -0.3", lambda: read_population_table(p))
+    # a forced (not upper-limit) flux may be negative
+    read_population_table(_pop_table(tmp, ["A,emu.json,-0.5,0.1,false,10.2,0.1,4.0,0.4,1.0"], name="ok.csv"))
+
+
+def case_table_bom(tmp, shared, capsys):
+    from hilens_infer.population import read_population_table
+    ref = read_population_table(_pop_table(tmp))
+    for enc in ("utf-8-sig", "utf-16"):
+        s = read_population_table(_pop_table(tmp, encoding=enc, name=f"{enc}.csv"))
+        assert s.names == ref.names and np.array_equal(s.flux_jyhz, ref.flux_jyhz)
+        assert np.array_equal(s.upper_limit, ref.upper_limit)
+
+
+def case_emulators_simset(tmp, shared, capsys):
+    import jax
+
+    from hilens_infer.emulator import load_emulator
+    from hilens_infer.simset import synthetic_simset
+    from hilens_infer.simulate.files import write_chunk
+    p = write_chunk(synthetic_simset(jax.random.PRNGKey(4), 20, seed=4), tmp / "s__t__c0000.nc")
+    _raises(FileFormatError, r"s__t__c0000.nc: this is a netCDF-4/HDF5 file \(a SimulationSet chunk, or a "
+                             r"posterior\), not an emulator JSON file \(hilens emulate writes them\)",
+            lambda: load_emulator(p))
+    _cli_exit_err(["reconstruct", "--emulators", str(p), "--flux", "1", "--sigma", "0.2", "--prior", "uniform:7,11",
+                   "--out", str(tmp / "post.nc")], r"not an emulator JSON file", capsys)
+
+
+def _cli_exit_err(argv, pattern, capsys, code=None):
+    """The CLI returns (or exits with) a non-zero code and prints ``pattern`` on stderr, without a traceback."""
+    from hilens_infer.cli import main
+    try:
+        rc = main(argv)
+    except SystemExit as e:
+        rc = e.code
+    err = capsys.readouterr().err
+    assert rc not in (0, None) and (code is None or rc == code), (rc, err)
+    assert re.search(pattern, err), err
+    assert "Traceback" not in err, err
+
+
+def case_emulator_shapes(tmp, shared, capsys):
+    from hilens_infer.emulator import Emulator, clamped_knots
+    k = clamped_knots(2, 3)
+    nb = len(k) - 4
+    _raises(InputError, r"Emulator: coefficient arrays must all be \(n_basis=6, K\); got \(5, 1\)",
+            lambda: Emulator(np.zeros((nb - 1, 1)), np.zeros((nb, 1)), np.zeros((nb, 1)), k, 3, 7.0, 11.0, 0.5,
+                             1.0, 1e-3, {"z_source": 1.0}, {}))
+    _raises(InputError, r"Emulator: mhi_range must be finite and increasing",
+            lambda: Emulator(np.zeros((nb, 1)), np.zeros((nb, 1)), np.zeros((nb, 1)), k, 3, 11.0, 7.0, 0.5,
+                             1.0, 1e-3, {}, {}))
+
+
+# ---- multiple-image catalogues and lens commands --------------------------------------------
+_GOLD = "hff_lenstool/abells1063/cats_gold/"
+
+
+def _edited_catalogue(shared, tmp, edit):
+    lines = (shared / _GOLD / "mul_gold.cat").read_text().splitlines()
+    p = tmp / "mul.cat"
+    p.write_text("\n".join(edit(lines)) + "\n")
+    return p
+
+
+def case_images_two_z(tmp, shared, capsys):
+    from hilens_infer.images import read_image_catalogue
+
+    def second_z(lines):
+        t = lines[1].split()
+        t[6] = "2.5"
+        return [lines[0], " ".join(t)] + lines[2:]
+    for order in (lambda ls: ls, lambda ls: [ls[1], ls[0]] + ls[2:]):       # either line order
+        p = _edited_catalogue(shared, tmp, lambda ls: order(second_z(ls)))
+        _raises(FileFormatError, r"mul.cat:[12]: system '1': image '1.\d' \(line \d\) has z = 1.2279, image "
+                                 r"'1.2' \(line \d\) z = 2.5; the images of one system share one source redshift",
+                lambda: read_image_catalogue(p))
+
+
+def case_images_ra_hours(tmp, shared, capsys):
+    from hilens_infer.images import read_image_catalogue
+
+    def hours(lines):
+        t = lines[2].split()
+        t[1] = f"{float(t[1]) / 15:.6f}"
+        return lines[:2] + [" ".join(t)] + lines[3:]
+    p = _edited_catalogue(shared, tmp, hours)
+    _raises(FileFormatError, r"mul.cat:3: image '1.3' at \(RA, Dec\) = \(22.8124, -44.5212\) deg is .* deg from the "
+                             r"other images .*written in hours, its RA would be 342.186",
+            lambda: read_image_catalogue(p))
+
+
+def case_chi2_pos_no_sigma(tmp, shared, capsys):
+    import shutil
+
+    from hilens_infer.cli import main
+    shutil.copy(shared / _GOLD / "best.par", tmp / "best.par")          # no bestopt.par beside it
+    assert main(["lens", "check-images", str(tmp / "best.par"), str(shared / _GOLD / "mul_gold.cat"),
+                 "--json"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["chi2_pos"] is None and "positional errors are unknown" in d["chi2_pos_note"]
+    assert "--sigma-pos" in d["chi2_pos_note"]
+
+
+def case_lens_info_hff(tmp, shared, capsys):
+    _cli_exit_err(["lens", "info", "X.fits,Y.fits"], r"'X.fits,Y.fits' looks like an HFF deflection-map pair, not a "
+                                                     r"Lenstool model", capsys)
+    assert "--z-lens" not in capsys.readouterr().err
+
+
+CASES = [
+    Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
+         "float32/64, Dec 0-89 (6000 px in a slow test)",
+         "works: median curl / median grad alpha <= 2.1e-5, 100x below the threshold 0.01; their swapped or "
+         "sign-flipped pairs >= 0.33 are refused (was: singular SIS refused, rms(curl)/rms(div) 0.058-0.094)",
+         case_hff_analytic),
+    Case("hff-real-margin", "Williams v4 maps of the three clusters as given, swapped, one sign flipped",
+         "accepted (3e-6) / refused (>= 0.33), each >= 10x from the threshold", case_hff_real_swapped_margin,
+         data=True),
+    Case("pop-duplicate", "`population fit` with one row repeated, or two rows with one source id",
+         "FileFormatError naming the line and the first line of that source (was: fitted as more sources, "
+         "alpha 9.607 for 9.523)", case_pop_duplicate),
+    Case("pop-z-mismatch", "`population fit`, every row z = 0.5, emulators fitted at z_source = 1.0",
+         "FileFormatError with line: z differs from the emulators' z_source, as `reconstruct` says "
+         "(was: alpha 8.819 for 9.523)", case_pop_z_mismatch),
+    Case("pop-negative-limit", "`population fit` with an upper-limit row whose limit is negative",
+         "FileFormatError with line: the limit must be > 0 (a forced flux may be negative) (was: a fit)",
+         case_pop_negative_limit),
+    Case("table-bom", "population table saved with a UTF-8 byte-order mark, or as UTF-16",
+         "works: the same sample (was: unknown column '\\ufeffsource'; a traceback)", case_table_bom),
+    Case("emulators-simset", "a SimulationSet `.nc` given to `reconstruct --emulators`",
+         "FileFormatError: this is a netCDF-4/HDF5 file, not an emulator JSON file (was: UnicodeDecodeError "
+         "traceback)", case_emulators_simset),
+    Case("emulator-shapes", "`Emulator(...)` built from arrays of the wrong shapes",
+         "InputError when built, naming the shapes (was: 'z_source must be a finite number, got nan' later)",
+         case_emulator_shapes),
+    Case("images-two-z", "`lens check-images`: one system's images at two redshifts (either line order)",
+         "FileFormatError naming the system, both images, lines and redshifts (was: the first line's z, chi2_pos "
+         "48.94 or 1309.11)", case_images_two_z, data=True),
+    Case("images-ra-hours", "`lens check-images`: an image whose RA is written in hours",
+         "FileFormatError naming the image, its line and the RA in degrees it would have (was: 'not found, "
+         "counted 0', chi2_pos 48.94 -> 46.55)", case_images_ra_hours, data=True),
+    Case("chi2-no-sigma", "`lens check-images --json` on a model whose positional errors are unknown",
+         "chi2_pos null with `chi2_pos_note` saying why and which option gives it (was: null, no reason)",
+         case_chi2_pos_no_sigma, data=True),
+    Case("lens-info-hff", "`hilens lens info X.fits,Y.fits`",
+         "error: an HFF map pair, not a Lenstool model (was: '--z-lens is required', an option lens info lacks)",
+         case_lens_info_hff),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.id for c in CASES])
+def test_bad_input_2(case, tmp_path, capsys, request):
+    shared = request.getfixturevalue("shared_data") if case.data else None
+    case.run(tmp_path, shared, capsys)
