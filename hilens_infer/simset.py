@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -198,6 +199,42 @@ def expand_simset_paths(paths) -> list:
     return out
 
 
+class DuplicateChunkWarning(UserWarning):
+    """The same SimulationSet chunk was given more than once (a repeated glob, a copy): it is read once."""
+
+
+def _chunk_identity(d: xr.Dataset):
+    """What identifies a chunk's draws: its configuration hash, chunk index and realisation slot (as ``simulate``
+    writes them: the seed and every setting are in the hash), else its data checksum; None when neither is
+    recorded (an in-memory Dataset)."""
+    a = d.attrs
+    if "config_hash" in a and "chunk" in a:
+        return ("config", str(a["config_hash"]), int(a["chunk"]), int(a.get("realisation_slot", 0)))
+    if CHECKSUM_ATTR in a:
+        return ("sha256", str(a[CHECKSUM_ATTR]))
+    return None
+
+
+def _drop_duplicate_chunks(dsets: list, names: list) -> list:
+    """``dsets`` with every chunk that repeats an earlier one (:func:`_chunk_identity`) left out, and a
+    :class:`DuplicateChunkWarning` naming both: fitting both copies would count the same draws twice."""
+    seen: dict = {}
+    out, dropped = [], []
+    for d, name in zip(dsets, names):
+        key = _chunk_identity(d)
+        if key is not None and key in seen:
+            dropped.append(f"{name} (the same draws as {seen[key]})")
+            continue
+        if key is not None:
+            seen[key] = name
+        out.append(d)
+    if dropped:
+        warnings.warn(DuplicateChunkWarning(
+            f"{len(dropped)} SimulationSet chunk(s) given more than once, read once: " + "; ".join(dropped[:5])
+            + (f"; ... {len(dropped) - 5} more" if len(dropped) > 5 else "")), stacklevel=3)
+    return out
+
+
 def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
     """Open and validate SimulationSet chunks (netCDF paths or Datasets) and concatenate them along ``draw``.
 
@@ -205,7 +242,9 @@ def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
     and ``z_source`` attributes), else :class:`~hilens_infer.errors.InputError`. The result
     keeps the first chunk's attributes, with ``seed`` replaced by the comma-separated seeds of
     all chunks when they differ, and ``n_chunks`` added. Chunks drawn with different ``prior``
-    attributes are refused (the emulator needs one known design).
+    attributes are refused (the emulator needs one known design). A chunk given twice (the same file, or a copy:
+    same configuration hash and chunk index, else same data checksum) is read once, with a
+    :class:`DuplicateChunkWarning`.
     """
     paths = expand_simset_paths(paths)
     if not paths:
@@ -223,6 +262,8 @@ def open_simsets(paths: Sequence | str | Path | xr.Dataset) -> xr.Dataset:
         except Exception as exc:  # noqa: BLE001 - any reader failure is a format error
             raise FileFormatError(pth, f"cannot be read as netCDF: {exc}") from exc
         dsets.append(validate_simset(d, path=pth))
+    dsets = _drop_duplicate_chunks(dsets, [p if not isinstance(p, xr.Dataset) else f"dataset {i}"
+                                          for i, p in enumerate(paths)])
     first = dsets[0]
     for i, d in enumerate(dsets[1:], start=1):
         for key in ("source", "lens_model", "prior"):

@@ -291,6 +291,64 @@ def case_lens_info_hff(tmp, shared, capsys):
     assert "--z-lens" not in capsys.readouterr().err
 
 
+# ---- SimulationSet chunks ---------------------------------------------------------------------
+def case_emulate_duplicate_chunks(tmp, shared, capsys):
+    import shutil
+
+    import jax
+
+    from hilens_infer.simset import DuplicateChunkWarning, open_simsets, synthetic_simset
+    from hilens_infer.simulate.files import write_chunk
+    ds = synthetic_simset(jax.random.PRNGKey(1), 60, seed=1)
+    ps = [write_chunk(ds.isel(draw=slice(30 * k, 30 * (k + 1))), tmp / f"s__t__c{k:04d}.nc") for k in range(2)]
+    (tmp / "copy").mkdir()
+    shutil.copy(ps[0], tmp / "copy" / "again.nc")
+    with pytest.warns(DuplicateChunkWarning, match=r"3 SimulationSet chunk\(s\) given more than once, read once: "
+                                                   r".*s__t__c0000.nc \(the same draws as .*s__t__c0000.nc\)"):
+        out = open_simsets(ps + ps + [tmp / "copy" / "again.nc"])      # a repeated glob, and a renamed copy
+    assert out.sizes["draw"] == 60 and out.attrs["n_chunks"] == 2
+    # a copy in a subfolder is not read when the folder is given (documented)
+    assert open_simsets(tmp).sizes["draw"] == 60
+
+
+# ---- reconstruct with one chain ---------------------------------------------------------------
+def case_reconstruct_one_chain(tmp, shared, capsys):
+    """The lane layout of the sampler for C = 1 and 2 chains, with the compiled NUTS runner replaced by one that
+    returns its per-lane arguments (no compilation): a per-source array must reach every chain's lane."""
+    import jax.numpy as jnp
+
+    from hilens_infer.infer import sampler as S
+    orig = S._nuts_runner
+    S._nuts_runner = lambda *a, **k: (lambda keys, init, gargs: gargs)
+    try:
+        for c in (1, 2):
+            g = 3
+            keys = jnp.zeros((g, c, 2))
+            gargs = (jnp.arange(g * 4.0).reshape(g, 4),)             # one row per source (group)
+            out = S._run_lanes(("m", 1, 1, 0.8, 4, True), keys, {"x": jnp.zeros((g, c))}, gargs, block_lanes=c)
+            assert out[0].shape == (g, c, 4), (c, out[0].shape)
+            assert np.array_equal(out[0][:, 0], np.asarray(gargs[0])), c
+    finally:
+        S._nuts_runner = orig
+
+
+@pytest.mark.slow
+def test_reconstruct_one_chain_end_to_end():
+    """``reconstruct(num_chains=1)`` (the CLI's ``--chains 1``) samples and summarises (NUTS compiled once, 5+5
+    draws; ~25 s); r_hat is reported as not applicable rather than as a failure."""
+    import warnings
+
+    from hilens_infer import infer
+    from hilens_infer.population.simulate import gaussian_emulator
+    e = gaussian_emulator(0.6, 0.2, z_source=1.0, name="g")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        idata = infer.reconstruct([e], 1.0, 0.2, infer.parse_prior("loguniform:7,11"), num_chains=1, num_warmup=5,
+                                  num_samples=5, parametrisation="mass", num_prior_samples=5)
+    assert idata.posterior.sizes["chain"] == 1 and np.isfinite(infer.summarize(idata)[0]["log_mhi_median"])
+    assert any("r_hat n/a (one chain)" in str(w.message) for w in caught)
+
+
 CASES = [
     Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
          "float32/64, Dec 0-89 (6000 px in a slow test)",
@@ -329,6 +387,12 @@ CASES = [
     Case("lens-info-hff", "`hilens lens info X.fits,Y.fits`",
          "error: an HFF map pair, not a Lenstool model (was: '--z-lens is required', an option lens info lacks)",
          case_lens_info_hff),
+    Case("emulate-duplicate", "`hilens emulate` given the same chunks twice (a repeated glob), or a renamed copy",
+         "each chunk read once, with a DuplicateChunkWarning naming the copies (was: the draws counted twice); a "
+         "copy in a subfolder is still not read", case_emulate_duplicate_chunks),
+    Case("reconstruct-one-chain", "`reconstruct --chains 1` (Python `num_chains=1`)",
+         "works; r_hat reported as n/a for one chain (was: ValueError: not enough values to unpack, in "
+         "infer/model.py); end to end in a slow test", case_reconstruct_one_chain),
 ]
 
 

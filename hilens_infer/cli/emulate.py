@@ -103,7 +103,11 @@ def _fit(paths, args) -> int:
 
     cfg = EmulatorConfig(n_components=args.n_components, n_knots=args.n_knots, smooth=args.smooth,
                          adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps, seed=args.seed)
-    emu = fit_emulator(paths, cfg)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        emu = fit_emulator(paths, cfg)
+    for w in caught:
+        print(f"warning: {w.category.__name__}: {w.message}", file=sys.stderr)
     out = emu.save(args.out)
     info = {"emulator": str(out), "source": emu.source, "lens_model": emu.lens_model, "z_source": emu.z_source,
             "mhi_range": list(emu.mhi_range), "n_draws": emu.provenance.get("n_draws"),

@@ -85,8 +85,10 @@ def _run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
     pad = nb * b - n
     lead = (n_dev, nb // n_dev, b) if n_dev > 1 else (nb, b)
 
-    def prep(a, repeat=1):
-        a = jnp.repeat(a, repeat, axis=0) if repeat > 1 else a.reshape((n,) + a.shape[2:])
+    def prep(a, repeat=None):
+        # (G, C, ...) lane arrays are flattened; per-group arrays (G, ...) are repeated once per chain (also for
+        # one chain: a (G, ...) array must not be reshaped as if it had a chain axis)
+        a = jnp.repeat(a, repeat, axis=0) if repeat is not None else a.reshape((n,) + a.shape[2:])
         if pad:
             a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
         return a.reshape(lead + a.shape[1:])

@@ -22,7 +22,8 @@ class ConvergenceWarning(UserWarning):
 
 def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var_names=("log_mhi", "log_mu")) -> dict:
     """Warn (:class:`ConvergenceWarning` + logging) when r_hat > ``rhat_max``, bulk or tail ESS <
-    ``ess_min`` (Vehtari et al. 2021, Bayesian Analysis 16, 667, Sec. 4-5) or any divergence.
+    ``ess_min`` (Vehtari et al. 2021, Bayesian Analysis 16, 667, Sec. 4-5) or any divergence. With one chain
+    r_hat is undefined (NaN) and not a criterion; the ESS and divergences still are.
 
     Returns per-source ``{"r_hat", "ess_bulk", "ess_tail", "n_divergent", "ok"}`` lists.
     """
@@ -41,11 +42,13 @@ def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var
         eb = min(float(ess_b[v].values[i]) for v in var_names)
         et = min(float(ess_t[v].values[i]) for v in var_names)
         nd = int(div[..., i].sum()) if div.ndim == 3 else int(div.sum())
-        ok = (r <= rhat_max) and (eb >= ess_min) and (et >= ess_min) and nd == 0
+        one_chain = int(idata.posterior.sizes.get("chain", 1)) < 2   # r_hat needs >= 2 chains: not a criterion
+        ok = (one_chain or r <= rhat_max) and (eb >= ess_min) and (et >= ess_min) and nd == 0
         for k, v in (("r_hat", r), ("ess_bulk", eb), ("ess_tail", et), ("n_divergent", nd), ("ok", ok)):
             out[k].append(v)
         if not ok:
-            problems.append(f"{s}: r_hat={r:.4f} (max {rhat_max}), ESS bulk={eb:.0f} tail={et:.0f} (min "
+            rh = "r_hat n/a (one chain)" if one_chain else f"r_hat={r:.4f} (max {rhat_max})"
+            problems.append(f"{s}: {rh}, ESS bulk={eb:.0f} tail={et:.0f} (min "
                             f"{ess_min:.0f}), divergences={nd}")
     if problems:
         head = f"NUTS convergence problems in {len(problems)} of {len(src)} source(s); do not trust these posteriors " \
