@@ -669,6 +669,22 @@ def _fit_functions(adam_steps: int, adam_lr: float, lbfgs_steps: int):
     return run_adam, run_lbfgs, jax.jit(_loss), jax.jit(_nll)
 
 
+#: fit_emulator needs at least this many draws per mixture component (300 for the default 5)
+MIN_DRAWS_PER_COMPONENT = 60
+
+
+def min_simulated_draws(holdout: float = 0.2, n_components: int | None = None) -> int:
+    """The fewest draws to simulate so that, after ``holdout`` of them are held out for the validation, the fit
+    keeps ``MIN_DRAWS_PER_COMPONENT`` per component (default components: :class:`EmulatorConfig`'s): 375 for
+    the defaults. Lets callers refuse a too-small ``--draws``/``--n`` before anything is traced."""
+    k = int(n_components if n_components is not None else EmulatorConfig().n_components)
+    need = MIN_DRAWS_PER_COMPONENT * k
+    n = int(math.ceil(need / (1.0 - float(holdout))))
+    while int(round(n * (1.0 - float(holdout)))) < need:
+        n += 1
+    return n
+
+
 def fit_emulator(simsets, config: EmulatorConfig | None = None, **overrides) -> Emulator:
     """Fit p(log10 mu | log10 M_HI) to a SimulationSet (Dataset, path, or list of chunks of one).
 
@@ -685,9 +701,9 @@ def fit_emulator(simsets, config: EmulatorConfig | None = None, **overrides) -> 
     y = np.log10(np.asarray(ds["mu"].values, dtype=float))
     n = x.size
     k_comp = int(cfg.n_components)
-    if n < 20 * k_comp * 3:
+    if n < MIN_DRAWS_PER_COMPONENT * k_comp:
         raise InputError(f"fit_emulator: {n} draws are too few for {k_comp} components "
-                         f"(need >= {60 * k_comp})")
+                         f"(need >= {MIN_DRAWS_PER_COMPONENT * k_comp})")
     try:
         kind, vals = parse_prior_attr(str(ds.attrs["prior"]))
     except InputError:

@@ -42,3 +42,28 @@ def finite_array(name: str, arr) -> np.ndarray:
         n = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
         raise InputError(f"{name} must be finite everywhere; {n} non-finite value(s) found")
     return a
+
+
+def check_environment() -> None:
+    """Validate the numeric ``HILENS_*`` environment variables before any work (InputError naming the variable):
+    ``HILENS_GRID_CACHE_MB`` (>= 0 megabytes) and ``HILENS_GRID_THREADS`` (a positive integer). Called by the
+    ``hilens`` entry point right after the arguments are parsed, and by the grid store on its first look-up,
+    so a bad value fails at once on a warm and on an empty cache alike."""
+    import os
+
+    raw = os.environ.get("HILENS_GRID_CACHE_MB")
+    if raw is not None:
+        try:
+            mb = float(raw)
+        except ValueError:
+            raise InputError(f"HILENS_GRID_CACHE_MB must be a number of megabytes, got {raw!r}") from None
+        if not (mb >= 0 and math.isfinite(mb)):
+            raise InputError(f"HILENS_GRID_CACHE_MB must be >= 0, got {raw!r}")
+    raw = os.environ.get("HILENS_GRID_THREADS")
+    if raw is not None:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}")

@@ -349,6 +349,60 @@ def test_reconstruct_one_chain_end_to_end():
     assert any("r_hat n/a (one chain)" in str(w.message) for w in caught)
 
 
+# ---- options checked before any work --------------------------------------------------------
+def case_options_at_parse(tmp, shared, capsys):
+    out = str(tmp / "o")
+    for argv, pat in (
+            (["population", "simulate", "--lens", "demo-cluster", "--n-sources", "4", "--relation", "9.4,0.6,nan",
+              "--out", out], r"--relation: ALPHA,BETA,SIGMA\[,GAMMA\] must be finite numbers, got '9.4,0.6,nan'"),
+            (["population", "simulate", "--lens", "demo-cluster", "--n-sources", "4", "--relation", "9.4,0.6,0.3",
+              "--draws", "200", "--out", out], r"--draws must be >= 375 \(the emulator fit needs 375: 300 fitted "
+                                               r"after 20 % are held out for its validation\), got 200"),
+            (["systematics", "demo-source", "--lens", "sis:theta_e=10", "sis:theta_e=12", "--n", "200", "--out", out],
+             r"--n must be >= 375"),
+            (["population", "forecast", "t.csv", "--hours", "50", "--repeats", "0", "--out", out],
+             r"--repeats must be >= 1, got 0"),
+            (["population", "forecast", "t.csv", "--hours", "50", "--relation", "9.4,0.6,nan", "--out", out],
+             r"--relation: .* must be finite numbers"),
+            (["population", "forecast", "t.csv", "--hours", "50,nan", "--out", out],
+             r"--hours: positive finite numbers expected")):
+        _cli_exit2(argv, pat, capsys)
+    # the Python API names its own arguments, and checks before the output folder is made
+    from hilens_infer.population.simulate import simulate_population
+    _raises(InputError, r"relation must be .*finite numbers", lambda: simulate_population(
+        "demo-cluster", 4, (9.4, 0.6, float("nan")), tmp / "py"))
+    _raises(InputError, r"draws must be >= 375 per position", lambda: simulate_population(
+        "demo-cluster", 4, (9.4, 0.6, 0.3), tmp / "py", draws=200))
+    assert not (tmp / "py").exists()
+    from hilens_infer.calibration.prepare import prepare_emulator
+    _raises(InputError, r"n = 200 draws are too few: the emulator fit needs >= 375 simulated draws",
+            lambda: prepare_emulator("demo-source", "demo-cluster", n=200))
+
+
+def case_env_cache_mb(tmp, shared, capsys):
+    import os
+
+    from hilens_infer.simulate import gridstore
+    old = os.environ.get("HILENS_GRID_CACHE_MB")
+    try:
+        for bad, pat in (("abc", r"HILENS_GRID_CACHE_MB must be a number of megabytes, got 'abc'"),
+                         ("-1", r"HILENS_GRID_CACHE_MB must be >= 0, got '-1'")):
+            os.environ["HILENS_GRID_CACHE_MB"] = bad
+            _cli_exit_err(["lens", "list"], pat, capsys, code=2)          # any command, before its work
+            # the Python API: at the store's first look-up, before a grid is traced (warm or empty cache alike)
+            from hilens_infer.lens.registry import load_lens
+            from hilens_infer.raytrace import GridSettings
+            from hilens_infer.cosmology import Cosmology
+            lens = load_lens("sis:theta_e=10", z_lens=0.3)
+            _raises(InputError, pat, lambda: gridstore.store_key(lens, 1.0, (0.0, 0.0), 5.0, GridSettings(),
+                                                                 Cosmology.planck15()))
+    finally:
+        if old is None:
+            os.environ.pop("HILENS_GRID_CACHE_MB", None)
+        else:
+            os.environ["HILENS_GRID_CACHE_MB"] = old
+
+
 CASES = [
     Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
          "float32/64, Dec 0-89 (6000 px in a slow test)",
@@ -393,6 +447,14 @@ CASES = [
     Case("reconstruct-one-chain", "`reconstruct --chains 1` (Python `num_chains=1`)",
          "works; r_hat reported as n/a for one chain (was: ValueError: not enough values to unpack, in "
          "infer/model.py); end to end in a slow test", case_reconstruct_one_chain),
+    Case("options-at-parse", "`population simulate --relation 9.4,0.6,nan` or `--draws 200`, `systematics --n 200`, "
+         "`population forecast --repeats 0` or `--relation ...,nan`",
+         "exit 2 while the arguments are parsed, naming the option and the bound (375 draws: 300 fitted + 20 % "
+         "held out); the Python API names its argument before any work (was: a failure after minutes of tracing, "
+         "or internal argument names)", case_options_at_parse),
+    Case("env-cache-mb", "`HILENS_GRID_CACHE_MB=abc` or `-1`",
+         "InputError naming the variable, before any work, warm or empty cache (was: ignored on a warm cache, a "
+         "failure after the tracing on an empty one)", case_env_cache_mb),
 ]
 
 

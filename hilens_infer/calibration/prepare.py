@@ -23,11 +23,18 @@ def prepare_emulator(source, lens_spec: str, *, n: int = 3000, prior: str = "uni
     otherwise simulate in memory. Returns ``ensemble`` (xarray Dataset), ``emulator``, ``validation``
     (EmulatorValidation), ``config`` and ``timings`` [s].
     """
-    from ..emulator import fit_emulator, validate_emulator
+    from ..emulator import fit_emulator, min_simulated_draws, validate_emulator
     from ..simulate import open_ensemble, simulate, simulate_to_dir
 
     say = progress or (lambda m: None)
+    if not 0.0 < float(holdout) < 1.0:
+        raise InputError(f"holdout must lie in (0, 1), got {holdout!r}")
     cfg = config or SimulationConfig(n=int(n), prior=prior, chunk=min(int(n), 1000), seed=int(seed))
+    need = min_simulated_draws(holdout, getattr(emulator_config, "n_components", None))
+    if int(cfg.n) < need:          # refused before anything is traced, not by fit_emulator afterwards
+        raise InputError(f"n = {cfg.n} draws are too few: the emulator fit needs >= {need} simulated draws "
+                         f"({need - int(round(need * float(holdout)))} fitted after {holdout:g} are held out for "
+                         f"the validation)")
     t0 = time.perf_counter()
     if out_dir is not None:
         res = simulate_to_dir(source, lens_spec, cfg, out_dir, z_lens=z_lens, resume=True)

@@ -44,6 +44,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     try:
+        from ..validate import check_environment
+
+        check_environment()           # HILENS_* variables, before any work
         return int(args.func(args) or 0)
     except HilensError as exc:
         print(f"hilens: error: {exc}", file=sys.stderr)

@@ -28,3 +28,46 @@ def output_dir(what: str = "--out"):
             raise argparse.ArgumentTypeError(str(exc)) from None
     check.__name__ = "output folder"
     return check
+
+
+def int_at_least(lo: int, what: str, why: str = ""):
+    """argparse type: an integer >= ``lo``, refused while the arguments are parsed (``why`` says where the
+    bound comes from)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what}: an integer expected, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{what} must be >= {lo}{' (' + why + ')' if why else ''}, got {v}")
+        return v
+    return parse
+
+
+def finite_float(what: str, lo: float | None = None, lo_open: bool = False):
+    """argparse type: a finite number (optionally > or >= ``lo``), refused while the arguments are parsed."""
+    import math
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what}: a number expected, got {text!r}") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{what} must be a finite number, got {text!r}")
+        if lo is not None and (v < lo or (lo_open and v == lo)):
+            raise argparse.ArgumentTypeError(f"{what} must be {'>' if lo_open else '>='} {lo:g}, got {v:g}")
+        return v
+    return parse
+
+
+def emulator_draws(what: str):
+    """argparse type of a number of simulated draws that one emulator is fitted and validated on (20 % held
+    out): at least :func:`hilens_infer.emulator.min_simulated_draws` (375), checked while the arguments are parsed."""
+    def parse(text: str) -> int:
+        from ..emulator import min_simulated_draws
+
+        n = min_simulated_draws()
+        return int_at_least(n, what, f"the emulator fit needs {n}: {n - round(0.2 * n)} fitted after 20 % are "
+                                     f"held out for its validation")(text)
+    return parse

@@ -14,7 +14,7 @@ import json
 from pathlib import Path
 
 from ..errors import InputError
-from ._paths import output_dir
+from ._paths import emulator_draws, output_dir
 
 
 def register(sub) -> None:
@@ -37,7 +37,8 @@ def register(sub) -> None:
     p.add_argument("--prior", default="loguniform:8,11",
                    help="reconstruction prior (truths of the SBC come from it): loguniform:LO,HI or "
                         "mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR (default loguniform:8,11)")
-    p.add_argument("--n-sim", type=int, default=3000, help="draws per ensemble when simulating (default 3000)")
+    p.add_argument("--n-sim", type=emulator_draws("--n-sim"), default=3000,
+                   help="draws per ensemble when simulating (default 3000)")
     p.add_argument("--sim-prior", default="uniform:8,11", help="log M_HI prior of the simulations (default uniform:8,11)")
     p.add_argument("--n-sbc", type=int, default=1000, help="SBC mocks (default 1000)")
     p.add_argument("--engine", default="quadrature", choices=("quadrature", "nuts"),

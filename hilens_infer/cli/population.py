@@ -16,10 +16,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from ..errors import InputError
-from ._paths import output_dir, output_file
+from ._paths import emulator_draws, finite_float, int_at_least, output_dir, output_file
 
 
 def _relation(text: str) -> tuple:
@@ -27,9 +28,24 @@ def _relation(text: str) -> tuple:
         vals = tuple(float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"--relation: ALPHA,BETA,SIGMA[,GAMMA] numbers expected, got {text!r}")
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"--relation: ALPHA,BETA,SIGMA[,GAMMA] must be finite numbers, got {text!r}")
     if len(vals) not in (3, 4) or vals[2] < 0:
         raise argparse.ArgumentTypeError(f"--relation: ALPHA,BETA,SIGMA[,GAMMA] with SIGMA >= 0, got {text!r}")
     return vals
+
+
+def _positive_list(what: str, cast=float):
+    """argparse type: comma-separated positive finite numbers (``cast`` each), refused while parsing."""
+    def parse(text: str) -> list:
+        try:
+            vals = [cast(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what}: comma-separated numbers expected, got {text!r}") from None
+        if not vals or not all(math.isfinite(v) and v > 0 for v in vals):
+            raise argparse.ArgumentTypeError(f"{what}: positive finite numbers expected, got {text!r}")
+        return vals
+    return parse
 
 
 def _positions(text: str) -> tuple:
@@ -56,9 +72,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                    help="e.g. 'alpha=9.45,1;beta=0.57,0.5;sigma=0.5' (default: centred on Papastergis+2012)")
     f.add_argument("--fit-gamma", action="store_true", help="also fit gamma (log M_HI term in log10(1+z))")
     f.add_argument("--parametrisation", choices=("marginal", "noncentred"), default="marginal")
-    f.add_argument("--warmup", type=int, default=1000)
-    f.add_argument("--samples", type=int, default=1000)
-    f.add_argument("--chains", type=int, default=2)
+    f.add_argument("--warmup", type=int_at_least(1, "--warmup"), default=1000)
+    f.add_argument("--samples", type=int_at_least(1, "--samples"), default=1000)
+    f.add_argument("--chains", type=int_at_least(1, "--chains"), default=2)
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--plots", type=output_dir("--plots"), default=None,
                    help="folder for corner.png and relation.png")
@@ -67,31 +83,38 @@ def register(subparsers) -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="build a mock population behind a lens model, end to end")
     s.add_argument("--lens", required=True, help="lens model (any spec load_lens accepts, e.g. demo-cluster)")
-    s.add_argument("--n-sources", type=int, required=True)
+    s.add_argument("--n-sources", type=int_at_least(1, "--n-sources"), required=True)
     s.add_argument("--relation", type=_relation, required=True, help="ALPHA,BETA,SIGMA[,GAMMA] (log M* pivot 10)")
     s.add_argument("--out", required=True, type=output_dir(), help="output folder")
     noise = s.add_mutually_exclusive_group()
-    noise.add_argument("--snr", type=float, default=5.0, help="S/N at the hyperprior-mean relation (default 5)")
-    noise.add_argument("--hours", type=float, default=None, help="MeerKAT hours per source (noise from --band)")
+    noise.add_argument("--snr", type=finite_float("--snr", 0.0, lo_open=True), default=5.0,
+                       help="S/N at the hyperprior-mean relation (default 5)")
+    noise.add_argument("--hours", type=finite_float("--hours", 0.0, lo_open=True), default=None,
+                       help="MeerKAT hours per source (noise from --band)")
     s.add_argument("--band", choices=("uhf", "l"), default="uhf")
-    s.add_argument("--z", type=float, default=1.0, help="source redshift (default 1.0)")
+    s.add_argument("--z", type=finite_float("--z", 0.0, lo_open=True), default=1.0,
+                   help="source redshift (default 1.0)")
     s.add_argument("--positions", type=_positions, default=None,
                    help="source-plane positions 'X,Y;X,Y' [arcsec, lens frame] (default 4 at 3-14 arcsec)")
-    s.add_argument("--draws", type=int, default=1500, help="ray-traced draws per position for its emulator")
-    s.add_argument("--limit-nsigma", type=float, default=None,
+    s.add_argument("--draws", type=emulator_draws("--draws"), default=1500,
+                   help="ray-traced draws per position for its emulator")
+    s.add_argument("--limit-nsigma", type=finite_float("--limit-nsigma", 0.0, lo_open=True), default=None,
                    help="publish S0 < N sigma as upper limits at N sigma (default: forced fluxes for all)")
     s.add_argument("--seed", type=int, default=0)
     s.set_defaults(func=run_simulate)
 
     fc = sub.add_parser("forecast", help="expected 68 %% widths of alpha, beta, sigma vs hours and targets")
     fc.add_argument("targets", help="target list as a population table (flux columns ignored)")
-    fc.add_argument("--hours", required=True, help="total hours, comma-separated (e.g. 50,100,200)")
-    fc.add_argument("--targets-n", default=None, help="numbers of targets (first N of the list), e.g. 10,20,40")
+    fc.add_argument("--hours", required=True, type=_positive_list("--hours"),
+                    help="total hours, comma-separated (e.g. 50,100,200)")
+    fc.add_argument("--targets-n", default=None, type=_positive_list("--targets-n", int),
+                    help="numbers of targets (first N of the list), e.g. 10,20,40")
     fc.add_argument("--band", choices=("uhf", "l"), default="uhf")
     fc.add_argument("--relation", type=_relation, default=None, help="assumed ALPHA,BETA,SIGMA (default "
                                                                      "hyperprior means, sigma 0.3)")
-    fc.add_argument("--repeats", type=int, default=4, help="mock realisations per point (default 4)")
-    fc.add_argument("--limit-nsigma", type=float, default=3.0)
+    fc.add_argument("--repeats", type=int_at_least(1, "--repeats"), default=4,
+                    help="mock realisations per point (default 4)")
+    fc.add_argument("--limit-nsigma", type=finite_float("--limit-nsigma", 0.0, lo_open=True), default=3.0)
     fc.add_argument("--seed", type=int, default=0)
     fc.add_argument("--out", required=True, type=output_dir(), help="folder for forecast.json and forecast.png")
     fc.set_defaults(func=run_forecast)
@@ -132,8 +155,6 @@ def run_simulate(args) -> int:
     """``hilens population simulate``."""
     from ..population.simulate import DEFAULT_POSITIONS, simulate_population
 
-    if args.n_sources < 1 or args.draws < 100:
-        raise InputError(f"--n-sources must be >= 1 and --draws >= 100, got {args.n_sources}, {args.draws}")
     r = simulate_population(args.lens, args.n_sources, args.relation, args.out, z=args.z,
                             snr=None if args.hours is not None else args.snr, hours=args.hours, band=args.band,
                             positions=args.positions or DEFAULT_POSITIONS, draws=args.draws,
@@ -145,13 +166,6 @@ def run_simulate(args) -> int:
     return 0
 
 
-def _numbers(text: str, what: str, cast=float) -> list:
-    try:
-        return [cast(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise InputError(f"{what}: comma-separated numbers expected, got {text!r}") from None
-
-
 def run_forecast(args) -> int:
     """``hilens population forecast``."""
     from pathlib import Path
@@ -161,8 +175,8 @@ def run_forecast(args) -> int:
     from ..population.forecast import forecast, plot_forecast
 
     t = read_population_table(args.targets)
-    hours = _numbers(args.hours, "--hours")
-    counts = _numbers(args.targets_n, "--targets-n", int) if args.targets_n else None
+    hours = args.hours
+    counts = args.targets_n
     r = forecast(t, hours, target_counts=counts, relation=args.relation, band=args.band, n_repeats=args.repeats,
                  limit_nsigma=args.limit_nsigma, seed=args.seed)
     out = Path(args.out)

@@ -12,7 +12,7 @@ mixture under equal, inferred, image-set and user weights), emulator_<label>.jso
 """
 from __future__ import annotations
 
-from ._paths import output_dir
+from ._paths import emulator_draws, finite_float, int_at_least, output_dir
 
 import json
 
@@ -30,16 +30,21 @@ def register(sub) -> None:
                    help="two or more lens models: lens-catalogue names (hilens lens list), @CLUSTER for every "
                         "model of a cluster (e.g. @abells1063), best.par[#K], X.fits,Y.fits, analytic specs")
     p.add_argument("--labels", nargs="+", default=None, help="names of the models (default from the specs)")
-    p.add_argument("--z-lens", type=float, default=None, help="lens redshift (HFF maps, analytic specs)")
+    p.add_argument("--z-lens", type=finite_float("--z-lens", 0.0, lo_open=True), default=None,
+                   help="lens redshift (HFF maps, analytic specs)")
     p.add_argument("--out", required=True, type=output_dir(), help="output folder")
-    p.add_argument("--n", type=int, default=8000, help="draws per lens model (default 8000: on the CATS models 6000 "
+    p.add_argument("--n", type=emulator_draws("--n"), default=8000,
+                   help="draws per lens model (default 8000: on the CATS models 6000 "
                    "fitted draws pass the PIT/quantile validation, 1600 do not)")
     p.add_argument("--prior", default="uniform:8,11", help="simulation log M_HI prior (default uniform:8,11)")
     p.add_argument("--recon-prior", default="loguniform:8,11", help="reconstruction prior (default loguniform:8,11)")
-    p.add_argument("--mock-log-mhi", type=float, default=9.8, help="true log10 M_HI of the mock (default 9.8)")
-    p.add_argument("--mock-model", type=int, default=0, help="index of the lens model the mock is traced through")
-    p.add_argument("--sigma-frac", type=float, default=0.2, help="sigma_S / S_HI of the mock (default 0.2: S/N 5)")
-    p.add_argument("--weights", type=float, nargs="+", default=None, metavar="W",
+    p.add_argument("--mock-log-mhi", type=finite_float("--mock-log-mhi"), default=9.8,
+                   help="true log10 M_HI of the mock (default 9.8)")
+    p.add_argument("--mock-model", type=int_at_least(0, "--mock-model"), default=0,
+                   help="index of the lens model the mock is traced through")
+    p.add_argument("--sigma-frac", type=finite_float("--sigma-frac", 0.0, lo_open=True), default=0.2,
+                   help="sigma_S / S_HI of the mock (default 0.2: S/N 5)")
+    p.add_argument("--weights", type=finite_float("--weights", 0.0), nargs="+", default=None, metavar="W",
                    help="user lens-model weights, one per model (normalised): an extra mixture beside equal and "
                         "inferred weights")
     p.add_argument("--inferred", choices=("exact", "nuts"), default="exact",

@@ -18,7 +18,7 @@ import numpy as np
 
 from ..errors import InputError
 from .fit import POP_PARAMS, population_data, run_nuts, tables_for
-from .model import Hyperpriors
+from .model import Hyperpriors, check_relation
 from .simulate import mock_sample, noise_for_hours
 from .table import PopulationSample
 
@@ -33,10 +33,12 @@ def forecast(targets: PopulationSample, hours, *, target_counts=None, relation=N
     ``detected_fraction`` and ``{param}_width68`` (mean over repeats) and ``{param}_width68_sd``; and ``relation``.
     """
     hyper = hyper or Hyperpriors()
-    rel = tuple(relation) if relation is not None else (hyper.alpha_mean, hyper.beta_mean, 0.3)
+    rel = check_relation(relation) if relation is not None else (hyper.alpha_mean, hyper.beta_mean, 0.3)
+    if int(n_repeats) < 1:
+        raise InputError(f"n_repeats (the CLI's --repeats) must be >= 1, got {n_repeats}")
     hrs = [float(h) for h in np.atleast_1d(hours)]
     counts = [targets.n] if target_counts is None else [int(n) for n in target_counts]
-    if any(h <= 0 for h in hrs) or any(not 1 <= n <= targets.n for n in counts):
+    if any(not (0 < h < float('inf')) for h in hrs) or any(not 1 <= n <= targets.n for n in counts):
         raise InputError(f"hours must be > 0 and target counts in 1..{targets.n}; got {hrs}, {counts}")
     m, _ = targets.mstar_prior()
     rows = []

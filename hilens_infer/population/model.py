@@ -96,6 +96,19 @@ class HyperArrays(NamedTuple):
     gamma_sd: jnp.ndarray
 
 
+def check_relation(relation, what: str = "relation") -> tuple:
+    """``relation`` (alpha, beta, sigma[, gamma]) as a tuple of floats: three or four finite numbers, sigma >= 0,
+    else an InputError naming ``what`` (the CLI's ``--relation``, or the Python argument)."""
+    try:
+        rel = tuple(float(v) for v in relation)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be (alpha, beta, sigma[, gamma]) numbers, got {relation!r}") from None
+    if len(rel) not in (3, 4) or not all(math.isfinite(v) for v in rel) or rel[2] < 0:
+        raise InputError(f"{what} must be (alpha, beta, sigma[, gamma]): finite numbers with sigma >= 0, got "
+                         f"{relation!r}")
+    return rel
+
+
 def parse_hyperpriors(spec: str | None) -> Hyperpriors:
     """``"alpha=9.45,1;beta=0.57,0.5;sigma=0.5;gamma=0,2"`` (any subset) -> :class:`Hyperpriors`."""
     if spec is None or not str(spec).strip():

@@ -29,7 +29,7 @@ from ..calibration.util import _log_c
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, clamped_knots
 from ..errors import InputError
-from .model import LOG_MSTAR_PIVOT, Hyperpriors
+from .model import LOG_MSTAR_PIVOT, Hyperpriors, check_relation
 from .table import PopulationSample
 
 
@@ -125,9 +125,7 @@ def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper:
     if len(emulators) != n:
         raise InputError(f"emulators need one entry per source ({n}), got {len(emulators)}")
     weights = list(weights) if weights is not None else [None] * n
-    rel = [float(v) for v in relation]
-    if len(rel) not in (3, 4) or rel[2] < 0:
-        raise InputError(f"relation must be (alpha, beta, sigma[, gamma]) with sigma >= 0, got {relation!r}")
+    rel = check_relation(relation)
     alpha, beta, sigma = rel[:3]
     gamma = rel[3] if len(rel) == 4 else 0.0
     k = jax.random.split(key, 6)
@@ -206,11 +204,18 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
     from ..sources import Source
     from .table import write_population_table
 
+    from ..emulator import min_simulated_draws
+
     say = progress or (lambda m: None)
-    out = check_output_dir(out_dir, "--out")
-    (out / "emulators").mkdir(exist_ok=True)
+    # every argument checked before the output folder is touched or anything traced
     if int(n_sources) < 1:
         raise InputError(f"n_sources must be >= 1, got {n_sources}")
+    check_relation(relation)
+    if int(draws) < min_simulated_draws():
+        raise InputError(f"draws must be >= {min_simulated_draws()} per position (what the emulator fit needs "
+                         f"once 20 % are held out for its validation), got {draws}")
+    out = check_output_dir(out_dir, "--out")
+    (out / "emulators").mkdir(exist_ok=True)
     lens = load_lens_cached(str(lens_spec), None, None)
     t0 = time.perf_counter()
     emus, fms, paths = [], [], []

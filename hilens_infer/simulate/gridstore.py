@@ -84,6 +84,7 @@ def store_key(lens, z_source: float, centre_arcsec, radius_arcsec: float, settin
     fingerprint. ``settings``: the grid's GridSettings with its search box already sized."""
     if grid_store_dir() is None:
         return None
+    _cap_bytes()          # a bad HILENS_GRID_CACHE_MB fails here, before the grid is traced (not when it is stored)
     lh = model_hash_memo(lens)
     if lh is None:
         return None

@@ -299,7 +299,8 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
     interpolation, outside:
         See :class:`DeflectionMapLens`.
     check_gradient:
-        Refuse a pair that is not a gradient field (median|curl|/median|grad alpha| > :data:`GRADIENT_TOLERANCE`, :func:`curl_ratio`): the x and
+        Refuse a pair that is not a gradient field (median|curl|/median|grad alpha| > :data:`GRADIENT_TOLERANCE`,
+        :func:`curl_ratio`): the x and
         y files swapped, a component with the wrong sign, or not deflections at all. File names that say the
         opposite axis (``y-...-deflect`` given as the x map) are refused too.
 
