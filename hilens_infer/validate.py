@@ -44,6 +44,18 @@ def finite_array(name: str, arr) -> np.ndarray:
     return a
 
 
+#: the largest source redshift accepted (as in a source TOML): an HI disk farther away is no known galaxy, and
+#: its angular size (D_A falls beyond z ~ 1.6) makes the image search fail with a message about the search box
+Z_SOURCE_MAX = 20.0
+#: log10 M_HI [Msun] range of an HI disk (hi.disk.HIDisk; the CLI's --log-mhi)
+LOG_MHI_RANGE = (4.0, 13.0)
+
+
+def source_redshift(name: str, z) -> float:
+    """``z`` as a float in (0, :data:`Z_SOURCE_MAX`], else an InputError naming ``name``."""
+    return in_range(name, z, 0.0, Z_SOURCE_MAX, lo_open=True)
+
+
 def check_environment() -> None:
     """Validate the numeric ``HILENS_*`` environment variables before any work (InputError naming the variable):
     ``HILENS_GRID_CACHE_MB`` (>= 0 megabytes) and ``HILENS_GRID_THREADS`` (a positive integer). Called by the

@@ -403,6 +403,48 @@ def case_env_cache_mb(tmp, shared, capsys):
             os.environ["HILENS_GRID_CACHE_MB"] = old
 
 
+# ---- messages that name what the user gave ---------------------------------------------------
+_MAG = ["magnify", "--lens", "demo-cluster", "--source-ra", "39.97", "--source-dec", "-1.58", "--z", "1.0",
+        "--log-mhi", "9.5", "--inc", "60", "--pa", "30"]
+
+
+def _opt(argv, name, value):
+    a = list(argv)
+    if name in a:
+        a[a.index(name) + 1] = value
+    else:
+        a += [name, value]
+    return a
+
+
+def case_magnify_messages(tmp, shared, capsys):
+    for name, value, pat in (("--pixel", "5", r"--pixel must lie in \(0, 1\] arcsec"),
+                             ("--z", "1e4", r"--z must lie in \(0, 20\], got 10000.0"),
+                             ("--log-mhi", "2", r"--log-mhi must lie in \[4, 13\]")):
+        _cli_exit_err(_opt(_MAG, name, value), pat, capsys, code=2)
+    from hilens_infer.raytrace import GridSettings
+    _raises(InputError, r"pixel_arcsec \(the CLI's --pixel\) must be <= coarse_pixel_arcsec = 1 arcsec",
+            lambda: GridSettings(pixel_arcsec=5.0))
+
+
+def case_magnifier_api(tmp, shared, capsys):
+    from hilens_infer.simulate.magnifier import Magnifier
+    spec = "sis:theta_e=20,ra=39.97134,dec=-1.58226"
+    _raises(InputError, r"ra_deg must be a finite number, got nan",
+            lambda: Magnifier(spec, z_lens=0.375, z=1.0, ra_deg=float("nan"), dec_deg=-1.58))
+    _raises(InputError, r"dec_deg must lie in \[-90, 90\] deg, got 95",
+            lambda: Magnifier(spec, z_lens=0.375, z=1.0, ra_deg=39.97, dec_deg=95.0))
+    _raises(InputError, r"give both ra_deg and dec_deg", lambda: Magnifier(spec, z_lens=0.375, z=1.0, ra_deg=39.97))
+    _raises(InputError, r"z must lie in \(0, 20\]",
+            lambda: Magnifier(spec, z_lens=0.375, z=1e4, centre_arcsec=(0.0, 30.0)))
+    _raises(InputError, r"log_mhi_range must be \(lo, hi\) with 4 <= lo < hi <= 13",
+            lambda: Magnifier(spec, z_lens=0.375, z=1.0, centre_arcsec=(0.0, 30.0), log_mhi_range=(2.0, 11.0)))
+    m = Magnifier(spec, z_lens=0.375, z=1.0, centre_arcsec=(0.0, 30.0))
+    _raises(InputError, r"log_mhi = 2 is out of range \(log_mhi in \[4, 13\] log10 Msun",
+            lambda: m.mu(2.0, inc_deg=60.0, pa_deg=0.0))               # refused before any grid (was: 84 GiB)
+    assert m.n_grids == 0
+
+
 CASES = [
     Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
          "float32/64, Dec 0-89 (6000 px in a slow test)",
@@ -455,6 +497,12 @@ CASES = [
     Case("env-cache-mb", "`HILENS_GRID_CACHE_MB=abc` or `-1`",
          "InputError naming the variable, before any work, warm or empty cache (was: ignored on a warm cache, a "
          "failure after the tracing on an empty one)", case_env_cache_mb),
+    Case("magnify-messages", "`hilens magnify --pixel 5`, `--z 1e4`, `--log-mhi 2`",
+         "exit 2 naming the option and its range (was: 'coarse_pixel_arcsec must lie in [5, inf]', a message about "
+         "--search-half-size)", case_magnify_messages),
+    Case("magnifier-api", "`Magnifier(..., ra_deg=nan)`, `dec_deg=95`, `z=1e4`, `Magnifier.mu(2.0)`",
+         "InputError naming ra_deg / dec_deg / z / log_mhi and the range, before any grid (was: 'centre_arcsec "
+         "... got None', a bare ValueError, an 84 GiB allocation)", case_magnifier_api),
 ]
 
 

@@ -38,8 +38,18 @@ def run(args) -> int:
     from ..lens.registry import load_lens
     from ..raytrace import GridSettings, magnify_hi_disk
 
+    from ..validate import LOG_MHI_RANGE, source_redshift
+
     in_range("--source-ra", args.source_ra, -360, 360, unit="deg")
     in_range("--source-dec", args.source_dec, -90, 90, unit="deg")
+    source_redshift("--z", args.z)
+    in_range("--log-mhi", args.log_mhi, *LOG_MHI_RANGE, unit="(log10 Msun)")
+    in_range("--inc", args.inc, 0.0, 90.0, unit="deg")
+    if args.pixel is not None:
+        in_range("--pixel", args.pixel, 0.0, GridSettings.coarse_pixel_arcsec, lo_open=True, unit="arcsec (at most "
+                 "the image-search cell)")
+    if args.search is not None:
+        in_range("--search", args.search, 0.0, None, lo_open=True, unit="arcsec")
     lens = load_lens(args.lens, args.z_lens)
     x, y = lens.frame.to_offsets(args.source_ra, args.source_dec)
     kw = {}

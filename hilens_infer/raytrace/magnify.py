@@ -75,8 +75,10 @@ def magnify_hi_disk(lens, source_x_arcsec: float, source_y_arcsec: float, z_sour
     """
     from ..hi.disk import HIDisk
     from ..lens.base import check_source_behind
+    from ..validate import source_redshift
 
     HIDisk(log_mhi=log_mhi, r_c=r_c, inc_deg=inc_deg, pa_deg=pa_deg)  # validates, names bad parameters
+    source_redshift("z_source", z_source)
     check_source_behind(lens.z_lens, z_source)
     cosmo = cosmology or default_cosmology()
     p = hi_disk_params(log_mhi, r_c, inc_deg, pa_deg, source_x_arcsec, source_y_arcsec, z_source, cosmo,

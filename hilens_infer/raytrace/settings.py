@@ -51,7 +51,11 @@ class GridSettings:
 
     def __post_init__(self):
         in_range("pixel_arcsec", self.pixel_arcsec, 0, None, lo_open=True, unit="arcsec")
-        in_range("coarse_pixel_arcsec", self.coarse_pixel_arcsec, self.pixel_arcsec, None, unit="arcsec")
+        in_range("coarse_pixel_arcsec", self.coarse_pixel_arcsec, 0, None, lo_open=True, unit="arcsec")
+        if self.pixel_arcsec > self.coarse_pixel_arcsec:   # name the pixel (what a user sets), not the search cell
+            raise InputError(f"pixel_arcsec (the CLI's --pixel) must be <= coarse_pixel_arcsec = "
+                             f"{self.coarse_pixel_arcsec:g} arcsec (the cell of the image search), got "
+                             f"{self.pixel_arcsec:g}")
         in_range("search_half_size_arcsec", self.search_half_size_arcsec, 0, None, lo_open=True, unit="arcsec")
         if int(self.supersample) != self.supersample or self.supersample < 1:
             raise InputError(f"supersample must be a positive integer, got {self.supersample!r}")

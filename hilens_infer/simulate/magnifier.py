@@ -21,6 +21,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..raytrace import GridSettings
+from ..validate import LOG_MHI_RANGE, in_range, source_redshift
 from .grids import compile_ahead, magnify_draws, prepare_level_grids, source_q_min
 from .priors import LN_RC_MEAN, NuisancePriors
 
@@ -84,21 +85,30 @@ class Magnifier:
                 raise InputError("Magnifier needs a source, or z (source redshift) and its position")
             from ..lens.base import check_source_behind
 
-            self.z = float(z)
+            self.z = source_redshift("z", z)
             check_source_behind(float(lens.z_lens), self.z)
             if centre_arcsec is not None:
                 if ra_deg is not None or dec_deg is not None:
                     raise InputError("give ra_deg/dec_deg or centre_arcsec, not both")
                 self.centre_arcsec = tuple(float(v) for v in centre_arcsec)
             elif ra_deg is not None and dec_deg is not None:
-                self.centre_arcsec = tuple(float(v) for v in lens.frame.to_offsets(ra_deg, dec_deg))
+                ra = in_range("ra_deg", ra_deg, -360.0, 360.0, unit="deg")
+                dec = in_range("dec_deg", dec_deg, -90.0, 90.0, unit="deg")
+                self.centre_arcsec = tuple(float(v) for v in lens.frame.to_offsets(ra, dec))
+                if not all(math.isfinite(v) for v in self.centre_arcsec):
+                    raise InputError(f"ra_deg, dec_deg = {ra!r}, {dec!r}: not on the lens's tangent plane "
+                                     f"(more than 90 deg from its reference)")
+            elif ra_deg is not None or dec_deg is not None:
+                raise InputError(f"give both ra_deg and dec_deg (got ra_deg={ra_deg!r}, dec_deg={dec_deg!r}), "
+                                 f"or centre_arcsec")
             else:
                 raise InputError("Magnifier needs the source position: ra_deg and dec_deg, or centre_arcsec")
             if len(self.centre_arcsec) != 2 or not all(math.isfinite(v) for v in self.centre_arcsec):
                 raise InputError(f"centre_arcsec must be two finite numbers (x East, y North), got {centre_arcsec!r}")
         lo, hi = (float(v) for v in log_mhi_range)
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise InputError(f"log_mhi_range must be (lo, hi) with lo < hi, got {log_mhi_range!r}")
+        if not (LOG_MHI_RANGE[0] <= lo < hi <= LOG_MHI_RANGE[1]):
+            raise InputError(f"log_mhi_range must be (lo, hi) with {LOG_MHI_RANGE[0]:g} <= lo < hi <= "
+                             f"{LOG_MHI_RANGE[1]:g} (log10 Msun), got {log_mhi_range!r}")
         self.log_mhi_range = (lo, hi)
         if r_c is not None and not (math.isfinite(float(r_c)) and float(r_c) > 0):
             raise InputError(f"r_c must be a finite number > 0, got {r_c!r}")
@@ -144,12 +154,14 @@ class Magnifier:
         arrs = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (log_mhi, r_c, inc_deg, pa_deg)))
         shape = arrs[0].shape
         lm, rc, inc, pa = (a.ravel() for a in arrs)
-        for name, v, ok in (("log_mhi", lm, np.isfinite(lm)), ("r_c", rc, np.isfinite(rc) & (rc > 0)),
+        lo, hi = LOG_MHI_RANGE   # as the CLI's --log-mhi and HIDisk: a log M_HI of 2 would allocate ~84 GiB
+        for name, v, ok in (("log_mhi", lm, (lm >= lo) & (lm <= hi)), ("r_c", rc, np.isfinite(rc) & (rc > 0)),
                             ("inc_deg", inc, (inc >= 0) & (inc <= 90)), ("pa_deg", pa, np.isfinite(pa))):
             if not np.all(ok):
                 bad = int(np.argmax(~ok))
-                raise InputError(f"{name}[{bad}] = {float(v[bad]):g} is out of range (log_mhi finite, r_c > 0, "
-                                 f"inc_deg in [0, 90], pa_deg finite)")
+                where = f"{name}[{bad}]" if lm.size > 1 else name
+                raise InputError(f"{where} = {float(v[bad]):g} is out of range (log_mhi in [{lo:g}, {hi:g}] "
+                                 f"log10 Msun, r_c > 0, inc_deg in [0, 90], pa_deg finite)")
         nz = NuisancePriors()
         rc_range = self._rc_range()
         res = magnify_draws(self.lens, self.z, self.centre_arcsec,
