@@ -20,7 +20,8 @@ Stored executables. :func:`stored_kernel` keeps a hot kernel's compiled executab
 (``jax.experimental.serialize_executable``), keyed by the package's source hash, the machine and whatever the
 caller says the program depends on: a later process loads it in ~20 ms, where even a warm JAX cache traces and
 lowers the Python again for its key (0.1-0.3 s per kernel, under the GIL). Used for the ray-table evaluator and the
-deflection-map tracers.
+deflection-map tracers. Each file starts with the SHA-256 of its contents, checked before anything is deserialized:
+a damaged file (one bit flipped in its machine code aborts the process when loaded) is deleted and compiled again.
 
 Compile counter. :func:`compile_stats` returns running totals of XLA compilations in this process (and their
 seconds: tracing, lowering to MLIR and the backend compile, or the persistent-cache read that replaces it),
@@ -135,8 +136,26 @@ _STORED_LIMIT = 32
 _STORED_LOCK = threading.Lock()
 _SOURCE_HASH: list = []
 _MACHINE: list = []
-#: bump when the file layout of a stored executable changes
-_EXECUTABLE_FORMAT = 1
+#: bump when the file layout of a stored executable changes (2: a SHA-256 of the contents heads the file)
+_EXECUTABLE_FORMAT = 2
+#: a stored executable's file: this magic, the SHA-256 of the rest, then the pickled (description, payload, trees)
+_EXEC_MAGIC = b"HILENS-XLA-EXEC-2\n"
+
+
+def _pack_executable(body: bytes) -> bytes:
+    """The file bytes of a stored executable: magic, SHA-256 of ``body``, ``body``."""
+    return _EXEC_MAGIC + hashlib.sha256(body).digest() + body
+
+
+def _unpack_executable(raw: bytes) -> bytes | None:
+    """``body`` of a stored executable's file, or None when the file is not one or its checksum fails: machine
+    code with one bit flipped can abort the process when it is loaded (LLVM ``Unable to allocate section
+    memory``), so nothing is deserialized before its SHA-256 is checked."""
+    n = len(_EXEC_MAGIC)
+    if raw[:n] != _EXEC_MAGIC or len(raw) < n + 32:
+        return None
+    body = raw[n + 32:]
+    return body if hashlib.sha256(body).digest() == raw[n:n + 32] else None
 
 
 def _source_hash() -> str:
@@ -231,7 +250,11 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
     path = folder / "executables" / f"{name}-{digest[:32]}.bin"
     if path.exists():
         try:
-            stored_text, payload, in_tree, out_tree = pickle.loads(path.read_bytes())
+            body = _unpack_executable(path.read_bytes())
+            if body is None:          # damaged (or an older layout): never deserialized; removed, compiled again
+                path.unlink(missing_ok=True)
+                raise ValueError(f"{path}: checksum mismatch")
+            stored_text, payload, in_tree, out_tree = pickle.loads(body)
             if stored_text == text:
                 loaded = se.deserialize_and_load(payload, in_tree, out_tree)
                 jax.block_until_ready(loaded(*example_args))  # a file that loads but cannot run is not used
@@ -273,7 +296,8 @@ def _save(path: Path, text: str, compiled, example_args) -> None:
             return
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
-        tmp.write_bytes(pickle.dumps((text, payload, in_tree, out_tree), protocol=pickle.HIGHEST_PROTOCOL))
+        tmp.write_bytes(_pack_executable(pickle.dumps((text, payload, in_tree, out_tree),
+                                                      protocol=pickle.HIGHEST_PROTOCOL)))
         os.replace(tmp, path)
     except Exception:  # noqa: BLE001 -- not serializable here, or an unwritable folder: nothing is stored
         pass

@@ -445,6 +445,47 @@ def case_magnifier_api(tmp, shared, capsys):
     assert m.n_grids == 0
 
 
+# ---- a damaged stored kernel ------------------------------------------------------------------
+_KERNEL_SCRIPT = """
+import sys
+import numpy as np, jax, jax.numpy as jnp
+from hilens_infer import jaxcache
+f = jax.jit(lambda x: jnp.sin(x) * 2.0 + jnp.cumsum(x))
+k = jaxcache.stored_kernel("bad-inputs-test", f, np.zeros(64))
+print(repr(float(np.asarray(k(np.ones(64)))[-1])))
+jaxcache.wait_for_stored_kernels()
+"""
+
+
+def _kernel_run(tmp):
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, HILENS_JAX_CACHE_DIR=str(tmp / "jax"), JAX_PLATFORMS="cpu")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    return subprocess.run([sys.executable, "-c", _KERNEL_SCRIPT], env=env, capture_output=True, text=True,
+                          timeout=120)
+
+
+def case_kernel_bitflip(tmp, shared, capsys):
+    first = _kernel_run(tmp)
+    assert first.returncode == 0, first.stderr
+    files = list((tmp / "jax" / "executables").glob("bad-inputs-test-*.bin"))
+    assert len(files) == 1, files
+    raw = bytearray(files[0].read_bytes())
+    elf = raw.find(b"\x7fELF")                     # the object code inside the serialized executable
+    pos = elf + (len(raw) - elf) // 2 if elf >= 0 else len(raw) // 2
+    raw[pos] ^= 0x10
+    files[0].write_bytes(bytes(raw))
+    again = _kernel_run(tmp)                          # the damaged run: no abort, the same numbers
+    assert again.returncode == 0, (again.returncode, again.stderr[-2000:])
+    assert again.stdout == first.stdout
+    # the damaged file was not used: deleted and written again, with a checksum that holds
+    from hilens_infer.jaxcache import _unpack_executable
+    now = files[0].read_bytes()
+    assert now != bytes(raw) and _unpack_executable(now) is not None
+
+
 CASES = [
     Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
          "float32/64, Dec 0-89 (6000 px in a slow test)",
@@ -503,6 +544,9 @@ CASES = [
     Case("magnifier-api", "`Magnifier(..., ra_deg=nan)`, `dec_deg=95`, `z=1e4`, `Magnifier.mu(2.0)`",
          "InputError naming ra_deg / dec_deg / z / log_mhi and the range, before any grid (was: 'centre_arcsec "
          "... got None', a bare ValueError, an 84 GiB allocation)", case_magnifier_api),
+    Case("kernel-bitflip", "a stored compiled kernel (`<cache>/executables/*.bin`) with one bit flipped in its "
+         "machine code", "the file's SHA-256 is checked before it is deserialized: deleted and compiled again, the "
+         "run and later runs work (was: LLVM ERROR, exit 134, every later run too)", case_kernel_bitflip),
 ]
 
 
