@@ -407,9 +407,9 @@ class Emulator:
 
     def save(self, path) -> Path:
         """Write the emulator as JSON (numbers, provenance, fit settings and loss) to ``path``."""
-        path = Path(path)
-        path.write_text(json.dumps(self.to_dict(), indent=1))
-        return path
+        from .outputs import write_text_atomic
+
+        return write_text_atomic(Path(path), json.dumps(self.to_dict(), indent=1))   # never half-written
 
     @classmethod
     def from_dict(cls, d: dict, path=None) -> "Emulator":

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["check_output_file", "check_output_dir"]
+__all__ = ["check_output_file", "check_output_dir", "write_text_atomic"]
 
 
 def _probe_writable(folder: Path, what: str, target: Path) -> None:
@@ -68,3 +68,19 @@ def check_output_dir(path, what: str = "--out") -> Path:
     _make_dir(p, what, p)
     _probe_writable(p, what, p)
     return p
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically: a temporary file in the same folder, then ``os.replace``, so
+    that an interrupted run (Ctrl-C, a crash) leaves the old file or none, never a half-written one."""
+    import uuid
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path

@@ -486,6 +486,151 @@ def case_kernel_bitflip(tmp, shared, capsys):
     assert now != bytes(raw) and _unpack_executable(now) is not None
 
 
+# ---- concurrent runs, another source's folder, Ctrl-C -----------------------------------------
+_STORE_SCRIPT = """
+import sys
+import numpy as np, jax, jax.numpy as jnp
+from hilens_infer import jaxcache
+from hilens_infer.raytrace import RayTable
+from hilens_infer.simulate import gridstore
+rng = np.random.default_rng(int(sys.argv[1]))
+n = 20000
+desc = {"test": "two runs, one cache"}
+bad = 0
+for i in range(25):
+    # both processes write the same grid key (different rays: each a valid table) and read it back at once
+    t = RayTable(rng.normal(0, 3, n), rng.normal(0, 3, n), np.where(rng.random(n) < 0.5, 0.25, 1.0), (0.0, 0.0),
+                 12.0, 1e-4)
+    gridstore.save("k" * 64, desc, {"n_rays": n}, t)
+    got = gridstore.load("k" * 64, desc)
+    if got is not None and (got[1].n != n or got[0] != {"n_rays": n}):
+        bad += 1
+f = jax.jit(lambda x: jnp.cos(x) + 1.0)
+k = jaxcache.stored_kernel("two-runs", f, np.zeros(16))
+assert float(np.asarray(k(np.zeros(16)))[0]) == 2.0
+jaxcache.wait_for_stored_kernels()
+print("bad", bad)
+"""
+
+
+def case_two_runs_one_cache(tmp, shared, capsys):
+    import os
+    import subprocess
+    import sys
+    env = dict(os.environ, HILENS_GRID_CACHE_DIR=str(tmp / "grids"), HILENS_JAX_CACHE_DIR=str(tmp / "jax"),
+               HILENS_GRID_CACHE="1", JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, "-c", _STORE_SCRIPT, str(k)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for k in range(2)]
+    outs = [p.communicate(timeout=180) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-2000:]
+        assert out.strip().endswith("bad 0"), out          # never a half-written or mixed grid read back
+    assert not [f for f in (tmp / "grids").iterdir() if f.suffix != ".npz"]     # no temporary file left
+    from hilens_infer.jaxcache import _unpack_executable
+    for f in (tmp / "jax" / "executables").glob("two-runs-*.bin"):
+        assert _unpack_executable(f.read_bytes()) is not None
+
+
+def _fake_chunk(tmp, name, chash):
+    import jax
+
+    from hilens_infer.simset import synthetic_simset
+    from hilens_infer.simulate.files import write_chunk
+    ds = synthetic_simset(jax.random.PRNGKey(9), 10, seed=9)
+    ds.attrs.update({"config_hash": chash, "chunk": 0, "source": "b"})
+    return write_chunk(ds, tmp / name)
+
+
+def case_out_other_source(tmp, shared, capsys):
+    from hilens_infer.simulate import SimulationConfig, simulate_to_dir
+    from hilens_infer.simulate.files import chunk_path
+    src = tmp / "b.toml"
+    src.write_text("name = 'b'\nz = 1.0\n[position]\nra_deg = 39.97\ndec_deg = -1.58\n")
+    spec = "sis:theta_e=10,ra=39.97134,dec=-1.58226,z=0.375"
+    cfg = SimulationConfig(n=8, chunk=8, prior="uniform:8,8.5", seed=0)
+    out = tmp / "out"
+    out.mkdir()
+    # another source also named 'b' (another position, so another configuration) already wrote this folder
+    p = chunk_path(out, "b", spec, 0)
+    _fake_chunk(out, p.name, "0123456789abcdef")
+    _raises(InputError, r"b__.*__c0000.nc exists: pass --resume", lambda: simulate_to_dir(src, spec, cfg, out))
+    _raises(InputError, r"b__.*__c0000.nc was written by a different configuration .*use another output folder",
+            lambda: simulate_to_dir(src, spec, cfg, out, resume=True))
+    # and the CLI: exit 2, nothing traced, the other run's file untouched
+    before = p.read_bytes()
+    _cli_exit_err(["simulate", str(src), "--lens", spec, "--n", "8", "--chunk", "8", "--prior", "uniform:8,8.5",
+                   "--out", str(out), "--resume"], r"written by a different configuration", capsys, code=2)
+    assert p.read_bytes() == before
+
+
+def case_interrupted_writes(tmp, shared, capsys):
+    """Ctrl-C while a chunk, a posterior, an emulator or a population table is being written: the final name
+    never holds half a file, no temporary file is left, and the next run finds nothing to read back."""
+    import arviz as az
+    import jax
+    import xarray as xr
+
+    from hilens_infer.infer import save_posterior
+    from hilens_infer.population.simulate import gaussian_emulator
+    from hilens_infer.population import read_population_table, write_population_table
+    from hilens_infer.simset import open_simsets, synthetic_simset
+    from hilens_infer.simulate.files import chunk_is_valid, write_chunk
+
+    def interrupting(real):
+        def half(self, path, *a, **k):                    # half a file on disk, then the Ctrl-C
+            Path(path).write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+            raise KeyboardInterrupt
+        return half
+
+    d = tmp / "sims"
+    ds = synthetic_simset(jax.random.PRNGKey(3), 20, seed=3)
+    orig = xr.Dataset.to_netcdf
+    xr.Dataset.to_netcdf = interrupting(orig)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            write_chunk(ds, d / "s__t__c0000.nc")
+    finally:
+        xr.Dataset.to_netcdf = orig
+    assert list(d.iterdir()) == [] and not chunk_is_valid(d / "s__t__c0000.nc")
+    _raises(FileFormatError, r"folder holds no SimulationSet chunk files", lambda: open_simsets(d))
+    write_chunk(ds, d / "s__t__c0000.nc")                    # running again: a whole chunk
+    assert open_simsets(d).sizes["draw"] == 20
+
+    idata = az.from_dict(posterior={"alpha": np.zeros((1, 5))})
+    orig_i = az.InferenceData.to_netcdf
+    az.InferenceData.to_netcdf = interrupting(orig_i)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            save_posterior(idata, tmp / "fit" / "pop.nc")
+    finally:
+        az.InferenceData.to_netcdf = orig_i
+    assert list((tmp / "fit").iterdir()) == []
+
+    e = gaussian_emulator(0.6, 0.2, z_source=1.0, name="g")
+    e.save(tmp / "emu.json")
+    s = read_population_table(_pop_table(tmp))
+    good = (tmp / "table.csv").read_bytes()
+    real_write = Path.write_text
+
+    def write_then_ctrl_c(self, data, *a, **k):
+        if self.name.endswith(".tmp"):
+            real_write(self, data[:11], *a, **k)
+            raise KeyboardInterrupt
+        return real_write(self, data, *a, **k)
+    Path.write_text = write_then_ctrl_c
+    try:
+        for fn in (lambda: write_population_table(s, tmp / "table.csv"), lambda: e.save(tmp / "emu.json")):
+            with pytest.raises(KeyboardInterrupt):
+                fn()
+    finally:
+        Path.write_text = real_write
+    assert (tmp / "table.csv").read_bytes() == good            # the old table, whole
+    assert read_population_table(tmp / "table.csv").names == s.names
+    from hilens_infer.emulator import load_emulator
+    assert load_emulator(tmp / "emu.json").to_dict() == e.to_dict()    # the old emulator, whole
+    assert not list(tmp.glob(".*.tmp"))
+
+
 CASES = [
     Case("hff-analytic", "an analytic lens as an HFF pair: SIS, point mass, NFW, cored or not, 500-3000 px, "
          "float32/64, Dec 0-89 (6000 px in a slow test)",
@@ -547,6 +692,16 @@ CASES = [
     Case("kernel-bitflip", "a stored compiled kernel (`<cache>/executables/*.bin`) with one bit flipped in its "
          "machine code", "the file's SHA-256 is checked before it is deserialized: deleted and compiled again, the "
          "run and later runs work (was: LLVM ERROR, exit 134, every later run too)", case_kernel_bitflip),
+    Case("two-runs-one-cache", "two runs writing one grid store and one compiled-kernel folder at once",
+         "each reads back only whole files (its own or the other's), no temporary file is left", case_two_runs_one_cache),
+    Case("out-other-source", "`hilens simulate --out DIR` (with or without `--resume`) where DIR holds another "
+         "source's chunks under the same name", "InputError / exit 2 before any tracing: the file exists, or was "
+         "written by a different configuration; the other run's files are never touched or mixed in",
+         case_out_other_source),
+    Case("ctrl-c", "Ctrl-C while `simulate` writes a chunk or `population fit` its posterior (also an emulator, a "
+         "population table), then running again", "nothing half-written under the final name, no temporary file "
+         "left; the next run reads only whole files (table and emulator JSON now written atomically too)",
+         case_interrupted_writes),
 ]
 
 
@@ -554,3 +709,110 @@ CASES = [
 def test_bad_input_2(case, tmp_path, capsys, request):
     shared = request.getfixturevalue("shared_data") if case.data else None
     case.run(tmp_path, shared, capsys)
+
+
+# ---- population table: property-based (like tests/test_readers_property.py) -------------------
+from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+FAST = settings(max_examples=60, deadline=None, database=None, phases=[Phase.explicit, Phase.generate],
+                suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+_ROWS = [f"S{j},emu.json,{0.1 * j - 0.2:.3f},0.1{j},{'true' if j == 4 else 'false'},{9.6 + 0.1 * j:.2f},0.1,"
+         f"{3 + j}.5,0.4,1.0" for j in range(6)]
+_NUMERIC = ("flux_jyhz", "sigma_jyhz", "log_mstar_im", "err_log_mstar_im", "mu_im", "err_mu_im", "z")
+
+
+@pytest.fixture(scope="module")
+def pop_table(tmp_path_factory):
+    d = tmp_path_factory.mktemp("poptable")
+    from hilens_infer.population import read_population_table
+    p = _pop_table(d, list(_ROWS))
+    return d, p.read_text(), read_population_table(p)
+
+
+def _same(a, b, rows=None) -> bool:
+    idx = list(range(b.n)) if rows is None else rows
+    sub = b.subset(np.asarray(idx, int))
+    return (a.names == sub.names and all(np.array_equal(getattr(a, k), getattr(sub, k)) for k in _NUMERIC)
+            and np.array_equal(a.upper_limit, sub.upper_limit))
+
+
+def _outcome(d, text, name="t.csv", encoding="utf-8"):
+    from hilens_infer.population import read_population_table
+    p = d / name
+    p.write_bytes(text.encode(encoding))
+    try:
+        return read_population_table(p)
+    except FileFormatError as exc:
+        assert p.name in str(exc), exc                 # the error names the file
+        return exc
+
+
+@FAST
+@given(st.data())
+def test_pop_table_row_deleted_is_that_source_less(pop_table, data):
+    d, text, ref = pop_table
+    lines = text.splitlines()
+    k = data.draw(st.integers(0, len(lines) - 1))
+    out = _outcome(d, "\n".join(lines[:k] + lines[k + 1:]) + "\n")
+    if k == 0:
+        assert isinstance(out, FileFormatError)         # no header: an error
+    else:
+        assert not isinstance(out, Exception), out
+        assert _same(out, ref, [j for j in range(ref.n) if j != k - 1])
+
+
+@FAST
+@given(st.data())
+def test_pop_table_cut_is_an_error_or_a_prefix(pop_table, data):
+    d, text, ref = pop_table
+    cut = data.draw(st.integers(0, len(text) - 1))
+    out = _outcome(d, text[:cut])
+    if isinstance(out, Exception):
+        return
+    # whole rows kept: the first rows, with the same values (a cut inside the last 'z = 1.0' is '1.' or '1')
+    assert _same(out, ref, list(range(out.n)))
+
+
+@FAST
+@given(st.data(), st.sampled_from(["nan", "inf", "-inf", "1e999", "x", "", "0x1p3", "1,0"]))
+def test_pop_table_junk_value_is_an_error(pop_table, data, junk):
+    d, text, ref = pop_table
+    lines = text.splitlines()
+    header = lines[0].split(",")
+    r = data.draw(st.integers(1, len(lines) - 1))
+    c = data.draw(st.sampled_from([header.index(k) for k in _NUMERIC + ("upper_limit", "emulators")]))
+    f = lines[r].split(",")
+    f[c] = junk
+    lines[r] = ",".join(f)
+    assert isinstance(_outcome(d, "\n".join(lines) + "\n"), FileFormatError)
+
+
+@FAST
+@given(st.data())
+def test_pop_table_misspelt_column_or_repeated_row_is_an_error(pop_table, data):
+    d, text, ref = pop_table
+    lines = text.splitlines()
+    header = lines[0].split(",")
+    c = data.draw(st.integers(0, len(header) - 1))
+    name = header[c]
+    i = data.draw(st.integers(0, len(name) - 1))
+    header[c] = name[:i] + name[i + 1:]                   # one letter dropped
+    assert isinstance(_outcome(d, "\n".join([",".join(header)] + lines[1:]) + "\n"), FileFormatError)
+    r = data.draw(st.integers(1, len(lines) - 1))
+    at = data.draw(st.integers(1, len(lines)))
+    dup = lines[:at] + [lines[r]] + lines[at:]
+    assert isinstance(_outcome(d, "\n".join(dup) + "\n"), FileFormatError)
+
+
+@FAST
+@given(st.sampled_from(["utf-8", "utf-8-sig", "utf-16", "utf-16-le", "utf-16-be"]),
+       st.sampled_from(["\n", "\r\n"]))
+def test_pop_table_encodings_and_line_ends_read_the_same(pop_table, encoding, eol):
+    d, text, ref = pop_table
+    body = eol.join(text.splitlines()) + eol
+    if encoding in ("utf-16-le", "utf-16-be"):            # with the byte-order mark a UTF-16 editor writes
+        body = "\ufeff" + body
+    out = _outcome(d, body, encoding=encoding)
+    assert not isinstance(out, Exception), out
+    assert _same(out, ref)

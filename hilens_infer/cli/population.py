@@ -171,6 +171,7 @@ def run_forecast(args) -> int:
     from pathlib import Path
 
     from ..calibration.util import to_jsonable
+    from ..outputs import write_text_atomic
     from ..population import read_population_table
     from ..population.forecast import forecast, plot_forecast
 
@@ -180,7 +181,7 @@ def run_forecast(args) -> int:
     r = forecast(t, hours, target_counts=counts, relation=args.relation, band=args.band, n_repeats=args.repeats,
                  limit_nsigma=args.limit_nsigma, seed=args.seed)
     out = Path(args.out)
-    (out / "forecast.json").write_text(json.dumps(to_jsonable(r), indent=1))
+    write_text_atomic(out / "forecast.json", json.dumps(to_jsonable(r), indent=1))
     plot_forecast(r, out / "forecast.png")
     print("n_targets hours  h/target  det.frac  w68(alpha) w68(beta) w68(sigma)")
     for row in r["rows"]:

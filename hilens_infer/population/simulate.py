@@ -199,7 +199,7 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
 
     from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
     from ..calibration.util import to_jsonable
-    from ..outputs import check_output_dir
+    from ..outputs import check_output_dir, write_text_atomic
     from ..simulate import SimulationConfig, load_lens_cached
     from ..sources import Source
     from .table import write_population_table
@@ -257,6 +257,6 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
              "positions_arcsec": [list(p) for p in positions], "draws_per_position": int(draws), "seed": int(seed),
              "noise": {"hours": hours, "band": band} if hours is not None else {"snr": snr},
              "limit_nsigma": limit_nsigma}
-    (out / "truth.json").write_text(json.dumps(to_jsonable(truth), indent=1))
+    write_text_atomic(out / "truth.json", json.dumps(to_jsonable(truth), indent=1))
     return {"sample": sample, "table": table, "emulators": paths,
             "timings": {"emulators_s": t1 - t0, "truths_s": t2 - t1}}

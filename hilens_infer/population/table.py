@@ -217,20 +217,25 @@ def write_population_table(sample: PopulationSample, path, emulator_paths=None) 
     paths = emulator_paths if emulator_paths is not None else sample.emulator_paths
     if paths is None:
         raise InputError("write_population_table needs emulator_paths (the sample's emulators are in memory only)")
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(REQUIRED + OPTIONAL)
-        for j in range(sample.n):
-            rel = []
-            for p in paths[j]:
-                p = Path(p)
-                try:
-                    rel.append(str(p.resolve().relative_to(path.parent.resolve())))
-                except ValueError:
-                    rel.append(str(p.resolve()))
-            wt = "" if sample.weights[j] is None else ";".join(repr(float(v)) for v in sample.weights[j])
-            w.writerow([sample.names[j], ";".join(rel), repr(float(sample.flux_jyhz[j])),
-                        repr(float(sample.sigma_jyhz[j])), "true" if sample.upper_limit[j] else "false",
-                        repr(float(sample.log_mstar_im[j])), repr(float(sample.err_log_mstar_im[j])),
-                        repr(float(sample.mu_im[j])), repr(float(sample.err_mu_im[j])), repr(float(sample.z[j])), wt])
-    return path
+    import io
+
+    from ..outputs import write_text_atomic
+
+    fh = io.StringIO(newline="")
+    # formed in memory and written atomically: an interrupted run leaves the old table or none, never half of one
+    w = csv.writer(fh)
+    w.writerow(REQUIRED + OPTIONAL)
+    for j in range(sample.n):
+        rel = []
+        for p in paths[j]:
+            p = Path(p)
+            try:
+                rel.append(str(p.resolve().relative_to(path.parent.resolve())))
+            except ValueError:
+                rel.append(str(p.resolve()))
+        wt = "" if sample.weights[j] is None else ";".join(repr(float(v)) for v in sample.weights[j])
+        w.writerow([sample.names[j], ";".join(rel), repr(float(sample.flux_jyhz[j])),
+                    repr(float(sample.sigma_jyhz[j])), "true" if sample.upper_limit[j] else "false",
+                    repr(float(sample.log_mstar_im[j])), repr(float(sample.err_log_mstar_im[j])),
+                    repr(float(sample.mu_im[j])), repr(float(sample.err_mu_im[j])), repr(float(sample.z[j])), wt])
+    return write_text_atomic(path, fh.getvalue())
