@@ -71,8 +71,14 @@ MAX_IMAGE_SPREAD_DEG = 0.5
 SYSTEM_Z_TOLERANCE = 1e-4
 
 
+def _line(im):
+    """The catalogue line of ``im``, or None for an image built in memory (line 0 or none)."""
+    ln = getattr(im, "line", None)
+    return ln if isinstance(ln, int) and ln > 0 else None
+
+
 def _where(im) -> str:
-    return f"line {im.line}" if getattr(im, "line", None) is not None and im.line > 0 else f"image {im.id!r}"
+    return f"line {_line(im)}" if _line(im) is not None else "in memory"
 
 
 def check_catalogue(path, images) -> None:
@@ -89,7 +95,7 @@ def check_catalogue(path, images) -> None:
             lo, hi = ims[zs.index(min(zs))], ims[zs.index(max(zs))]
             raise FileFormatError(path, f"system {label!r}: image {lo.id!r} ({_where(lo)}) has z = {lo.z:g}, image "
                                         f"{hi.id!r} ({_where(hi)}) z = {hi.z:g}; the images of one system share "
-                                        f"one source redshift: correct the catalogue", getattr(hi, "line", None))
+                                        f"one source redshift: correct the catalogue", _line(hi))
     if len(images) < 3:
         return
     import numpy as np
@@ -109,7 +115,7 @@ def check_catalogue(path, images) -> None:
         raise FileFormatError(path, f"image {im.id!r} at (RA, Dec) = ({im.ra_deg:g}, {im.dec_deg:g}) deg is "
                                     f"{sep[k]:.3g} deg from the other images (median ({ra0:.5f}, {dec0:.5f})): not "
                                     f"an image of this cluster; RA and Dec must be in degrees{hours}",
-                              getattr(im, "line", None))
+                              _line(im))
 
 
 def read_image_catalogue(path) -> ImageCatalogue:
