@@ -42,3 +42,40 @@ def finite_array(name: str, arr) -> np.ndarray:
         n = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
         raise InputError(f"{name} must be finite everywhere; {n} non-finite value(s) found")
     return a
+
+
+#: the largest source redshift accepted (as in a source TOML): an HI disk farther away is no known galaxy, and
+#: its angular size (D_A falls beyond z ~ 1.6) makes the image search fail with a message about the search box
+Z_SOURCE_MAX = 20.0
+#: log10 M_HI [Msun] range of an HI disk (hi.disk.HIDisk; the CLI's --log-mhi)
+LOG_MHI_RANGE = (4.0, 13.0)
+
+
+def source_redshift(name: str, z) -> float:
+    """``z`` as a float in (0, :data:`Z_SOURCE_MAX`], else an InputError naming ``name``."""
+    return in_range(name, z, 0.0, Z_SOURCE_MAX, lo_open=True)
+
+
+def check_environment() -> None:
+    """Validate the numeric ``HILENS_*`` environment variables before any work (InputError naming the variable):
+    ``HILENS_GRID_CACHE_MB`` (>= 0 megabytes) and ``HILENS_GRID_THREADS`` (a positive integer). Called by the
+    ``hilens`` entry point right after the arguments are parsed, and by the grid store on its first look-up,
+    so a bad value fails at once on a warm and on an empty cache alike."""
+    import os
+
+    raw = os.environ.get("HILENS_GRID_CACHE_MB")
+    if raw is not None:
+        try:
+            mb = float(raw)
+        except ValueError:
+            raise InputError(f"HILENS_GRID_CACHE_MB must be a number of megabytes, got {raw!r}") from None
+        if not (mb >= 0 and math.isfinite(mb)):
+            raise InputError(f"HILENS_GRID_CACHE_MB must be >= 0, got {raw!r}")
+    raw = os.environ.get("HILENS_GRID_THREADS")
+    if raw is not None:
+        try:
+            n = int(raw)
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}")

@@ -29,7 +29,7 @@ from ..calibration.util import _log_c
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, clamped_knots
 from ..errors import InputError
-from .model import LOG_MSTAR_PIVOT, Hyperpriors
+from .model import LOG_MSTAR_PIVOT, Hyperpriors, check_relation
 from .table import PopulationSample
 
 
@@ -125,9 +125,7 @@ def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper:
     if len(emulators) != n:
         raise InputError(f"emulators need one entry per source ({n}), got {len(emulators)}")
     weights = list(weights) if weights is not None else [None] * n
-    rel = [float(v) for v in relation]
-    if len(rel) not in (3, 4) or rel[2] < 0:
-        raise InputError(f"relation must be (alpha, beta, sigma[, gamma]) with sigma >= 0, got {relation!r}")
+    rel = check_relation(relation)
     alpha, beta, sigma = rel[:3]
     gamma = rel[3] if len(rel) == 4 else 0.0
     k = jax.random.split(key, 6)
@@ -201,16 +199,23 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
 
     from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
     from ..calibration.util import to_jsonable
-    from ..outputs import check_output_dir
+    from ..outputs import check_output_dir, write_text_atomic
     from ..simulate import SimulationConfig, load_lens_cached
     from ..sources import Source
     from .table import write_population_table
 
+    from ..emulator import min_simulated_draws
+
     say = progress or (lambda m: None)
-    out = check_output_dir(out_dir, "--out")
-    (out / "emulators").mkdir(exist_ok=True)
+    # every argument checked before the output folder is touched or anything traced
     if int(n_sources) < 1:
         raise InputError(f"n_sources must be >= 1, got {n_sources}")
+    check_relation(relation)
+    if int(draws) < min_simulated_draws():
+        raise InputError(f"draws must be >= {min_simulated_draws()} per position (what the emulator fit needs "
+                         f"once 20 % are held out for its validation), got {draws}")
+    out = check_output_dir(out_dir, "--out")
+    (out / "emulators").mkdir(exist_ok=True)
     lens = load_lens_cached(str(lens_spec), None, None)
     t0 = time.perf_counter()
     emus, fms, paths = [], [], []
@@ -252,6 +257,6 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
              "positions_arcsec": [list(p) for p in positions], "draws_per_position": int(draws), "seed": int(seed),
              "noise": {"hours": hours, "band": band} if hours is not None else {"snr": snr},
              "limit_nsigma": limit_nsigma}
-    (out / "truth.json").write_text(json.dumps(to_jsonable(truth), indent=1))
+    write_text_atomic(out / "truth.json", json.dumps(to_jsonable(truth), indent=1))
     return {"sample": sample, "table": table, "emulators": paths,
             "timings": {"emulators_s": t1 - t0, "truths_s": t2 - t1}}
