@@ -42,7 +42,7 @@ import numpy as np
 
 from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, InputError, read_text_lines
-from .hi.scaling import MADDOX2015, MaddoxRelation
+from .hi.scaling import MADDOX2015, MaddoxRelation, TabulatedRelation
 from .sources import Source, SourceImage, trace_to_source_plane, write_source
 
 __all__ = ["CLUSTER_REDSHIFTS", "REQUIRED_COLUMNS", "read_table", "HFFCatalogue", "read_hffds",
@@ -188,7 +188,7 @@ class SelectionCriteria:
     ``zphot_width_frac`` (0.2: u68 - l68 < 0.2 u68); ``flux_min_jyhz`` (5 Jy Hz); ``merge_kpc`` (50);
     ``match_arcsec`` (0.5, literature images); ``field_half_size_arcsec`` (100, used when the lens model
     has no footprint); ``mu_column`` (None: auto-detect ``mu_*``/``magnif*``, ``"model"``: from the lens);
-    ``mstar_err_dex`` (uncertainty of lmass when the file has no 68 % interval); ``relation`` (Maddox).
+    ``mstar_err_dex`` (uncertainty of lmass when the file has no 68 % interval); ``relation`` (the M*->M_HI relation: Maddox-shaped default, or a published table, ``hi.scaling.relation_by_name``).
     """
 
     z_cluster: float
@@ -201,7 +201,7 @@ class SelectionCriteria:
     field_half_size_arcsec: float = 100.0
     mu_column: str | None = None
     mstar_err_dex: float = 0.1
-    relation: MaddoxRelation = MADDOX2015
+    relation: MaddoxRelation | TabulatedRelation = MADDOX2015
 
     @classmethod
     def for_cluster(cls, cluster: str, **kw) -> "SelectionCriteria":

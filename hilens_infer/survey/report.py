@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outputs import write_text_atomic
 from ..simulate import lens_label, load_lens_cached
 
 __all__ = ["plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky", "write_report", "top_ranking_table"]
@@ -218,8 +219,4 @@ def write_report(res, cfg, out_dir, figures: bool = True) -> Path:
               "- Lens models pooled with equal weights; each target uses the models whose field covers it.",
               "- mu_HI from ray-traced HI disks (Obreschkow et al. 2009 profile, Wang et al. 2016 size) with PA, "
               "inclination and R_c drawn from METHOD.md's priors."]
-    path = out / "report.md"
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
-    return path
+    return write_text_atomic(out / "report.md", "\n".join(lines) + "\n")

@@ -33,6 +33,7 @@ from ..cosmology import default_cosmology
 from ..errors import FileFormatError, FootprintError, HilensError, InputError
 from ..hi.scaling import relation_by_name
 from ..lens.tabulated import LensTabulation
+from ..outputs import check_output_dir, write_text_atomic
 from ..raytrace import GridSettings
 from ..simset import parse_prior_attr
 from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
@@ -405,7 +406,6 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     processes; "sync": in this process). A run into a folder with a matching ``survey.json`` resumes (finished
     ensembles are kept). ``log``: where progress lines go. Returns a :class:`SurveyResult`.
     """
-    from ..outputs import check_output_dir
     from .report import write_report
 
     t0 = time.perf_counter()
@@ -421,7 +421,7 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     manifest = _manifest(inputs, cfg)
     resume = _check_out(out, manifest)
     check_output_dir(out)
-    (out / "survey.json").write_text(json.dumps(manifest, indent=1))
+    write_text_atomic(out / "survey.json", json.dumps(manifest, indent=1))
     plans, reports = [], []
     for ci in inputs:
         log(f"[{ci.cluster}] selecting from {Path(ci.photometry).name} through {lens_label(ci.selection_spec)}")
