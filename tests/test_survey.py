@@ -337,8 +337,12 @@ def test_hilens_survey_end_to_end_resume_and_refusal(tmp_path, capsys):
     # a killed run: one chunk lost, the rerun recomputes exactly it and gives the same table
     victim = sorted((out / "ensembles" / "abell370").glob("*.nc"))[1]
     victim.unlink()
-    assert main(argv) == 0
+    assert main(argv + ["--emulators"]) == 0  # resuming may add the emulators
     assert victim.is_file() and _targets(out / "targets.csv") == t
+    from hilens_infer.emulator import load_emulator
+
+    emus = sorted((out / "emulators" / "abell370").glob("*.json"))
+    assert len(emus) == 2 and {load_emulator(p).source for p in emus} == {r["name"] for r in t}
     # another survey into the same folder is refused, before any work
     capsys.readouterr()
     other = list(argv)

@@ -48,6 +48,8 @@ def register(sub) -> None:
     p.add_argument("--sefd-jy", type=float, default=None, help="SEFD per antenna, Jy (default: MeerKAT L/UHF)")
     p.add_argument("--workers", type=int, default=None, help="Dask worker processes (default: CPU cores)")
     p.add_argument("--scheduler", default=None, help="'sync' (this process), or a Dask scheduler address")
+    p.add_argument("--emulators", action="store_true",
+                   help="also fit each (target, model) emulator into OUT/emulators/ (for hilens reconstruct later)")
     p.add_argument("--no-figures", action="store_true", help="skip the report's figures")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=run_survey_cli)
@@ -88,7 +90,8 @@ def run_survey_cli(args) -> int:
     rels = tuple(r.strip() for r in args.compare.split(",") if r.strip())
     cfg = SurveyConfig(n=args.n, chunk=args.chunk, seed=args.seed, relation=args.relation, relations=rels,
                        merge_kpc=args.merge_kpc, flux_min_jyhz=args.flux_min, snr=args.snr, width_kms=args.width_kms,
-                       sefd_jy=args.sefd_jy, max_targets=args.max_targets)
+                       sefd_jy=args.sefd_jy, max_targets=args.max_targets,
+                       emulators=args.emulators)
     res = run_survey(inputs, cfg, args.out, scheduler=args.scheduler, n_workers=args.workers,
                      progress=not args.quiet, figures=not args.no_figures)
     for row in res.rows[:10]:

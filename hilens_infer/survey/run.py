@@ -73,7 +73,8 @@ class SurveyConfig:
     cluster with the largest selection-time flux (quick runs; None: all); ``settings`` (ray-tracer accuracy);
     ``photometry`` (:class:`~.pagul.PagulCriteria`); ``table_pixel_arcsec``: node spacing of the deflection
     tables of Lenstool models (0.2": 4x fewer nodes than the simulations' 0.1" default, mu within 3e-4 of it,
-    docs/survey.md).
+    docs/survey.md); ``emulators``: also fit p(log mu | log M_HI) of every (target, model) ensemble into
+    ``DIR/emulators/<cluster>/`` (not needed to rank; what ``hilens reconstruct`` takes once a flux is measured).
     """
 
     n: int = 1000
@@ -91,6 +92,7 @@ class SurveyConfig:
     settings: GridSettings = field(default_factory=GridSettings)
     photometry: PagulCriteria = field(default_factory=PagulCriteria)
     table_pixel_arcsec: float = 0.2
+    emulators: bool = False
 
     def __post_init__(self):
         for name in ("n", "chunk", "antennas"):
@@ -338,6 +340,42 @@ def _draws_of(plan: ClusterPlan, ens_dir) -> dict:
     return out
 
 
+def fit_survey_emulators(plans, out_dir, log=print, progress: bool = True) -> int:
+    """Fit the emulator of every (target, covering model) ensemble of ``plans`` into
+    ``<out_dir>/emulators/<cluster>/<source>__<lens tag>.json``; a file already there whose provenance carries the
+    ensemble's ``config_hash`` is kept (resume). Returns the number fitted now."""
+    from ..emulator import fit_emulator, load_emulator
+
+    out = Path(out_dir)
+    todo = []
+    for plan in plans:
+        chunks = find_chunks(out / "ensembles" / plan.input.cluster)
+        for src in plan.sources:
+            for spec in plan.coverage[src.name]:
+                paths = chunks.get((src.name, lens_tag(spec)))
+                if paths:
+                    todo.append((plan.input.cluster, src.name, spec, paths))
+    n = 0
+    it = todo
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(todo, desc="emulators", unit="fit")
+    for cluster, name, spec, paths in it:
+        target = out / "emulators" / cluster / f"{name}__{lens_tag(spec)}.json"
+        chash = str(open_ensemble(paths[:1]).attrs.get("config_hash", ""))
+        if target.is_file():
+            try:
+                if str(load_emulator(target).provenance.get("config_hash", "")) == chash:
+                    continue
+            except (HilensError, OSError, ValueError):
+                pass  # unreadable or stale: fitted again below
+        target.parent.mkdir(parents=True, exist_ok=True)
+        fit_emulator(paths).save(target)
+        n += 1
+    return n
+
+
 def _target_row(plan: ClusterPlan, src: Source, pred: FluxPrediction, cfg: SurveyConfig) -> dict:
     sel = plan.selection
     det = int(src.images[0].id)
@@ -387,7 +425,11 @@ def _check_out(out_dir: Path, manifest: dict) -> bool:
             old = json.loads(mf.read_text())
         except (OSError, ValueError) as exc:
             raise FileFormatError(mf, f"not a readable survey manifest ({exc}): choose another --out") from None
-        strip = lambda m: {k: v for k, v in m.items() if k != "hilens_version"}  # noqa: E731
+        def strip(m):  # what may differ on a resume: the version, and whether emulators are fitted too
+            m = {k: v for k, v in m.items() if k != "hilens_version"}
+            m["config"] = {k: v for k, v in dict(m.get("config", {})).items() if k != "emulators"}
+            return m
+
         if strip(old) != strip(manifest):
             diff = [k for k in ("config", "clusters") if old.get(k) != manifest.get(k)]
             raise InputError(f"--out {out_dir} holds another survey ({', '.join(diff) or 'format'} differ; see "
@@ -443,6 +485,9 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
         log(rep.summary())
         raise HilensError(f"{rep.n_failed} ensemble(s) failed (listed above); run the same command again to retry "
                           f"them (finished ones are kept)")
+    if cfg.emulators:
+        n_fit = fit_survey_emulators(plans, out, log=log, progress=progress)
+        log(f"emulators: {n_fit} fitted into {out / 'emulators'}")
     rows, ranking = [], {}
     rels = {r: relation_by_name(r) for r in cfg.relations}
     preds_all: dict = {}
