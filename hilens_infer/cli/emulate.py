@@ -5,11 +5,14 @@ Command lines::
     hilens emulate SIMS... --out EMU.json            # fit (SimulationSet chunks of one source + lens model)
     hilens emulate validate EMU.json SIMS... [--figure PIT.png]
     hilens reconstruct --emulators EMU... [--weights w1,w2,...|--infer-weights] --flux S0 --sigma SIG
-                       [--upper-limit] --prior mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR|loguniform:LO,HI
+                       [--velocity-convention rest|optical|radio] [--upper-limit]
+                       --prior mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR|loguniform:LO,HI
                        --out post.nc [--json] [--corner fig.png]
 
-Fluxes in Jy Hz; masses log10 Msun. With ``--upper-limit``, ``--flux`` is the flux limit (the
-observation is S0 < flux, e.g. 3 sigma). ``register(subparsers)`` adds both commands; each sets
+Fluxes: a plain number is Jy Hz; with a unit (quoted: ``--flux "40 mJy km/s"``) W m^-2, Jy Hz, Jy km/s, mJy km/s
+(any astropy flux or flux-density x velocity unit), converted by :func:`hilens_infer.units.flux_to_jyhz` at the
+emulators' z_source (velocity-integrated fluxes in ``--velocity-convention``, default rest). Masses log10 Msun.
+With ``--upper-limit``, ``--flux`` is the flux limit (the observation is S0 < flux, e.g. 3 sigma). ``register(subparsers)`` adds both commands; each sets
 ``func(args) -> int`` (0 ok, 1 emulator validation failed, 2 bad input). Convergence problems of
 ``reconstruct`` are printed as warnings on stderr (the posterior is still written).
 """
@@ -24,6 +27,7 @@ import warnings
 from pathlib import Path
 
 from ..errors import HilensError, InputError
+from ..units import VELOCITY_CONVENTIONS
 
 __all__ = ["register"]
 
@@ -51,16 +55,22 @@ def register(subparsers) -> None:
 
     r = subparsers.add_parser(
         "reconstruct", help="posterior of the intrinsic HI mass from a lensed 21-cm flux (NUTS)",
-        description="Infer log10 M_HI from a lensed flux S0 +- sigma (Jy Hz) with lens-model emulators "
+        description="Infer log10 M_HI from a lensed flux S0 +- sigma (Jy Hz; or W m^-2, Jy km/s, mJy km/s) with lens-model emulators "
                     "(METHOD.md 'Inference'); writes ArviZ InferenceData (netCDF).")
     r.add_argument("--emulators", nargs="+", required=True, metavar="EMU",
                    help="emulator JSON files, one per lens model")
     w = r.add_mutually_exclusive_group()
     w.add_argument("--weights", help="lens-model weights w1,w2,... summing to 1 (default equal)")
     w.add_argument("--infer-weights", action="store_true", help="infer the weights (Dirichlet(1) prior)")
-    r.add_argument("--flux", type=float, required=True,
-                   help="measured lensed flux S0 in Jy Hz (the limit with --upper-limit)")
-    r.add_argument("--sigma", type=float, required=True, help="flux noise sigma_S in Jy Hz")
+    r.add_argument("--flux", type=_flux_type("--flux"), required=True,
+                   help="measured lensed flux S0 (the limit with --upper-limit): a plain number is Jy Hz; or with a "
+                        "unit, quoted: '3e-20 W m^-2', '0.04 Jy km/s', '40 mJy km/s'")
+    r.add_argument("--sigma", type=_flux_type("--sigma"), required=True,
+                   help="flux noise sigma_S, same forms as --flux (a plain number is Jy Hz)")
+    r.add_argument("--velocity-convention", choices=VELOCITY_CONVENTIONS, default="rest",
+                   help="velocity of a Jy km/s flux: rest (source-frame width: S[Jy Hz] = S[Jy km/s] nu_obs / c, "
+                        "default), optical (observer-frame cz: / (1+z) more) or radio (nu_HI / c); Meyer et al. "
+                        "2017, PASA 34, e052")
     r.add_argument("--upper-limit", action="store_true", help="non-detection: S0 < --flux (censored likelihood)")
     r.add_argument("--prior", required=True,
                    help="mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR (Maddox 2015 relation) or loguniform:LO,HI (log10 Msun)")
@@ -73,6 +83,24 @@ def register(subparsers) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--target-accept", type=float, default=0.85)
     r.set_defaults(func=_cmd_reconstruct)
+
+
+def _flux_type(option: str):
+    """argparse type of a flux option: a plain number (Jy Hz) or a quantity with an accepted unit
+    (:func:`hilens_infer.units.parse_flux`); anything else is refused while the arguments are parsed, naming
+    ``option`` and the accepted units."""
+    import argparse
+
+    def parse(text):
+        from ..units import parse_flux
+
+        try:
+            return parse_flux(text, what=option)
+        except InputError as exc:  # argparse prefixes "argument --flux: " itself
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{option}: ")) from None
+
+    parse.__name__ = f"flux ({option})"
+    return parse
 
 
 def _err(msg: str) -> int:
@@ -177,6 +205,7 @@ def _reconstruct(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         idata = infer.reconstruct(emus, args.flux, args.sigma, prior, upper_limit=args.upper_limit, weights=weights,
+                                  velocity_convention=args.velocity_convention,
                                   infer_weights=args.infer_weights, num_chains=args.chains, num_warmup=args.warmup,
                                   num_samples=args.samples, seed=args.seed, target_accept_prob=args.target_accept)
     for w in caught:

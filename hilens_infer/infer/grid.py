@@ -57,7 +57,7 @@ def _wquantile(v, w, q):
 
 def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weights=None, upper_limit: bool = False,
                    grid=None, n_grid: int = 400, bandwidth: float = 0.03, z_source: float | None = None,
-                   cosmology: Cosmology | None = None) -> GridPosterior:
+                   cosmology: Cosmology | None = None, velocity_convention: str = "rest") -> GridPosterior:
     """Direct posterior p(log10 M_HI | S0) from raw draws by Bayes' rule on a grid (no emulator, no MCMC).
 
     p(M | S0) ∝ p(M) sum_k w_k <L(S0 | S_HI,i(M))>_{i near M, model k} (METHOD.md "Inference"),
@@ -66,7 +66,9 @@ def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weigh
     (2 bandwidth^2)) in log10 M_HI (Nadaraya 1964 / Watson 1964 kernel regression). L is
     Normal(S0 | S_HI, sigma_S), or Phi((S_lim - S_HI)/sigma_S) for an upper limit.
     ``simsets``: one SimulationSet (Dataset, path or list of chunks) per lens model; ``prior``
-    as for :func:`reconstruct`; ``bandwidth`` [dex]; fluxes [Jy Hz].
+    as for :func:`reconstruct`; ``bandwidth`` [dex]; fluxes [Jy Hz], or astropy Quantities / text in another
+    flux unit converted by :func:`hilens_infer.units.flux_to_jyhz` at the source redshift (``velocity_convention``
+    for Jy km/s).
     """
     from scipy.special import log_ndtr as _log_ndtr
 
@@ -76,10 +78,6 @@ def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weigh
         prior = parse_prior(prior)
     if not isinstance(prior, (LogUniformPrior, MstarPrior)):
         raise InputError("prior must be LogUniformPrior, MstarPrior or a parse_prior string")
-    flux = finite("flux_jyhz (Jy Hz)", flux_jyhz)
-    sigma = finite("sigma_jyhz (Jy Hz)", sigma_jyhz)
-    if sigma <= 0:
-        raise InputError(f"sigma_jyhz must be > 0 Jy Hz, got {sigma}")
     bw = finite("bandwidth (dex)", bandwidth)
     if bw <= 0:
         raise InputError(f"bandwidth must be > 0 dex, got {bw}")
@@ -93,6 +91,13 @@ def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weigh
     if np.ptp(zs) > 1e-6:
         raise InputError(f"grid_posterior: SimulationSets disagree on z_source: {zs.tolist()}")
     z = float(zs[0]) if z_source is None else finite("z_source", z_source)
+    from ..units import flux_to_jyhz
+
+    flux = finite("flux_jyhz (Jy Hz)", flux_to_jyhz(flux_jyhz, z, convention=velocity_convention, what="flux_jyhz"))
+    sigma = finite("sigma_jyhz (Jy Hz)", flux_to_jyhz(sigma_jyhz, z, convention=velocity_convention,
+                                                      what="sigma_jyhz"))
+    if sigma <= 0:
+        raise InputError(f"sigma_jyhz must be > 0 Jy Hz, got {sigma}")
     w = _check_weights(weights, len(dss))
     cosmo = cosmology or default_cosmology()
     log_c = float(np.log10(HI_MASS_CONST * float(cosmo.luminosity_distance_mpc(z)) ** 2))

@@ -24,7 +24,11 @@ class SourceInput:
     """One source's observation and models for :func:`reconstruct_many`.
 
     ``flux_jyhz``: measured lensed flux S0 [Jy Hz], or the flux limit when ``upper_limit``
-    (the observation is then S0 < flux_jyhz); ``sigma_jyhz``: Gaussian noise sigma_S [Jy Hz];
+    (the observation is then S0 < flux_jyhz); ``sigma_jyhz``: Gaussian noise sigma_S [Jy Hz]. Both may instead
+    be given in another flux unit (an astropy Quantity or text such as ``"40 mJy km/s"``, ``"3e-20 W m^-2"``):
+    they are converted to Jy Hz on construction by :func:`hilens_infer.units.flux_to_jyhz`, velocity-integrated
+    ones at ``z_source`` (else the emulators') in ``velocity_convention`` (``"rest"``, ``"optical"``,
+    ``"radio"``; :mod:`hilens_infer.units`); ``flux_input`` then records the values as given;
     ``emulators``: one :class:`~hilens_infer.emulator.Emulator` per lens model, all of this
     source; ``weights``: lens-model weights (default equal; ignored when weights are inferred);
     ``z_source``: checked against the emulators' (taken from them when None).
@@ -38,6 +42,24 @@ class SourceInput:
     weights: Sequence[float] | None = None
     name: str | None = None
     z_source: float | None = None
+    velocity_convention: str = "rest"
+    flux_input: str | None = None
+
+    def __post_init__(self):
+        from ..units import describe_flux, flux_to_jyhz, is_plain
+
+        if is_plain(self.flux_jyhz) and is_plain(self.sigma_jyhz):
+            return
+        z = self.z_source
+        if z is None:
+            emus = [self.emulators] if isinstance(self.emulators, Emulator) else list(self.emulators or [])
+            zs = [float(e.z_source) for e in emus if isinstance(e, Emulator) and np.isfinite(e.z_source)]
+            z = zs[0] if zs else None
+        given = f"flux {describe_flux(self.flux_jyhz)}, sigma {describe_flux(self.sigma_jyhz)}"
+        conv = self.velocity_convention
+        object.__setattr__(self, "flux_jyhz", flux_to_jyhz(self.flux_jyhz, z, convention=conv, what="flux_jyhz"))
+        object.__setattr__(self, "sigma_jyhz", flux_to_jyhz(self.sigma_jyhz, z, convention=conv, what="sigma_jyhz"))
+        object.__setattr__(self, "flux_input", f"{given} (velocity convention {conv})")
 
 
 def _check_weights(weights, n_models: int) -> np.ndarray:

@@ -26,13 +26,16 @@ from .summary import check_convergence
 log = logging.getLogger(__name__)
 
 
-def reconstruct(emulators, flux_jyhz: float, sigma_jyhz: float, prior, *, upper_limit: bool = False,
+def reconstruct(emulators, flux_jyhz, sigma_jyhz, prior, *, upper_limit: bool = False,
                 weights=None, infer_weights: bool = False, z_source: float | None = None, name: str | None = None,
-                **kwargs):
+                velocity_convention: str = "rest", **kwargs):
     """Posterior of log10 M_HI for one source from its lensed flux (METHOD.md "Inference").
 
     ``emulators``: one Emulator per lens model of this source; ``flux_jyhz`` S0 [Jy Hz] (the
-    limit when ``upper_limit``); ``sigma_jyhz`` [Jy Hz]; ``prior``: :class:`LogUniformPrior`,
+    limit when ``upper_limit``); ``sigma_jyhz`` [Jy Hz]; either may be an astropy Quantity or text in another
+    flux unit (W m^-2, Jy km/s, mJy km/s, ...), converted by :func:`hilens_infer.units.flux_to_jyhz` at the
+    emulators' z_source with ``velocity_convention`` (``"rest"``, ``"optical"`` or ``"radio"``, for velocity-
+    integrated fluxes); ``prior``: :class:`LogUniformPrior`,
     :class:`MstarPrior` or a :func:`parse_prior` string; ``weights``: fixed lens-model weights
     (default equal); ``infer_weights``: Dirichlet prior on the weights instead. Other keywords go to
     :func:`reconstruct_many`. Returns ArviZ InferenceData (dim ``source`` of length 1).
@@ -44,7 +47,7 @@ def reconstruct(emulators, flux_jyhz: float, sigma_jyhz: float, prior, *, upper_
     if infer_weights and weights is not None:
         raise InputError("give either fixed weights or infer_weights=True, not both")
     src = SourceInput(list(emulators), flux_jyhz, sigma_jyhz, prior, upper_limit=upper_limit, weights=weights,
-                      name=name, z_source=z_source)
+                      name=name, z_source=z_source, velocity_convention=velocity_convention)
     return reconstruct_many([src], infer_weights=infer_weights, **kwargs)
 
 
