@@ -43,11 +43,11 @@ from .grid import GridPosterior, grid_posterior
 from .inputs import SourceInput
 from .model import FluxTables, ModelData, hi_mass_model, hi_mass_model_flux
 from .priors import LogUniformPrior, MstarPrior, parse_prior
-from .reconstruction import reconstruct, reconstruct_many
+from .reconstruction import pointwise_log_likelihood, reconstruct, reconstruct_many
 from .summary import ConvergenceWarning, check_convergence, corner_plot, load_posterior, save_posterior, summarize
 
 __all__ = [
     "ConvergenceWarning", "LogUniformPrior", "MstarPrior", "parse_prior", "SourceInput",
-    "hi_mass_model", "hi_mass_model_flux", "ModelData", "FluxTables", "reconstruct", "reconstruct_many", "summarize", "save_posterior", "load_posterior",
+    "hi_mass_model", "hi_mass_model_flux", "ModelData", "FluxTables", "reconstruct", "reconstruct_many", "pointwise_log_likelihood", "summarize", "save_posterior", "load_posterior",
     "check_convergence", "grid_posterior", "GridPosterior", "corner_plot",
 ]

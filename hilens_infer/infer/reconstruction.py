@@ -74,7 +74,9 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
 
     Groups: ``posterior`` (log_mhi [log10 Msun], log_mu, mu_hi, flux_model [Jy Hz], model_resp and
     model_weights when inferred), ``sample_stats``, ``observed_data`` (flux_obs), ``constant_data``
-    (all inputs), ``prior`` and ``prior_predictive`` (from the generative model).
+    (all inputs), ``prior`` and ``prior_predictive`` (from the generative model), ``log_likelihood`` and
+    ``posterior_predictive`` (flux_obs per draw and source: :func:`pointwise_log_likelihood`; so that
+    ``az.loo``, ``az.compare`` and ``az.plot_ppc`` work, docs/inference-files.md).
     """
     import arviz as az
 
@@ -87,6 +89,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
         raise InputError(f"dirichlet_alpha must be > 0, got {dirichlet_alpha}")
     if parametrisation not in ("auto", "flux", "mass"):
         raise InputError(f"parametrisation must be 'auto', 'flux' or 'mass', got {parametrisation!r}")
+    sources = [sources] if isinstance(sources, SourceInput) else list(sources)
     prep = _prepare(sources, cosmology)
     n_src = len(prep.names)
     n_mod = prep.weights.shape[1]
@@ -227,13 +230,43 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
                                  for emus in prep.emulators], default=str),
         "likelihood": "Normal(S0 | mu M_HI / (49.7 D_L^2), sigma_S); upper limits: Phi((S_lim - S_HI)/sigma_S)",
     }
+    given = [getattr(s_, "flux_input", None) for s_ in sources]
+    if any(given):
+        attrs["flux_input"] = json.dumps(given)
+    log_lik, post_pred = pointwise_log_likelihood(post["flux_model"], prep.data.flux, prep.data.sigma,
+                                                  prep.data.upper, jax.random.fold_in(key, 3))
     idata = az.from_dict(posterior=post, sample_stats=stats, observed_data={"flux_obs": np.asarray(prep.data.flux)},
-                         constant_data=const, prior=prior_s, prior_predictive=prior_pred, coords=coords, dims=dims,
-                         attrs=attrs, posterior_attrs=dict(attrs))
+                         constant_data=const, prior=prior_s, prior_predictive=prior_pred,
+                         log_likelihood={"flux_obs": log_lik}, posterior_predictive={"flux_obs": post_pred},
+                         coords=coords, dims=dims, attrs=attrs, posterior_attrs=dict(attrs))
     _check_posterior_range(idata, prep)
     if check:
         check_convergence(idata)
     return idata
+
+
+def pointwise_log_likelihood(flux_model, flux_obs, sigma, upper, key):
+    """Per posterior draw and source, the log-likelihood of the observed flux and one replicated observation.
+
+    ``flux_model``: S_HI per draw (chain, draw, source) [Jy Hz]; ``flux_obs`` S0 (the limit S_lim for an upper
+    limit), ``sigma`` sigma_S [Jy Hz], ``upper`` (source,) bool. Returns (log_lik, flux_rep), both (chain, draw,
+    source): log_lik = log Normal(S0 | S_HI, sigma_S) [log of 1/(Jy Hz)] for a detection and
+    log Phi((S_lim - S_HI) / sigma_S) (a probability) for an upper limit, the likelihood of
+    :func:`~.model.hi_mass_model` (METHOD.md "Inference"); flux_rep ~ Normal(S_HI, sigma_S) [Jy Hz], the model's
+    replicated measurement (for an upper limit: the flux a measurement would have given, to set against S_lim).
+    These are ArviZ's ``log_likelihood`` and ``posterior_predictive`` groups (``az.loo``, ``az.compare``,
+    ``az.plot_ppc``; docs/inference-files.md).
+    """
+    from scipy.special import log_ndtr
+    from scipy.stats import norm
+
+    fm = np.asarray(flux_model, dtype=float)
+    s0 = np.asarray(flux_obs, dtype=float)
+    sg = np.asarray(sigma, dtype=float)
+    up = np.asarray(upper, dtype=bool)
+    log_lik = np.where(up, log_ndtr((s0 - fm) / sg), norm.logpdf(s0, loc=fm, scale=sg))
+    rep = fm + sg * np.asarray(jax.random.normal(key, fm.shape))
+    return log_lik, rep
 
 
 _POSTERIOR_VARS = ("log_mhi", "log_mu", "mu_hi", "flux_model", "model_resp", "model_weights")

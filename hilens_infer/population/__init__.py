@@ -11,8 +11,8 @@ simulate``). This ``__init__`` only re-exports the public names.
 from __future__ import annotations
 
 from .fit import corner_plot, fit_population, population_json, relation_plot, summarize, tables_for
-from .likelihood import LikelihoodTables, draw_log_mu, likelihood_tables
-from .model import Hyperpriors, PopulationData, parse_hyperpriors, population_model
+from .likelihood import LikelihoodTables, draw_log_mu, likelihood_tables, replicate_fluxes
+from .model import Hyperpriors, PopulationData, hyperpriors_from_relation, parse_hyperpriors, population_model
 from .forecast import forecast
 from .simulate import draw_relation, gaussian_emulator, mock_sample, noise_for_hours, simulate_population
 from .table import PopulationSample, read_population_table, write_population_table
@@ -22,5 +22,5 @@ __all__ = [
     "simulate_population",
     "draw_relation", "fit_population", "gaussian_emulator", "likelihood_tables", "mock_sample", "noise_for_hours",
     "parse_hyperpriors", "population_json", "population_model", "read_population_table", "relation_plot",
-    "summarize", "tables_for", "write_population_table",
+    "summarize", "tables_for", "write_population_table", "hyperpriors_from_relation", "replicate_fluxes",
 ]

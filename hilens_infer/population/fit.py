@@ -13,7 +13,8 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from .likelihood import LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables
+from .likelihood import (LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables,
+                         marginal_log_l, replicate_fluxes)
 from .model import LOG_MSTAR_PIVOT, Hyperpriors, PopulationData, population_model, population_model_marginal
 from .table import PopulationSample
 
@@ -136,7 +137,10 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     Returns an ArviZ InferenceData: posterior ``alpha`` [log10 Msun at log M* = 10], ``beta``, ``sigma`` [dex]
     (``gamma`` with ``fit_gamma``), per source ``log_mhi`` and ``log_mstar`` [log10 Msun] and, with ``log_mu``,
     ``log_mu`` (drawn from p(log mu | log M_HI, S0) per posterior draw, :func:`~.likelihood.draw_log_mu`);
-    sample_stats ``diverging``; constant_data with the inputs; attrs with the hyperpriors and timings [s].
+    sample_stats ``diverging``; constant_data with the inputs; observed_data ``flux_obs`` [Jy Hz] with, per
+    posterior draw and source, ``log_likelihood`` (log p(S0_j | population parameters)) and ``posterior_predictive``
+    (a new source's flux) of the same name (:func:`_pointwise`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
+    docs/inference-files.md); attrs with the hyperpriors and timings [s].
     ``parametrisation``: ``"marginal"`` (default; per-source latents integrated out, then drawn exactly per
     posterior draw) or ``"noncentred"`` (per-source latents sampled by NUTS); :mod:`.model` docstring.
     """
@@ -173,17 +177,59 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     const = {"flux_jyhz": sample.flux_jyhz, "sigma_jyhz": sample.sigma_jyhz,
              "upper_limit": sample.upper_limit.astype(np.int8), "z": sample.z, "mstar_prior_mean": m,
              "mstar_prior_sd": sd}
+    log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
+                                   sample.sigma_jyhz)
+    t4 = time.perf_counter()
     idata = az.from_dict(posterior=post, sample_stats={"diverging": div}, constant_data=const,
+                         observed_data={"flux_obs": np.asarray(sample.flux_jyhz, float)},
+                         log_likelihood={"flux_obs": log_lik}, posterior_predictive={"flux_obs": flux_rep},
                          coords={"source": list(sample.names)},
                          dims={"log_mhi": ["source"], "log_mstar": ["source"], "log_mu": ["source"],
-                               **{k: ["source"] for k in const}})
+                               "flux_obs": ["source"], **{k: ["source"] for k in const}})
     attrs = {"model": "hilens population (hierarchical HI-stellar mass relation)", "pivot_log_mstar": LOG_MSTAR_PIVOT,
              "fit_gamma": int(bool(fit_gamma)), "num_warmup": int(num_warmup), "num_samples": int(num_samples),
              "num_chains": int(num_chains), "seed": int(seed), "target_accept_prob": float(target_accept_prob),
              "parametrisation": parametrisation, "tables_s": t1 - t0, "nuts_s": t2 - t1, "log_mu_s": t3 - t2,
+             "pointwise_s": t4 - t3,
+             "log_likelihood": "per source log p(S0_j | alpha, beta, sigma[, gamma]) = log int L_j(x) "
+                               "Normal(x | mean_j, tau_j) dx (log M_HI, log M*, log mu integrated out)",
              **{f"hyperprior_{k}": v for k, v in hyper.describe().items()}}
     idata.posterior.attrs.update(attrs)
     return idata
+
+
+def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sigma_jyhz, max_cells: int = 2 ** 24):
+    """ArviZ's ``log_likelihood`` and ``posterior_predictive`` of a population fit, each (C, D, N).
+
+    log_likelihood: per source and posterior draw, log p(S0_j | alpha, beta, sigma[, gamma]) =
+    log ∫ L_j(x) Normal(x | mean_j, tau_j) dx + the tables' ``log_l_offset`` (the source's own log M_HI, log M*
+    and log mu integrated out, :func:`~.likelihood.marginal_log_l`; an absolute log density in 1/(Jy Hz), or a
+    log probability for an upper limit), so that ``az.loo`` leaves out one source at a time. posterior_predictive:
+    the flux a new source like j would give (:func:`~.likelihood.replicate_fluxes`). Draws are taken in blocks of
+    at most ``max_cells`` (draws x sources x grid nodes) so that N = 500 stays within memory.
+    """
+    import jax.numpy as jnp
+
+    from .model import relation_mean_sd
+
+    a = np.asarray(post["alpha"], float)
+    shape = a.shape  # (C, D)
+    flat = {k: np.asarray(post[k], float).reshape(-1) for k in ("alpha", "beta", "sigma")}
+    g = np.asarray(post["gamma"], float).reshape(-1) if "gamma" in post else np.zeros_like(flat["alpha"])
+    n, n_x = data.log_l.shape
+    offset = np.zeros(n) if tab.log_l_offset is None else np.asarray(tab.log_l_offset, float)
+    n_draw = flat["alpha"].size
+    step = max(1, int(max_cells // max(1, n * n_x)))
+    ll = np.empty((n_draw, n))
+    means, sds = np.empty((n_draw, n)), np.empty((n_draw, n))
+    for i0 in range(0, n_draw, step):
+        sl = slice(i0, min(n_draw, i0 + step))
+        m, sd = relation_mean_sd(data, jnp.asarray(flat["alpha"][sl])[:, None], jnp.asarray(flat["beta"][sl])[:, None],
+                                 jnp.asarray(flat["sigma"][sl])[:, None], jnp.asarray(g[sl])[:, None])
+        ll[sl] = np.asarray(marginal_log_l(data.x_lo, data.dx, data.log_l, m, sd)) + offset[None]
+        means[sl], sds[sl] = np.asarray(m), np.asarray(sd)
+    rep = replicate_fluxes(key, tab, means.T, sds.T, sigma_jyhz)  # (N, CD)
+    return ll.reshape(shape + (n,)), rep.T.reshape(shape + (n,))
 
 
 def _draw_sources(key, data: PopulationData, post: dict):

@@ -42,7 +42,10 @@ class LikelihoodTables:
 
     ``x_grid`` (n_x,) [log10 Msun]; ``log_l`` (N, n_x) [log, up to a per-source constant]; ``log_c`` (N,)
     [log10 Mpc^2]; per source the e grid ``e_grid`` (N, n_e) [dex] with ``log_lw`` (N, n_e) (log likelihood x
-    trapezoid weight) and the lens-model mixture on the x grid, ``mix`` = (log w, mean, sd), each (N, n_x, K).
+    trapezoid weight) and the lens-model mixture on the x grid, ``mix`` = (log w, mean, sd), each (N, n_x, K);
+    ``log_l_offset`` (N,): the constant dropped from ``log_l``, so that ``log_l + log_l_offset[:, None]`` is
+    log p(S0_j | x) itself (a density in 1/(Jy Hz) for a detection, the Gaussian's 1/(sigma sqrt(2 pi))
+    included; a probability for an upper limit); None for tables built without it (then 0 is assumed).
     """
 
     x_grid: np.ndarray
@@ -51,6 +54,7 @@ class LikelihoodTables:
     e_grid: np.ndarray
     log_lw: np.ndarray
     mix: tuple
+    log_l_offset: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -104,6 +108,7 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
     log_lw = np.empty((n, n_e))
     mix = [np.full((n, n_x, k_max), -1e3), np.zeros((n, n_x, k_max)), np.ones((n, n_x, k_max))]
     log_c = np.empty(n)
+    offset = np.empty(n)
     zero = jnp.zeros(n_x)
     for key, (idx, lw, m, s) in per.items():
         idx = np.asarray(idx)
@@ -119,10 +124,12 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
             raise InputError(f"source {j}: flux {f[j]:g} +- {sg[j]:g} Jy Hz gives a non-finite likelihood on the "
                              f"log M_HI grid [{lo}, {hi}]")
         log_l[idx] = lp - lp.max(axis=1, keepdims=True)
+        # _flux_grid's Gaussian omits its normalisation: put it back so that log_l + offset = log p(S0 | x)
+        offset[idx] = lp.max(axis=1) - np.where(up[idx], 0.0, np.log(sg[idx] * np.sqrt(2.0 * np.pi)))
         e_grid[idx], log_lw[idx], log_c[idx] = eg, llw, c
         kk = lw.shape[-1]
         mix[0][idx, :, :kk], mix[1][idx, :, :kk], mix[2][idx, :, :kk] = lw[None], m[None], s[None]
-    return LikelihoodTables(xg, log_l, log_c, e_grid, log_lw, tuple(mix))
+    return LikelihoodTables(xg, log_l, log_c, e_grid, log_lw, tuple(mix), offset)
 
 
 def interp_log_l(x_grid_lo: float, dx: float, log_l, x):
@@ -182,6 +189,38 @@ def marginal_log_l(x_lo: float, dx: float, log_l, mean, sd):
     """log ∫ L_j(x) Normal(x | mean_j, sd_j) dx per source (``log_l`` (N, n_x), ``mean``, ``sd`` (N,) [dex]) by the
     self-normalised node sum of :func:`_node_log_weights` (its error bounds)."""
     return logsumexp(log_l + _node_log_weights(x_lo, dx, log_l.shape[-1], mean, sd), axis=-1)
+
+
+@jax.jit
+def _replicate_fluxes(key, mean, sd, x_lo, dx, lw, m, s, log_c, sigma):
+    """Replicated measured fluxes of new sources like each observed one: per (source, draw) x ~ Normal(mean, sd)
+    [log10 M_HI], log10 mu ~ p_j(y | x) (the lens-model mixture at the nearest grid mass), S_HI = 10^(x + y - c_j)
+    (METHOD.md "Forward model") and S0 ~ Normal(S_HI, sigma_j) [Jy Hz]. ``mean``, ``sd`` (N, D); mixture
+    (N, n_x, K); ``log_c``, ``sigma`` (N,). Returns (N, D)."""
+    n_x = lw.shape[1]
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    x = mean + sd * jax.random.normal(k1, mean.shape)
+    i = jnp.clip(jnp.round((x - x_lo) / dx), 0, n_x - 1).astype(jnp.int32)  # (N, D)
+    pick = lambda a: jnp.take_along_axis(a, i[:, :, None], axis=1)  # noqa: E731  (N, D, K)
+    lw_i, m_i, s_i = pick(lw), pick(m), pick(s)
+    comp = jax.random.categorical(k2, lw_i, axis=-1)[..., None]  # (N, D, 1)
+    y = (jnp.take_along_axis(m_i, comp, axis=-1)[..., 0]
+         + jnp.take_along_axis(s_i, comp, axis=-1)[..., 0] * jax.random.normal(k3, mean.shape))
+    s_hi = 10.0 ** (x + y - log_c[:, None])
+    return s_hi + sigma[:, None] * jax.random.normal(k4, mean.shape)
+
+
+def replicate_fluxes(key, tables: LikelihoodTables, mean, sd, sigma_jyhz) -> np.ndarray:
+    """Posterior-predictive fluxes [Jy Hz] of a population fit: for each source j and posterior draw, a new
+    source of the same catalogue mass, redshift, lens models and noise, drawn from the population relation
+    (log M_HI ~ Normal(``mean``, ``sd``), both (N, D) [dex]), its lens-model mixture p_j(log mu | log M_HI) and
+    Normal(S_HI, sigma_j). The replication matches :func:`marginal_log_l` (the likelihood given the population
+    parameters). Returns (N, D)."""
+    xg = tables.x_grid
+    out = _replicate_fluxes(key, jnp.asarray(mean, float), jnp.asarray(sd, float), float(xg[0]),
+                            float(xg[1] - xg[0]), *(jnp.asarray(a) for a in tables.mix), jnp.asarray(tables.log_c),
+                            jnp.asarray(np.asarray(sigma_jyhz, float)))
+    return np.asarray(out)
 
 
 @jax.jit

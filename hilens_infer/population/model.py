@@ -26,7 +26,7 @@ Status of those numbers: as quoted in other public code (a Julia scaling-relatio
 M_HI(1e8 Msun) = 2.04e8, consistent with them); not checked against the paper's table here. The default widths
 (alpha 1 dex, beta 0.5, sigma half-normal scale 0.5 dex) let the data, not the z = 0 relation, set the answer
 at z ~ 1 (the default scatter scale covers the ~0.3 dex of local relations, e.g. Maddox et al. 2015).
-Imports numpyro, jax and :mod:`.likelihood` only.
+Imports numpyro, jax and :mod:`.likelihood` (hi.scaling lazily, for :func:`hyperpriors_from_relation`).
 """
 from __future__ import annotations
 
@@ -109,16 +109,56 @@ def check_relation(relation, what: str = "relation") -> tuple:
     return rel
 
 
+def hyperpriors_from_relation(relation, *, log_mstar_range=(9.0, 11.0), alpha_sd: float = 0.1,
+                              beta_sd: float = 0.1, sigma_scale: float | None = None, data_dir=None) -> Hyperpriors:
+    """:class:`Hyperpriors` centred on a published M* -> M_HI relation, so that a population fit "under" that
+    relation can be set against fits under others (``az.compare``, docs/inference-files.md).
+
+    ``relation``: a name for :func:`hilens_infer.hi.scaling.relation_by_name` (``"maddox2015"``,
+    ``"calette2018"``, ``"brown2017"``) or a relation object. Its mean log M_HI over ``log_mstar_range``
+    [log10 Msun] (41 even nodes) is fitted by a least-squares line alpha + beta (log M* - 10), which sets
+    ``alpha_mean`` and ``beta_mean`` (the population model is linear; the curvature of a tabulated relation is
+    dropped); ``alpha_sd`` [dex] and ``beta_sd`` keep the fit close to that line (default 0.1 each);
+    ``sigma_scale`` [dex] of the HalfNormal on the scatter defaults to the relation's mean scatter over the range.
+    """
+    from ..hi.scaling import relation_by_name
+
+    rel = relation_by_name(relation, data_dir=data_dir)
+    lo, hi = (float(v) for v in log_mstar_range)
+    if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):
+        raise InputError(f"log_mstar_range must be (lo, hi) [log10 Msun] with hi > lo, got {log_mstar_range!r}")
+    xs = jnp.linspace(lo, hi, 41)
+    mean, scatter = rel(xs)
+    import numpy as np
+
+    b, a = np.polyfit(np.asarray(xs) - LOG_MSTAR_PIVOT, np.asarray(mean), 1)
+    desc = rel.describe()
+    name = desc.get("relation", "relation")
+    return Hyperpriors(alpha_mean=float(a), alpha_sd=float(alpha_sd), beta_mean=float(b), beta_sd=float(beta_sd),
+                       sigma_scale=float(np.mean(np.asarray(scatter))) if sigma_scale is None else float(sigma_scale),
+                       reference=f"{name}: {desc.get('source', '')} (least-squares line over log M* {lo:g}-{hi:g})")
+
+
 def parse_hyperpriors(spec: str | None) -> Hyperpriors:
-    """``"alpha=9.45,1;beta=0.57,0.5;sigma=0.5;gamma=0,2"`` (any subset) -> :class:`Hyperpriors`."""
+    """``"alpha=9.45,1;beta=0.57,0.5;sigma=0.5;gamma=0,2"`` (any subset) -> :class:`Hyperpriors`.
+
+    ``"relation=NAME"`` (``maddox2015``, ``calette2018``, ``brown2017`` or a table path) starts from
+    :func:`hyperpriors_from_relation` instead of the defaults; the other parts then override it
+    (e.g. ``"relation=calette2018;sigma=0.3"``)."""
     if spec is None or not str(spec).strip():
         return Hyperpriors()
     kw = {}
+    base = Hyperpriors()
     for part in str(spec).split(";"):
         if not part.strip():
             continue
         name, _, vals = part.partition("=")
         name = name.strip()
+        if name == "relation":
+            if not vals.strip():
+                raise InputError(f"hyperprior {part!r}: expected relation=NAME (maddox2015, calette2018, brown2017)")
+            base = hyperpriors_from_relation(vals.strip())
+            continue
         try:
             nums = [float(v) for v in vals.split(",")]
         except ValueError:
@@ -128,8 +168,11 @@ def parse_hyperpriors(spec: str | None) -> Hyperpriors:
         elif name == "sigma" and len(nums) == 1:
             kw["sigma_scale"] = nums[0]
         else:
-            raise InputError(f"hyperprior {part!r}: expected alpha=MEAN,SD, beta=MEAN,SD, gamma=MEAN,SD or sigma=SCALE")
-    return Hyperpriors(**kw)
+            raise InputError(f"hyperprior {part!r}: expected alpha=MEAN,SD, beta=MEAN,SD, gamma=MEAN,SD, sigma=SCALE "
+                             f"or relation=NAME")
+    from dataclasses import replace
+
+    return replace(base, **kw)
 
 
 class PopulationData(NamedTuple):
