@@ -196,6 +196,53 @@ def test_summary_and_convergence(detection, sims):
         assert abs(s["model_probabilities"][m] - g["model_probabilities"][m]) < 0.08
 
 
+def test_arviz_loo_compare_and_ppc(detection, emus, tmp_path):
+    """Issue 24 item 5: the posterior file has ``log_likelihood`` and ``posterior_predictive`` groups (flux_obs per
+    chain, draw, source) beside ``observed_data``, so that az.loo, az.compare and az.plot_ppc work, also after a
+    round trip through netCDF. The log-likelihood is Normal(S0 | flux_model, sigma) on every draw; the replicates
+    scatter about flux_model by sigma. A second fit of the same flux under a narrower prior (same sampler
+    configuration, so no new compile) makes the comparison."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    s0, idata = detection
+    sig = s0 / 8.0
+    for g in ("log_likelihood", "posterior_predictive", "observed_data"):
+        assert "flux_obs" in idata[g]
+    ll = idata.log_likelihood["flux_obs"]
+    assert ll.dims == ("chain", "draw", "source") and idata.posterior_predictive["flux_obs"].dims == ll.dims
+    fm = idata.posterior["flux_model"].values
+    np.testing.assert_allclose(ll.values, stats.norm.logpdf(s0, fm, sig), rtol=1e-12)
+    resid = (idata.posterior_predictive["flux_obs"].values - fm).ravel() / sig
+    assert abs(resid.mean()) < 5 / math.sqrt(resid.size) and abs(resid.std() - 1) < 0.05
+    loo = az.loo(idata)
+    assert np.isfinite(loo.elpd_loo) and loo.n_data_points == 1
+    back = I.load_posterior(I.save_posterior(idata, tmp_path / "post.nc"))
+    assert az.loo(back).elpd_loo == pytest.approx(loo.elpd_loo, rel=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", I.ConvergenceWarning)
+        narrow = I.reconstruct(emus, s0, sig, I.LogUniformPrior(8.9, 10.8), seed=4, **FAST)
+    cmp = az.compare({"wide": idata, "narrow": narrow})
+    assert set(cmp.index) == {"wide", "narrow"} and np.all(np.isfinite(cmp["elpd_loo"]))
+    ax = az.plot_ppc(back, num_pp_samples=50)
+    fig = np.ravel(ax)[0].figure
+    fig.savefig(tmp_path / "ppc.png")
+    plt.close(fig)
+    assert (tmp_path / "ppc.png").stat().st_size > 1000
+
+
+def test_pointwise_log_likelihood_of_limits_and_detections():
+    """Detections: log Normal(S0 | S, sigma); upper limits: log Phi((S_lim - S) / sigma) (a probability), as in
+    the model (no sampler)."""
+    fm = np.array([[[1.0, 5.0], [2.0, 9.0]]])  # (chain, draw, source)
+    ll, rep = I.pointwise_log_likelihood(fm, np.array([1.5, 6.0]), np.array([0.5, 2.0]), np.array([False, True]),
+                                         jax.random.PRNGKey(0))
+    np.testing.assert_allclose(ll[..., 0], stats.norm.logpdf(1.5, fm[..., 0], 0.5), rtol=1e-12)
+    np.testing.assert_allclose(ll[..., 1], stats.norm.logcdf((6.0 - fm[..., 1]) / 2.0), rtol=1e-12)
+    assert rep.shape == fm.shape and np.all(np.isfinite(rep))
+
+
 def test_uninformative_flux_returns_the_prior(emus):
     """With sigma_S >> any flux the posterior is the prior: checks the flux parametrisation's Jacobian.
 
@@ -286,8 +333,11 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
     s0 = flux_of(9.4, 0.45)
     post = tmp_path / "post.nc"
     corner_png = tmp_path / "corner.png"
+    # the flux in mJy km/s (rest-frame velocity, the default) and its noise in W m^-2 (issue 24 item 6)
+    s0_mjykms = s0 / (1420.405751e6 / (1 + Z) / 299792.458) * 1e3
     args = ap.parse_args(["reconstruct", "--emulators", *map(str, emu_paths), "--weights", "0.5,0.5",
-                          "--flux", str(s0), "--sigma", str(s0 / 8), "--prior", "loguniform:8.2,10.8",
+                          "--flux", f"{s0_mjykms!r} mJy km/s", "--sigma", f"{s0 / 8 * 1e-26!r} W m^-2",
+                          "--prior", "loguniform:8.2,10.8",
                           "--out", str(post), "--json", "--corner", str(corner_png),
                           "--warmup", "300", "--samples", "500", "--seed", "3"])
     assert args.func(args) == 0
@@ -297,7 +347,11 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
         assert k in res
     assert set(res["model_probabilities"]) == {"A", "B"}
     assert post.is_file() and corner_png.is_file()
-    assert I.load_posterior(post).posterior.sizes["draw"] == 500
+    back = I.load_posterior(post)
+    assert back.posterior.sizes["draw"] == 500
+    np.testing.assert_allclose(back.constant_data["flux_jyhz"].values, [s0], rtol=1e-12)
+    np.testing.assert_allclose(back.constant_data["sigma_jyhz"].values, [s0 / 8], rtol=1e-12)
+    assert "mJy" in back.attrs["flux_input"] and "W / m2" in back.attrs["flux_input"] and "log_likelihood" in back.groups()
     # bad input: exit code 2 and a named message
     args = ap.parse_args(["reconstruct", "--emulators", *map(str, emu_paths), "--weights", "0.7,0.7",
                           "--flux", str(s0), "--sigma", "1", "--prior", "loguniform:8.2,10.8", "--out", str(post)])
