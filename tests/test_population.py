@@ -103,6 +103,45 @@ def test_table_roundtrip_and_strict_reader(tmp_path):
         P.read_population_table(bad)
 
 
+def test_table_flux_units(tmp_path):
+    """Issue 24 item 6: a table may give its rows' fluxes in another unit (``flux_unit``, ``velocity_convention``
+    columns): read back in Jy Hz, equal to the Jy Hz table's numbers (to 1e-12); a bad unit or convention names
+    the file, line and column."""
+    import csv
+
+    from hilens_infer.units import jyhz_per_jy_kms
+
+    s = _sample(4)
+    paths = [str(e[0].save(tmp_path / f"e{i}.json")) for i, e in enumerate(EMUS)]
+    t = P.write_population_table(s, tmp_path / "t.csv", [[paths[j % 3]] for j in range(4)])
+    rows = list(csv.DictReader(t.open()))
+    units = [("mJy km/s", "rest"), ("W m^-2", ""), ("", ""), ("Jy km/s", "optical")]
+    for r, z, (unit, conv) in zip(rows, s.z, units):
+        f = 1.0
+        if "km/s" in unit:
+            f = 1.0 / jyhz_per_jy_kms(float(z), conv or "rest") * (1e3 if unit.startswith("mJy") else 1.0)
+        elif unit:
+            f = 1e-26
+        r["flux_jyhz"], r["sigma_jyhz"] = repr(float(r["flux_jyhz"]) * f), repr(float(r["sigma_jyhz"]) * f)
+        r["flux_unit"], r["velocity_convention"] = unit, conv
+    u_path = tmp_path / "units.csv"
+    with u_path.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    r = P.read_population_table(u_path)
+    np.testing.assert_allclose(r.flux_jyhz, s.flux_jyhz, rtol=1e-12)
+    np.testing.assert_allclose(r.sigma_jyhz, s.sigma_jyhz, rtol=1e-12)
+    text = u_path.read_text().splitlines()
+    bad = tmp_path / "bad.csv"
+    bad.write_text("\n".join(text[:2] + [text[2].replace("W m^-2", "furlong")]))
+    with pytest.raises(FileFormatError, match=r"bad.csv:3: column 'flux_unit': .*accepted:.*mJy km/s"):
+        P.read_population_table(bad)
+    bad.write_text("\n".join(text[:4] + [text[4].replace("optical", "lsr")]))
+    with pytest.raises(FileFormatError, match=r"bad.csv:5: column 'velocity_convention': 'lsr'"):
+        P.read_population_table(bad)
+
+
 def test_hyperprior_parsing_and_errors():
     h = P.parse_hyperpriors("alpha=9.0,0.5;sigma=0.3")
     assert (h.alpha_mean, h.alpha_sd, h.sigma_scale, h.beta_mean) == (9.0, 0.5, 0.3, 0.57)
@@ -110,6 +149,104 @@ def test_hyperprior_parsing_and_errors():
         P.parse_hyperpriors("sigma=0.3,1")
     with pytest.raises(InputError, match="beta_sd"):
         P.Hyperpriors(beta_sd=0.0)
+
+
+def test_hyperpriors_from_relations(shared_data):
+    """hyperpriors_from_relation / relation=NAME centre the hyperpriors on a published relation's least-squares
+    line over log M* 9-11 (41 nodes of its own mean, recomputed here), sigma's scale on its mean scatter; later
+    parts of a --hyperpriors string override it."""
+    from hilens_infer.hi.scaling import relation_by_name
+
+    for name in ("maddox2015", "calette2018", "brown2017"):
+        h = P.hyperpriors_from_relation(name, data_dir=shared_data)
+        rel = relation_by_name(name, data_dir=shared_data)
+        xs = np.linspace(9.0, 11.0, 41)
+        mean, scatter = (np.asarray(v) for v in rel(xs))
+        b, a = np.polyfit(xs - 10.0, mean, 1)
+        assert (h.alpha_mean, h.beta_mean) == pytest.approx((a, b), abs=1e-12)
+        assert h.sigma_scale == pytest.approx(float(np.mean(scatter))) and h.alpha_sd == 0.1
+        assert rel.describe()["relation"] in h.reference
+    h = P.parse_hyperpriors("relation=maddox2015;sigma=0.3;alpha=9.5,0.2")
+    m = P.hyperpriors_from_relation("maddox2015")
+    assert (h.beta_mean, h.beta_sd, h.sigma_scale, h.alpha_mean, h.alpha_sd) == (m.beta_mean, 0.1, 0.3, 9.5, 0.2)
+    with pytest.raises(InputError, match="relation"):
+        P.parse_hyperpriors("relation=")
+    with pytest.raises(InputError, match="M\\*-M_HI relation"):
+        P.parse_hyperpriors("relation=nosuchrelation")
+
+
+def test_population_log_likelihood_is_the_absolute_marginal():
+    """The log_likelihood group of a population fit is log p(S0_j | alpha, beta, sigma), absolutely normalised
+    (the constant the tables drop is restored): checked against a brute-force double integral over log M_HI and
+    log mu (Gaussian emulator, 2-D trapezoid) for a detection and an upper limit, to 2e-3 in log."""
+    from hilens_infer.population.fit import _pointwise, population_data
+    from scipy import stats
+
+    s = _sample(2, seed=4)
+    s.upper_limit = np.array([False, True])
+    s.flux_jyhz = np.array([20.0, 12.0])
+    s.sigma_jyhz = np.array([4.0, 4.0])
+    tab = P.tables_for(s)
+    data = population_data(s, tab)
+    post = {"alpha": np.array([[9.3, 9.6]]), "beta": np.array([[0.8, 0.5]]), "sigma": np.array([[0.25, 0.4]])}
+    ll, rep = _pointwise(jax.random.PRNGKey(0), data, tab, post, s.sigma_jyhz)
+    assert ll.shape == rep.shape == (1, 2, 2)
+    m, sdm = s.mstar_prior()
+    for d in range(2):
+        a, b, sg = (post[k][0, d] for k in ("alpha", "beta", "sigma"))
+        for j in range(2):
+            mean, sd = a + b * (m[j] - 10.0), math.hypot(b * sdm[j], sg)
+            e = s.emulators[j][0]
+            x = np.linspace(mean - 7 * sd, mean + 7 * sd, 1401)
+            y = np.linspace(-1.5, 3.0, 2251)
+            X, Y = np.meshgrid(x, y, indexing="ij")
+            py = np.exp(np.asarray(e.log_prob(Y.ravel(), X.ravel()))).reshape(X.shape)
+            flux = 10.0 ** (X + Y - tab.log_c[j])
+            like = (stats.norm.cdf((s.flux_jyhz[j] - flux) / s.sigma_jyhz[j]) if s.upper_limit[j]
+                    else stats.norm.pdf(s.flux_jyhz[j], flux, s.sigma_jyhz[j]))
+            inner = np.trapezoid(py * like, y, axis=1)
+            ref = math.log(np.trapezoid(stats.norm.pdf(x, mean, sd) * inner, x))
+            assert ll[0, d, j] == pytest.approx(ref, abs=2e-3), (d, j)
+
+
+@pytest.mark.slow
+def test_population_loo_compare_and_ppc_under_two_relations(tmp_path):
+    """Issue 24 item 5: population fits carry log_likelihood / posterior_predictive / observed_data flux_obs, so
+    az.loo (one source left out at a time), az.compare (the default hyperpriors against ones centred on the
+    Maddox-shaped relation) and az.plot_ppc work, also after a netCDF round trip. The fits use the sizes of the
+    slow test above (one compiled sampler; hyperpriors are data). Detections lie inside their replicated 95 %
+    intervals about as often as they should (>= 70 % of them)."""
+    import arviz as az
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from hilens_infer.infer import load_posterior, save_posterior
+
+    s = _sample(20, seed=3)
+    tab = P.tables_for(s)
+    a = P.fit_population(s, tables=tab, num_warmup=200, num_samples=300, seed=0)
+    b = P.fit_population(s, P.hyperpriors_from_relation("maddox2015"), tables=tab, num_warmup=200,
+                         num_samples=300, seed=0)
+    for g in ("log_likelihood", "posterior_predictive", "observed_data"):
+        assert a[g]["flux_obs"].dims[-1] == "source"
+    assert a.log_likelihood["flux_obs"].shape == (2, 300, 20)
+    np.testing.assert_array_equal(a.observed_data["flux_obs"].values, s.flux_jyhz)
+    loo = az.loo(a)
+    assert loo.n_data_points == 20 and np.isfinite(loo.elpd_loo)
+    back = load_posterior(save_posterior(a, tmp_path / "pop.nc"))
+    assert az.loo(back).elpd_loo == pytest.approx(loo.elpd_loo, rel=1e-12)
+    cmp = az.compare({"default": back, "maddox2015": b})
+    assert set(cmp.index) == {"default", "maddox2015"} and np.all(np.isfinite(cmp["elpd_loo"]))
+    rep = a.posterior_predictive["flux_obs"].values.reshape(-1, 20)
+    lo, hi = np.percentile(rep, [2.5, 97.5], axis=0)
+    det = ~s.upper_limit
+    inside = (s.flux_jyhz >= lo) & (s.flux_jyhz <= hi)
+    assert inside[det].mean() >= 0.7, (inside, det)
+    ax = az.plot_ppc(back, num_pp_samples=50)
+    fig = np.ravel(ax)[0].figure
+    fig.savefig(tmp_path / "ppc.png")
+    plt.close(fig)
 
 
 def test_noise_for_hours_scales_as_inverse_sqrt_time():
@@ -133,6 +270,9 @@ def test_cli_fit_json(tmp_path, capsys):
     for k in ("alpha", "beta", "sigma"):
         assert j[f"{k}_lo95"] < j[f"{k}_lo68"] < j[f"{k}_median"] < j[f"{k}_hi68"] < j[f"{k}_hi95"]
     assert (tmp_path / "pop.nc").stat().st_size > 0
+    from hilens_infer.infer import load_posterior
+
+    assert {"log_likelihood", "posterior_predictive", "observed_data"} <= set(load_posterior(tmp_path / "pop.nc").groups())
 
 
 @pytest.mark.slow

@@ -7,7 +7,11 @@ lens model), optional ``weights`` (lens-model weights separated by ``;``, summin
 ``flux_jyhz``, ``sigma_jyhz`` [Jy Hz] (a forced measurement, any sign, and its 1-sigma noise; for an upper limit
 the limit S_lim and the noise), ``upper_limit`` (true/false, 1/0), ``log_mstar_im``, ``err_log_mstar_im``
 [log10 Msun] (apparent stellar mass on the image and its error), ``mu_im``, ``err_mu_im`` (the stellar
-magnification and its error), ``z`` (must be the ``z_source`` the row's emulators were fitted at). One row per
+magnification and its error), ``z`` (must be the ``z_source`` the row's emulators were fitted at); optional
+``flux_unit`` (the unit of that row's ``flux_jyhz`` and ``sigma_jyhz`` when they are not Jy Hz: ``W m^-2``,
+``Jy km/s``, ``mJy km/s``, ...; empty = Jy Hz) and ``velocity_convention`` (``rest``, the default, ``optical`` or
+``radio``, for Jy km/s): such rows are converted to Jy Hz on reading by :func:`hilens_infer.units.flux_to_jyhz`
+at the row's ``z`` (the in-memory sample and the written table are always Jy Hz). One row per
 source: a source name given twice is an error (a repeated row would count one source twice). An upper limit's
 ``flux_jyhz`` is the limit itself and must be > 0. The file is UTF-8 (a byte-order mark, as spreadsheets write
 it, is skipped) or UTF-16 with its byte-order mark. Imports emulator, schema and errors only.
@@ -28,6 +32,8 @@ from ..schema import nearest_key_hint
 REQUIRED = ("source", "emulators", "flux_jyhz", "sigma_jyhz", "upper_limit", "log_mstar_im", "err_log_mstar_im",
             "mu_im", "err_mu_im", "z")
 OPTIONAL = ("weights",)
+#: optional columns the reader accepts besides OPTIONAL (the writer writes Jy Hz and leaves them out)
+UNIT_COLUMNS = ("flux_unit", "velocity_convention")
 _TRUE = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}
 
 
@@ -117,6 +123,23 @@ def _num(path, line, col, text) -> float:
     return v
 
 
+def _row_to_jyhz(path, line, r, nums) -> tuple:
+    """A row's flux and sigma in Jy Hz from its ``flux_unit`` / ``velocity_convention`` (module docstring)."""
+    from ..units import VELOCITY_CONVENTIONS, flux_to_jyhz, parse_flux
+
+    conv = r.get("velocity_convention") or "rest"
+    if conv not in VELOCITY_CONVENTIONS:
+        raise FileFormatError(path, f"column 'velocity_convention': {conv!r} is not one of "
+                                    f"{', '.join(VELOCITY_CONVENTIONS)}", line=line)
+    unit = r.get("flux_unit") or ""
+    try:
+        one = parse_flux(f"1 {unit}", what="column 'flux_unit'") if unit else 1.0
+        return tuple(flux_to_jyhz(nums[c] * one, nums["z"], convention=conv, what="column 'flux_unit'")
+                     for c in ("flux_jyhz", "sigma_jyhz"))
+    except InputError as exc:
+        raise FileFormatError(path, str(exc), line=line) from None
+
+
 def read_population_table(path) -> PopulationSample:
     """Read a population CSV (module docstring); errors name the file, line and column.
 
@@ -139,10 +162,10 @@ def read_population_table(path) -> PopulationSample:
     if not header:
         raise FileFormatError(path, "empty file: a header line with the columns " + ", ".join(REQUIRED) +
                               " is needed", line=1)
+    known = REQUIRED + OPTIONAL + UNIT_COLUMNS
     for h in header:
-        if h not in REQUIRED + OPTIONAL:
-            raise FileFormatError(path, f"unknown column {h!r}{nearest_key_hint(h, REQUIRED + OPTIONAL)}",
-                                  line=1)
+        if h not in known:
+            raise FileFormatError(path, f"unknown column {h!r}{nearest_key_hint(h, known)}", line=1)
     if len(set(header)) != len(header):
         dup = sorted({h for h in header if header.count(h) > 1})
         raise FileFormatError(path, f"column(s) {', '.join(dup)} given twice", line=1)
@@ -193,6 +216,8 @@ def read_population_table(path) -> PopulationSample:
                 raise FileFormatError(path, f"column {c!r} must be > {lo:g}, got {nums[c]!r}", line=line)
         if nums["err_mu_im"] < 0:
             raise FileFormatError(path, f"column 'err_mu_im' must be >= 0, got {nums['err_mu_im']!r}", line=line)
+        if r.get("flux_unit") or r.get("velocity_convention"):
+            nums["flux_jyhz"], nums["sigma_jyhz"] = _row_to_jyhz(path, line, r, nums)
         if up and not nums["flux_jyhz"] > 0:
             raise FileFormatError(path, f"column 'flux_jyhz': an upper limit's flux is the limit S_lim and must be "
                                         f"> 0, got {nums['flux_jyhz']!r}", line=line)
