@@ -131,7 +131,7 @@ def run_nuts(datas, hyper: Hyperpriors, *, fit_gamma: bool = False, num_warmup: 
 def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *, fit_gamma: bool = False,
                    num_warmup: int = 1000, num_samples: int = 1000, num_chains: int = 2, seed: int = 0,
                    target_accept_prob: float = 0.9, max_tree_depth: int = 8, tables: LikelihoodTables | None = None,
-                   cosmology=None, log_mu: bool = True, parametrisation: str = "marginal"):
+                   cosmology=None, log_mu: bool = True, parametrisation: str = "marginal", pointwise: bool = True):
     """Posterior of the population relation and of every source (module docstring of :mod:`.model`).
 
     Returns an ArviZ InferenceData: posterior ``alpha`` [log10 Msun at log M* = 10], ``beta``, ``sigma`` [dex]
@@ -140,7 +140,8 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     sample_stats ``diverging``; constant_data with the inputs; observed_data ``flux_obs`` [Jy Hz] with, per
     posterior draw and source, ``log_likelihood`` (log p(S0_j | population parameters)) and ``posterior_predictive``
     (a new source's flux) of the same name (:func:`_pointwise`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
-    docs/inference-files.md); attrs with the hyperpriors and timings [s].
+    docs/inference-files.md; ``pointwise=False`` leaves these two groups out, which saves ~5 s per 1000 draws at
+    N = 500); attrs with the hyperpriors and timings [s].
     ``parametrisation``: ``"marginal"`` (default; per-source latents integrated out, then drawn exactly per
     posterior draw) or ``"noncentred"`` (per-source latents sampled by NUTS); :mod:`.model` docstring.
     """
@@ -177,12 +178,14 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     const = {"flux_jyhz": sample.flux_jyhz, "sigma_jyhz": sample.sigma_jyhz,
              "upper_limit": sample.upper_limit.astype(np.int8), "z": sample.z, "mstar_prior_mean": m,
              "mstar_prior_sd": sd}
-    log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
-                                   sample.sigma_jyhz)
+    groups = {}
+    if pointwise:
+        log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
+                                       sample.sigma_jyhz)
+        groups = {"log_likelihood": {"flux_obs": log_lik}, "posterior_predictive": {"flux_obs": flux_rep}}
     t4 = time.perf_counter()
     idata = az.from_dict(posterior=post, sample_stats={"diverging": div}, constant_data=const,
-                         observed_data={"flux_obs": np.asarray(sample.flux_jyhz, float)},
-                         log_likelihood={"flux_obs": log_lik}, posterior_predictive={"flux_obs": flux_rep},
+                         observed_data={"flux_obs": np.asarray(sample.flux_jyhz, float)}, **groups,
                          coords={"source": list(sample.names)},
                          dims={"log_mhi": ["source"], "log_mstar": ["source"], "log_mu": ["source"],
                                "flux_obs": ["source"], **{k: ["source"] for k in const}})
@@ -196,6 +199,16 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
              **{f"hyperprior_{k}": v for k, v in hyper.describe().items()}}
     idata.posterior.attrs.update(attrs)
     return idata
+
+
+@jax.jit
+def _marginal_block(data: PopulationData, params):
+    """log ∫ L_j(x) Normal(x | mean_j, tau_j) dx (:func:`~.likelihood.marginal_log_l`) for a block of draws,
+    ``params`` (B, 4) = (alpha, beta, sigma, gamma) -> (B, N); jitted (eager, it is ~6x slower)."""
+    from .model import relation_mean_sd
+
+    m, sd = relation_mean_sd(data, *(params[:, i][:, None] for i in range(4)))
+    return marginal_log_l(data.x_lo, data.dx, data.log_l, m, sd)
 
 
 def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sigma_jyhz, max_cells: int = 2 ** 24):
@@ -219,16 +232,17 @@ def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sig
     n, n_x = data.log_l.shape
     offset = np.zeros(n) if tab.log_l_offset is None else np.asarray(tab.log_l_offset, float)
     n_draw = flat["alpha"].size
-    step = max(1, int(max_cells // max(1, n * n_x)))
+    step = min(n_draw, max(1, int(max_cells // max(1, n * n_x))))
     ll = np.empty((n_draw, n))
-    means, sds = np.empty((n_draw, n)), np.empty((n_draw, n))
+    params = np.stack([flat["alpha"], flat["beta"], flat["sigma"], g], axis=1)  # (CD, 4)
     for i0 in range(0, n_draw, step):
-        sl = slice(i0, min(n_draw, i0 + step))
-        m, sd = relation_mean_sd(data, jnp.asarray(flat["alpha"][sl])[:, None], jnp.asarray(flat["beta"][sl])[:, None],
-                                 jnp.asarray(flat["sigma"][sl])[:, None], jnp.asarray(g[sl])[:, None])
-        ll[sl] = np.asarray(marginal_log_l(data.x_lo, data.dx, data.log_l, m, sd)) + offset[None]
-        means[sl], sds[sl] = np.asarray(m), np.asarray(sd)
-    rep = replicate_fluxes(key, tab, means.T, sds.T, sigma_jyhz)  # (N, CD)
+        blk = params[i0:i0 + step]
+        k = blk.shape[0]
+        if k < step:  # one compiled shape: pad the last block with its last row
+            blk = np.concatenate([blk, np.repeat(blk[-1:], step - k, axis=0)])
+        ll[i0:i0 + k] = np.asarray(_marginal_block(data, jnp.asarray(blk)))[:k] + offset[None]
+    m, sd = relation_mean_sd(data, *(jnp.asarray(params[:, i])[:, None] for i in range(4)))
+    rep = replicate_fluxes(key, tab, np.asarray(m).T, np.asarray(sd).T, sigma_jyhz)  # (N, CD)
     return ll.reshape(shape + (n,)), rep.T.reshape(shape + (n,))
 
 
