@@ -9,6 +9,8 @@ Examples::
 ``fit`` reads the table (columns: :mod:`hilens_infer.population.table`), fits the hierarchical model and writes
 the InferenceData (netCDF), ``--plots DIR`` the corner plot and the relation figure; ``--json`` prints
 ``alpha_median``, ``alpha_lo68``, ``alpha_hi68``, ``alpha_lo95``, ``alpha_hi95`` and the same for beta and sigma.
+The netCDF holds ``log_likelihood`` and ``posterior_predictive`` groups (``az.loo``, ``az.compare``,
+``az.plot_ppc``); ``--hyperpriors relation=calette2018`` fits under a published relation.
 ``simulate`` builds a mock sample end to end (simulations + emulators per position, fresh ray-traced truths,
 noisy fluxes) and writes ``table.csv``, ``truth.json`` and ``emulators/``.
 """
@@ -69,7 +71,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                                  "log_mstar_im, err_log_mstar_im, mu_im, err_mu_im, z[, weights])")
     f.add_argument("--out", required=True, type=output_file(".nc"), help="posterior netCDF file (.nc)")
     f.add_argument("--hyperpriors", default=None,
-                   help="e.g. 'alpha=9.45,1;beta=0.57,0.5;sigma=0.5' (default: centred on Papastergis+2012)")
+                   help="e.g. 'alpha=9.45,1;beta=0.57,0.5;sigma=0.5' (default: centred on Papastergis+2012); "
+                        "'relation=NAME[;...]' centres them on maddox2015, calette2018 or brown2017 (for az.compare "
+                        "of fits under each relation: docs/inference-files.md)")
     f.add_argument("--fit-gamma", action="store_true", help="also fit gamma (log M_HI term in log10(1+z))")
     f.add_argument("--parametrisation", choices=("marginal", "noncentred"), default="marginal")
     f.add_argument("--warmup", type=int_at_least(1, "--warmup"), default=1000)
