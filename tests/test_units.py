@@ -146,3 +146,22 @@ def test_source_input_converts_at_the_emulators_redshift():
     s = SourceInput([e], 12.0, 3.0, prior)
     assert s.flux_jyhz == 12.0 and s.sigma_jyhz == 3.0 and s.flux_input is None
     assert math.isclose(SourceInput([e], "1 Jy km/s", 1.0, prior, z_source=1.0).flux_jyhz, jyhz_per_jy_kms(1.0))
+
+
+def test_cli_obstime_flux_units(capsys):
+    """``hilens obstime --flux`` takes the same forms: 40 mJy km/s at --z gives the Jy Hz of the converter; a bad
+    unit exits 2 at parse time naming --flux."""
+    import json
+
+    from hilens_infer.cli import obstime as cli
+
+    ap = argparse.ArgumentParser(prog="hilens")
+    cli.register(ap.add_subparsers(dest="cmd"))
+    a = ap.parse_args(["obstime", "--flux", "40 mJy km/s", "--z", "0.7", "--band", "uhf", "--json",
+                       "--velocity-convention", "optical"])
+    assert a.func(a) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["flux_jyhz"] == pytest.approx(0.04 * jyhz_per_jy_kms(0.7, "optical"), rel=1e-12)
+    with pytest.raises(SystemExit):
+        ap.parse_args(["obstime", "--flux", "4 Jy", "--z", "0.7", "--band", "uhf"])
+    assert "argument --flux: unit 'Jy' is not a flux unit" in capsys.readouterr().err

@@ -71,3 +71,21 @@ def emulator_draws(what: str):
         return int_at_least(n, what, f"the emulator fit needs {n}: {n - round(0.2 * n)} fitted after 20 % are "
                                      f"held out for its validation")(text)
     return parse
+
+
+def flux_value(option: str):
+    """argparse type of a flux option (``--flux``, ``--sigma``): a plain number (Jy Hz) or a quantity with an
+    accepted unit (W m^-2, Jy km/s, mJy km/s, ...; :func:`hilens_infer.units.parse_flux`), returned as a float or
+    an astropy Quantity for :func:`hilens_infer.units.flux_to_jyhz`; anything else is refused while the
+    arguments are parsed, naming ``option`` and the accepted units."""
+
+    def parse(text):
+        from ..units import parse_flux
+
+        try:
+            return parse_flux(text, what=option)
+        except InputError as exc:  # argparse prefixes "argument --flux: " itself
+            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{option}: ")) from None
+
+    parse.__name__ = f"flux ({option})"
+    return parse

@@ -18,7 +18,7 @@ With ``--upper-limit``, ``--flux`` is the flux limit (the observation is S0 < fl
 """
 from __future__ import annotations
 
-from ._paths import output_file
+from ._paths import flux_value, output_file
 
 import json
 import os
@@ -62,10 +62,10 @@ def register(subparsers) -> None:
     w = r.add_mutually_exclusive_group()
     w.add_argument("--weights", help="lens-model weights w1,w2,... summing to 1 (default equal)")
     w.add_argument("--infer-weights", action="store_true", help="infer the weights (Dirichlet(1) prior)")
-    r.add_argument("--flux", type=_flux_type("--flux"), required=True,
+    r.add_argument("--flux", type=flux_value("--flux"), required=True,
                    help="measured lensed flux S0 (the limit with --upper-limit): a plain number is Jy Hz; or with a "
                         "unit, quoted: '3e-20 W m^-2', '0.04 Jy km/s', '40 mJy km/s'")
-    r.add_argument("--sigma", type=_flux_type("--sigma"), required=True,
+    r.add_argument("--sigma", type=flux_value("--sigma"), required=True,
                    help="flux noise sigma_S, same forms as --flux (a plain number is Jy Hz)")
     r.add_argument("--velocity-convention", choices=VELOCITY_CONVENTIONS, default="rest",
                    help="velocity of a Jy km/s flux: rest (source-frame width: S[Jy Hz] = S[Jy km/s] nu_obs / c, "
@@ -83,24 +83,6 @@ def register(subparsers) -> None:
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--target-accept", type=float, default=0.85)
     r.set_defaults(func=_cmd_reconstruct)
-
-
-def _flux_type(option: str):
-    """argparse type of a flux option: a plain number (Jy Hz) or a quantity with an accepted unit
-    (:func:`hilens_infer.units.parse_flux`); anything else is refused while the arguments are parsed, naming
-    ``option`` and the accepted units."""
-    import argparse
-
-    def parse(text):
-        from ..units import parse_flux
-
-        try:
-            return parse_flux(text, what=option)
-        except InputError as exc:  # argparse prefixes "argument --flux: " itself
-            raise argparse.ArgumentTypeError(str(exc).removeprefix(f"{option}: ")) from None
-
-    parse.__name__ = f"flux ({option})"
-    return parse
 
 
 def _err(msg: str) -> int:

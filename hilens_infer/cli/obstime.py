@@ -15,6 +15,8 @@ import sys
 
 from ..errors import InputError
 from ..observe import BANDS, DEFAULT_ANTENNAS, DEFAULT_WEIGHT_RATIO, observing_time_hours
+from ..units import VELOCITY_CONVENTIONS
+from ._paths import flux_value
 
 _UNITS = {
     "hours": "h", "seconds": "s", "point_source_hours": "h", "flux_jyhz": "Jy Hz", "nu_obs_mhz": "MHz",
@@ -30,7 +32,11 @@ def register(subparsers) -> argparse.ArgumentParser:
         help="MeerKAT on-source time for a frequency-integrated HI detection",
         description="tau = (R SEFD / (w S_HI))^2 dnu / (2 N (N-1)) (1 + A_gal/A_beam)  (METHOD.md).",
     )
-    p.add_argument("--flux", type=float, required=True, help="lensed integrated HI flux S_HI [Jy Hz]")
+    p.add_argument("--flux", type=flux_value("--flux"), required=True,
+                   help="lensed integrated HI flux S_HI: a plain number is Jy Hz; or quoted with a unit, "
+                        "'3e-20 W m^-2', '40 mJy km/s' (converted at --z)")
+    p.add_argument("--velocity-convention", choices=VELOCITY_CONVENTIONS, default="rest",
+                   help="velocity of a Jy km/s flux: rest (default), optical or radio (hilens_infer.units)")
     p.add_argument("--z", type=float, required=True, help="HI redshift (nu_obs = 1420.405751 MHz / (1+z))")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--sefd", type=float, help="SEFD per antenna [Jy]")
@@ -71,8 +77,11 @@ def _format_table(d: dict) -> str:
 def run(args) -> int:
     """Compute and print the observing time for parsed ``args``; returns the exit code."""
     try:
+        from ..units import flux_to_jyhz
+
+        flux = flux_to_jyhz(args.flux, args.z, convention=args.velocity_convention, what="--flux")
         res = observing_time_hours(
-            flux_jyhz=args.flux, z=args.z, sefd_jy=args.sefd, band=args.band,
+            flux_jyhz=flux, z=args.z, sefd_jy=args.sefd, band=args.band,
             beam_area_arcsec2=args.beam_area, galaxy_area_arcsec2=args.galaxy_area, snr=args.snr,
             width_kms=args.width_kms, antennas=args.antennas, weight_ratio=args.weight_ratio,
         )
