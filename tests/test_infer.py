@@ -364,6 +364,40 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
     assert args.func(args) == 2  # --out missing
 
 
+def test_cli_reconstruct_builds_emulators_from_source_and_lenses(tmp_path, capsys):
+    """Issue 24 item 6: ``reconstruct --source SRC --lens M1 M2`` simulates and fits one emulator per model in
+    --sim-dir, reconstructs with their mixture, and a second call with the same inputs reuses the files (no new
+    simulation); --emulators together with --source, or neither, is a named error (exit 2). Two analytic SIS
+    lenses (a few seconds of ray tracing); the sampler sizes are the CLI test's above."""
+    from hilens_infer.sources import Source, write_source
+
+    src = write_source(Source(name="north30", z=1.0, ra_deg=39.97134, dec_deg=-1.58226 + 30 / 3600),
+                       tmp_path / "north30.toml")
+    lenses = [f"sis:theta_e={t},ra=39.97134,dec=-1.58226,z=0.375" for t in (20, 15)]
+    base = ["reconstruct", "--source", str(src), "--lens", *lenses, "--sim-draws", "400", "--sim-dir",
+            str(tmp_path / "emus"), "--flux", "5 mJy km/s", "--sigma", "2", "--prior", "loguniform:8.2,10.8",
+            "--json", "--warmup", "300", "--samples", "500", "--seed", "3"]
+    ap = _parser()
+    outs = []
+    for k in range(2):
+        args = ap.parse_args(base + ["--out", str(tmp_path / f"post{k}.nc")])
+        assert args.func(args) == 0
+        cap = capsys.readouterr()
+        outs.append((json.loads(cap.out), cap.err))
+    (first, err0), (second, err1) = outs
+    assert "simulating 400 draws" in err0 and "reused" not in err0
+    assert err1.count("reused") == 2 and "simulating" not in err1
+    assert first["emulators"] == second["emulators"] and len(first["emulators"]) == 2
+    assert set(first["model_probabilities"]) == set(lenses)
+    post = I.load_posterior(tmp_path / "post0.nc")
+    assert post.constant_data["flux_jyhz"].values[0] == pytest.approx(0.005 * 1420.405751e6 / 2.0 / 299792.458)
+    ap2 = ap.parse_args(base + ["--out", str(tmp_path / "p.nc"), "--emulators", first["emulators"][0]])
+    assert ap2.func(ap2) == 2 and "not both" in capsys.readouterr().err
+    ap3 = ap.parse_args(["reconstruct", "--flux", "1", "--sigma", "1", "--prior", "loguniform:8,11", "--out",
+                         str(tmp_path / "p.nc")])
+    assert ap3.func(ap3) == 2 and "--source SRC with --lens" in capsys.readouterr().err
+
+
 # ---- slow statistical cross-checks -----------------------------------------------------------------------
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ from .common import default_sigma_jyhz, median_mu
 from .curves import plot_relative_uncertainty, relative_uncertainty_curves
 from .forward import FAST_GRID_SETTINGS, FRESH_KEY_TAG, ForwardModel, fresh_key
 from .nuts import nuts_posteriors
-from .prepare import prepare_emulator
+from .prepare import emulators_for, prepare_emulator
 from .quadrature import QuadraturePosteriors, quadrature_posteriors
 from .sbc import SBCResult, compare_engines, diagnose_sbc, plot_sbc, run_sbc
 from .stats import interval_coverage, rank_uniformity, sbc_ranks
@@ -36,5 +36,5 @@ __all__ = [
     "quadrature_posteriors", "nuts_posteriors",
     "sbc_ranks", "rank_uniformity", "interval_coverage", "SBCResult", "run_sbc", "plot_sbc", "compare_engines",
     "diagnose_sbc", "BiasResult", "bias_experiment", "bias_table", "relative_uncertainty_curves",
-    "plot_relative_uncertainty", "default_sigma_jyhz", "prepare_emulator", "median_mu",
+    "plot_relative_uncertainty", "default_sigma_jyhz", "prepare_emulator", "emulators_for", "median_mu",
 ]

@@ -57,3 +57,54 @@ def prepare_emulator(source, lens_spec: str, *, n: int = 3000, prior: str = "uni
         f"min KS p = {np.nanmin(val.ks_pvalue):.3f}")
     return {"ensemble": ds, "emulator": emu, "validation": val, "config": cfg, "n_train": n_tr,
             "timings": {"simulate_s": t_sim, "fit_s": t_fit, "validate_s": t_val}}
+
+
+def emulators_for(source, lens_specs, work_dir, *, n: int = 2000, prior: str = "uniform:8,11", seed: int = 0,
+                  z_lens: float | None = None, config: SimulationConfig | None = None, emulator_config=None,
+                  progress: Callable | None = None) -> list:
+    """One emulator per lens model of ``source``, simulated and fitted where missing, reused where present: what
+    ``hilens reconstruct --source SRC --lens @CLUSTER`` needs (issue 24 item 6).
+
+    ``lens_specs``: lens specs or ``@CLUSTER`` (every model of that cluster, :func:`~hilens_infer.lens.registry.
+    expand_lens_specs`); ``work_dir``: folder of the chunks (``sims/<tag>/``, resumable) and emulators
+    (``<source>__<tag>.json``), keyed by :func:`hilens_infer.simulate.chunk.config_hash` (source record, lens,
+    prior, n, seed, settings, cosmology): a later call with the same inputs loads the emulator instead of
+    simulating again, one with other inputs writes a new file. ``n`` draws per model, log M_HI ~ ``prior``
+    (:func:`prepare_emulator`; 20 % held out for its validation, reported by ``progress``). Returns a list of
+    (lens spec, Emulator, path).
+    """
+    from pathlib import Path
+
+    from ..emulator import Emulator
+    from ..errors import HilensError
+    from ..lens.registry import expand_lens_specs
+    from ..simulate.chunk import config_hash
+    from ..simulate.lenses import lens_tag
+    from ..sources import load_source
+
+    say = progress or (lambda m: None)
+    src = load_source(source)
+    specs = expand_lens_specs(lens_specs)
+    if not specs:
+        raise InputError("lens_specs: no lens model given")
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    out = []
+    for spec in specs:
+        cfg = config or SimulationConfig(n=int(n), prior=prior, chunk=min(int(n), 1000), seed=int(seed))
+        key = config_hash(src, spec, z_lens, cfg, None)
+        tag = lens_tag(spec)
+        path = work / f"{src.name}__{tag}__{key}.json"
+        if path.is_file():
+            try:
+                emu = Emulator.load(path)
+                say(f"{spec}: emulator {path.name} reused")
+                out.append((spec, emu, path))
+                continue
+            except HilensError as exc:  # a damaged file: simulate and fit again
+                say(f"{spec}: {path.name} unreadable ({exc}); fitting again")
+        say(f"{spec}: simulating {cfg.n} draws of {src.name} and fitting the emulator")
+        res = prepare_emulator(src, spec, config=cfg, z_lens=z_lens, out_dir=work / "sims" / f"{tag}__{key}",
+                               emulator_config=emulator_config, progress=lambda m, s=spec: say(f"{s}: {m}"))
+        out.append((spec, res["emulator"], res["emulator"].save(path)))
+    return out

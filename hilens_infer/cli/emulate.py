@@ -4,7 +4,8 @@ Command lines::
 
     hilens emulate SIMS... --out EMU.json            # fit (SimulationSet chunks of one source + lens model)
     hilens emulate validate EMU.json SIMS... [--figure PIT.png]
-    hilens reconstruct --emulators EMU... [--weights w1,w2,...|--infer-weights] --flux S0 --sigma SIG
+    hilens reconstruct (--emulators EMU... | --source SRC --lens MODEL...|@CLUSTER [--sim-draws N] [--sim-dir DIR])
+                       [--weights w1,w2,...|--infer-weights] --flux S0 --sigma SIG
                        [--velocity-convention rest|optical|radio] [--upper-limit]
                        --prior mstar:LOGMSTAR_IM,ERR,LOGMU_IM,ERR|loguniform:LO,HI
                        --out post.nc [--json] [--corner fig.png]
@@ -12,13 +13,16 @@ Command lines::
 Fluxes: a plain number is Jy Hz; with a unit (quoted: ``--flux "40 mJy km/s"``) W m^-2, Jy Hz, Jy km/s, mJy km/s
 (any astropy flux or flux-density x velocity unit), converted by :func:`hilens_infer.units.flux_to_jyhz` at the
 emulators' z_source (velocity-integrated fluxes in ``--velocity-convention``, default rest). Masses log10 Msun.
-With ``--upper-limit``, ``--flux`` is the flux limit (the observation is S0 < flux, e.g. 3 sigma). ``register(subparsers)`` adds both commands; each sets
+With ``--upper-limit``, ``--flux`` is the flux limit (the observation is S0 < flux, e.g. 3 sigma).
+``--source`` with ``--lens`` builds the emulators itself (:func:`hilens_infer.calibration.prepare.emulators_for`:
+``--sim-draws`` per model, log M_HI uniform over the prior's support within [6, 12], default ray-tracing
+settings), keeping them in ``--sim-dir`` so that the next call with the same inputs starts at the sampler. ``register(subparsers)`` adds both commands; each sets
 ``func(args) -> int`` (0 ok, 1 emulator validation failed, 2 bad input). Convergence problems of
 ``reconstruct`` are printed as warnings on stderr (the posterior is still written).
 """
 from __future__ import annotations
 
-from ._paths import flux_value, output_file
+from ._paths import emulator_draws, flux_value, output_dir, output_file
 
 import json
 import os
@@ -57,8 +61,17 @@ def register(subparsers) -> None:
         "reconstruct", help="posterior of the intrinsic HI mass from a lensed 21-cm flux (NUTS)",
         description="Infer log10 M_HI from a lensed flux S0 +- sigma (Jy Hz; or W m^-2, Jy km/s, mJy km/s) with lens-model emulators "
                     "(METHOD.md 'Inference'); writes ArviZ InferenceData (netCDF).")
-    r.add_argument("--emulators", nargs="+", required=True, metavar="EMU",
-                   help="emulator JSON files, one per lens model")
+    r.add_argument("--emulators", nargs="+", metavar="EMU",
+                   help="emulator JSON files, one per lens model (or --source and --lens instead)")
+    r.add_argument("--source", help="instead of --emulators: the source (name or TOML) whose ensembles and "
+                                    "emulators are built (or reused from --sim-dir) for every --lens model")
+    r.add_argument("--lens", nargs="+", metavar="MODEL",
+                   help="with --source: lens models, @CLUSTER for every model of a cluster")
+    r.add_argument("--sim-draws", type=emulator_draws("--sim-draws"), default=2000,
+                   help="with --source: simulated draws per lens model (default 2000)")
+    r.add_argument("--sim-dir", type=output_dir("--sim-dir"), default=None,
+                   help="with --source: folder of the simulations and emulators, reused by later calls with the "
+                        "same inputs (default: reconstruct_emulators/ beside --out)")
     w = r.add_mutually_exclusive_group()
     w.add_argument("--weights", help="lens-model weights w1,w2,... summing to 1 (default equal)")
     w.add_argument("--infer-weights", action="store_true", help="infer the weights (Dirichlet(1) prior)")
@@ -176,14 +189,31 @@ def _reconstruct(args) -> int:
     from ..emulator import load_emulator
 
     _enable_compile_cache()
-    emus = [load_emulator(p) for p in args.emulators]
+    prior = infer.parse_prior(args.prior)
+    built = None
+    if args.emulators and (args.source or args.lens):
+        raise InputError("give either --emulators or --source with --lens, not both")
+    if args.emulators:
+        emus = [load_emulator(p) for p in args.emulators]
+    elif args.source and args.lens:
+        from ..calibration.prepare import emulators_for
+        from ..simulate.priors import LOG_MHI_LIMITS
+
+        lo, hi = prior.support()
+        lo, hi = max(lo, LOG_MHI_LIMITS[0]), min(hi, LOG_MHI_LIMITS[1])
+        sim_dir = args.sim_dir or (Path(args.out).parent / "reconstruct_emulators")
+        built = emulators_for(args.source, args.lens, sim_dir, n=args.sim_draws, prior=f"uniform:{lo:.4g},{hi:.4g}",
+                              seed=args.seed, progress=lambda m: print(m, file=sys.stderr))
+        emus = [e for _, e, _ in built]
+    else:
+        raise InputError("--emulators EMU... or --source SRC with --lens MODEL... (@CLUSTER for every model of a "
+                         "cluster) is required")
     weights = None
     if args.weights:
         try:
             weights = [float(v) for v in args.weights.split(",")]
         except ValueError:
             raise InputError(f"--weights must be comma-separated numbers, got {args.weights!r}") from None
-    prior = infer.parse_prior(args.prior)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         idata = infer.reconstruct(emus, args.flux, args.sigma, prior, upper_limit=args.upper_limit, weights=weights,
@@ -199,6 +229,8 @@ def _reconstruct(args) -> int:
     out = {k: s[k] for k in keys}
     out.update({"mu_lo68": s["mu_lo68"], "mu_hi68": s["mu_hi68"], "r_hat": s["r_hat"], "ess_bulk": s["ess_bulk"],
                 "n_divergent": s["n_divergent"], "posterior": str(args.out)})
+    if built is not None:
+        out["emulators"] = [str(p) for _, _, p in built]
     if args.corner:
         infer.corner_plot(idata, args.corner)
         out["corner"] = str(args.corner)
