@@ -140,7 +140,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     sample_stats ``diverging``; constant_data with the inputs; observed_data ``flux_obs`` [Jy Hz] with, per
     posterior draw and source, ``log_likelihood`` (log p(S0_j | population parameters)) and ``posterior_predictive``
     (a new source's flux) of the same name (:func:`_pointwise`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
-    docs/inference-files.md; ``pointwise=False`` leaves these two groups out, which saves ~5 s per 1000 draws at
+    docs/inference-files.md; ``pointwise=False`` leaves these two groups out, which saves ~4 s per 1000 draws at
     N = 500); attrs with the hyperpriors and timings [s].
     ``parametrisation``: ``"marginal"`` (default; per-source latents integrated out, then drawn exactly per
     posterior draw) or ``"noncentred"`` (per-source latents sampled by NUTS); :mod:`.model` docstring.
