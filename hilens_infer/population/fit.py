@@ -13,7 +13,8 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from .likelihood import LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables
+from .likelihood import (LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables,
+                         marginal_log_l, replicate_fluxes)
 from .model import LOG_MSTAR_PIVOT, Hyperpriors, PopulationData, population_model, population_model_marginal
 from .table import PopulationSample
 
@@ -130,13 +131,17 @@ def run_nuts(datas, hyper: Hyperpriors, *, fit_gamma: bool = False, num_warmup: 
 def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *, fit_gamma: bool = False,
                    num_warmup: int = 1000, num_samples: int = 1000, num_chains: int = 2, seed: int = 0,
                    target_accept_prob: float = 0.9, max_tree_depth: int = 8, tables: LikelihoodTables | None = None,
-                   cosmology=None, log_mu: bool = True, parametrisation: str = "marginal"):
+                   cosmology=None, log_mu: bool = True, parametrisation: str = "marginal", pointwise: bool = True):
     """Posterior of the population relation and of every source (module docstring of :mod:`.model`).
 
     Returns an ArviZ InferenceData: posterior ``alpha`` [log10 Msun at log M* = 10], ``beta``, ``sigma`` [dex]
     (``gamma`` with ``fit_gamma``), per source ``log_mhi`` and ``log_mstar`` [log10 Msun] and, with ``log_mu``,
     ``log_mu`` (drawn from p(log mu | log M_HI, S0) per posterior draw, :func:`~.likelihood.draw_log_mu`);
-    sample_stats ``diverging``; constant_data with the inputs; attrs with the hyperpriors and timings [s].
+    sample_stats ``diverging``; constant_data with the inputs; observed_data ``flux_obs`` [Jy Hz] with, per
+    posterior draw and source, ``log_likelihood`` (log p(S0_j | population parameters)) and ``posterior_predictive``
+    (a new source's flux) of the same name (:func:`_pointwise`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
+    docs/inference-files.md; ``pointwise=False`` leaves these two groups out, which saves ~4 s per 1000 draws at
+    N = 500); attrs with the hyperpriors and timings [s].
     ``parametrisation``: ``"marginal"`` (default; per-source latents integrated out, then drawn exactly per
     posterior draw) or ``"noncentred"`` (per-source latents sampled by NUTS); :mod:`.model` docstring.
     """
@@ -173,17 +178,72 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     const = {"flux_jyhz": sample.flux_jyhz, "sigma_jyhz": sample.sigma_jyhz,
              "upper_limit": sample.upper_limit.astype(np.int8), "z": sample.z, "mstar_prior_mean": m,
              "mstar_prior_sd": sd}
+    groups = {}
+    if pointwise:
+        log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
+                                       sample.sigma_jyhz)
+        groups = {"log_likelihood": {"flux_obs": log_lik}, "posterior_predictive": {"flux_obs": flux_rep}}
+    t4 = time.perf_counter()
     idata = az.from_dict(posterior=post, sample_stats={"diverging": div}, constant_data=const,
+                         observed_data={"flux_obs": np.asarray(sample.flux_jyhz, float)}, **groups,
                          coords={"source": list(sample.names)},
                          dims={"log_mhi": ["source"], "log_mstar": ["source"], "log_mu": ["source"],
-                               **{k: ["source"] for k in const}})
+                               "flux_obs": ["source"], **{k: ["source"] for k in const}})
     attrs = {"model": "hilens population (hierarchical HI-stellar mass relation)", "pivot_log_mstar": LOG_MSTAR_PIVOT,
              "fit_gamma": int(bool(fit_gamma)), "num_warmup": int(num_warmup), "num_samples": int(num_samples),
              "num_chains": int(num_chains), "seed": int(seed), "target_accept_prob": float(target_accept_prob),
              "parametrisation": parametrisation, "tables_s": t1 - t0, "nuts_s": t2 - t1, "log_mu_s": t3 - t2,
+             "pointwise_s": t4 - t3,
+             "log_likelihood": "per source log p(S0_j | alpha, beta, sigma[, gamma]) = log int L_j(x) "
+                               "Normal(x | mean_j, tau_j) dx (log M_HI, log M*, log mu integrated out)",
              **{f"hyperprior_{k}": v for k, v in hyper.describe().items()}}
     idata.posterior.attrs.update(attrs)
     return idata
+
+
+@jax.jit
+def _marginal_block(data: PopulationData, params):
+    """log ∫ L_j(x) Normal(x | mean_j, tau_j) dx (:func:`~.likelihood.marginal_log_l`) for a block of draws,
+    ``params`` (B, 4) = (alpha, beta, sigma, gamma) -> (B, N); jitted (eager, it is ~6x slower)."""
+    from .model import relation_mean_sd
+
+    m, sd = relation_mean_sd(data, *(params[:, i][:, None] for i in range(4)))
+    return marginal_log_l(data.x_lo, data.dx, data.log_l, m, sd)
+
+
+def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sigma_jyhz, max_cells: int = 2 ** 24):
+    """ArviZ's ``log_likelihood`` and ``posterior_predictive`` of a population fit, each (C, D, N).
+
+    log_likelihood: per source and posterior draw, log p(S0_j | alpha, beta, sigma[, gamma]) =
+    log ∫ L_j(x) Normal(x | mean_j, tau_j) dx + the tables' ``log_l_offset`` (the source's own log M_HI, log M*
+    and log mu integrated out, :func:`~.likelihood.marginal_log_l`; an absolute log density in 1/(Jy Hz), or a
+    log probability for an upper limit), so that ``az.loo`` leaves out one source at a time. posterior_predictive:
+    the flux a new source like j would give (:func:`~.likelihood.replicate_fluxes`). Draws are taken in blocks of
+    at most ``max_cells`` (draws x sources x grid nodes) so that N = 500 stays within memory.
+    """
+    import jax.numpy as jnp
+
+    from .model import relation_mean_sd
+
+    a = np.asarray(post["alpha"], float)
+    shape = a.shape  # (C, D)
+    flat = {k: np.asarray(post[k], float).reshape(-1) for k in ("alpha", "beta", "sigma")}
+    g = np.asarray(post["gamma"], float).reshape(-1) if "gamma" in post else np.zeros_like(flat["alpha"])
+    n, n_x = data.log_l.shape
+    offset = np.zeros(n) if tab.log_l_offset is None else np.asarray(tab.log_l_offset, float)
+    n_draw = flat["alpha"].size
+    step = min(n_draw, max(1, int(max_cells // max(1, n * n_x))))
+    ll = np.empty((n_draw, n))
+    params = np.stack([flat["alpha"], flat["beta"], flat["sigma"], g], axis=1)  # (CD, 4)
+    for i0 in range(0, n_draw, step):
+        blk = params[i0:i0 + step]
+        k = blk.shape[0]
+        if k < step:  # one compiled shape: pad the last block with its last row
+            blk = np.concatenate([blk, np.repeat(blk[-1:], step - k, axis=0)])
+        ll[i0:i0 + k] = np.asarray(_marginal_block(data, jnp.asarray(blk)))[:k] + offset[None]
+    m, sd = relation_mean_sd(data, *(jnp.asarray(params[:, i])[:, None] for i in range(4)))
+    rep = replicate_fluxes(key, tab, np.asarray(m).T, np.asarray(sd).T, sigma_jyhz)  # (N, CD)
+    return ll.reshape(shape + (n,)), rep.T.reshape(shape + (n,))
 
 
 def _draw_sources(key, data: PopulationData, post: dict):
