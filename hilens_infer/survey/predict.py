@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
+from ..cosmology import NU_HI_MHZ
 from ..errors import InputError
 from ..observe import BANDS, observing_time_hours
 from ..simulate.priors import LOG_MHI_LIMITS
@@ -185,7 +186,7 @@ def best_hours(flux_jyhz: float, z: float, snr: float = 5.0, width_kms: float = 
         kw["antennas"] = antennas
     if sefd_jy is not None:
         return observing_time_hours(flux_jyhz, z, sefd_jy=sefd_jy, **kw).hours, "user SEFD"
-    nu = 1420.405751786 / (1.0 + z)
+    nu = NU_HI_MHZ / (1.0 + z)
     best = (float("nan"), "none")
     for name, band in BANDS.items():
         if band.contains(nu):

@@ -113,7 +113,7 @@ def top_ranking_table(rows, ranking: dict, relations, top: int = 10) -> list:
     head = "| rank | " + " | ".join(f"{r} (flux Jy Hz; rank under {', '.join(o for o in relations if o != r)})"
                                     for r in relations) + " |"
     lines += [head, "|---|" + "---|" * len(relations)]
-    for k in range(top):
+    for k in range(max(len(v) for v in by_rel.values()) if by_rel else 0):
         cells = []
         for r in relations:
             if k >= len(by_rel[r]):

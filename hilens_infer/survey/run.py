@@ -29,7 +29,7 @@ import numpy as np
 from .. import __version__
 from ..campaign import CampaignTask, run_tasks
 from ..catalog import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
-from ..cosmology import default_cosmology
+from ..cosmology import NU_HI_MHZ, default_cosmology
 from ..errors import FileFormatError, FootprintError, HilensError, InputError
 from ..hi.scaling import relation_by_name
 from ..lens.tabulated import LensTabulation
@@ -394,7 +394,7 @@ def _target_row(plan: ClusterPlan, src: Source, pred: FluxPrediction, cfg: Surve
            "log_mhi_hi68": float(pred.log_mhi_q[2]), "mu_hi_median": float(pred.mu_q[1]),
            "mu_hi_lo68": float(pred.mu_q[0]), "mu_hi_hi68": float(pred.mu_q[2]), "flux_jyhz_median": f50,
            "flux_jyhz_lo68": float(pred.flux_q[0]), "flux_jyhz_hi68": float(pred.flux_q[2]),
-           "hours_5sigma": float(hours), "band": band, "nu_obs_mhz": 1420.405751786 / (1 + src.z),
+           "hours_5sigma": float(hours), "band": band, "nu_obs_mhz": NU_HI_MHZ / (1 + src.z),
            "n_models": len(plan.coverage[src.name]),
            "models": ";".join(lens_label(s) for s in plan.coverage[src.name]), "ess_min": float(pred.ess),
            "prior_beyond_support": float(pred.beyond_support),
