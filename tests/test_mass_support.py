@@ -66,3 +66,39 @@ def test_a_small_field_cuts_the_prior_openly(small_maps):
     with pytest.raises(FootprintError, match="use a map with a larger field"):
         mass_support(small_maps[60.0], src.z, src.source_offsets(small_maps[60.0]),
                      MassPrior.parse("uniform:9.5,11"), FAST_GRID_SETTINGS)
+
+
+def test_supported_maximum_equals_the_full_40_step_bisection(small_maps):
+    """The bisection stops once both ends round down to the same 0.01 dex: the supported maximum equals that of
+    the full 40 steps (computed here), for several positions and priors of a map too small for the prior."""
+    import math
+
+    from hilens_infer.cosmology import default_cosmology
+    from hilens_infer.raytrace import GridSettings
+    from hilens_infer.raytrace.reach import REACH_MARGIN, footprint_reach_arcsec
+    from hilens_infer.simulate import MassPrior
+    from hilens_infer.simulate import support as S
+    from hilens_infer.simulate.priors import NuisancePriors
+
+    lens = small_maps[90.0]
+    st, nz, cosmo = GridSettings(), NuisancePriors(), default_cosmology()
+    checked = 0
+    for (x, y), z, spec in [((0.0, 3.0), 1.0, "uniform:8,11"), ((5.0, -4.0), 2.2, "normal:9.5,0.4"),
+                            ((-8.0, 6.0), 0.7, "uniform:7.5,11.5")]:
+        prior = MassPrior.parse(spec)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            got = S.mass_support(lens, z, (x, y), prior, st, nz, cosmo)
+        lo, hi = prior.support()
+        kpa = float(cosmo.kpc_per_arcsec(z))
+        usable = REACH_MARGIN * footprint_reach_arcsec(lens, z, (x, y), st.coarse_pixel_arcsec, cosmo)
+        if S._radius_arcsec(lo, hi, nz, kpa, st.tail_fraction) <= usable:
+            assert got.log_mhi_max is None
+            continue
+        a, b = lo, hi
+        for _ in range(40):
+            m = 0.5 * (a + b)
+            a, b = (m, b) if S._radius_arcsec(lo, m, nz, kpa, st.tail_fraction) <= usable else (a, m)
+        assert got.log_mhi_max == math.floor(a * 100.0 + 1e-9) / 100.0
+        checked += 1
+    assert checked >= 2

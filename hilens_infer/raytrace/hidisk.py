@@ -5,6 +5,8 @@ Imports ``cosmology`` and (lazily) ``hi.disk``; no other raytrace submodule.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
@@ -17,10 +19,17 @@ def hi_disk_radius_arcsec(r_d_arcsec: float, tail_fraction: float = 1e-4) -> flo
     molecular term removes mass from the centre only, so the HI disk's fraction outside is at most
     tail_fraction x 2 pi / N(R_c) (hi.disk.profile_norm): 1.3x for R_c = 3, 1.7x for R_c = 10.
     """
+    return float(_tail_radius_in_rd(float(tail_fraction)) * r_d_arcsec)
+
+
+@functools.lru_cache(maxsize=64)
+def _tail_radius_in_rd(tail_fraction: float) -> float:
+    """x with (1 + x) exp(-x) = ``tail_fraction`` (dimensionless, units of r_d), solved once per fraction: the
+    simulations ask for it thousands of times per source (level radii, the mass support's bisection), and each
+    solve took ~0.1 ms."""
     from scipy.optimize import brentq
 
-    x = brentq(lambda t: np.log1p(t) - t - np.log(tail_fraction), 1.0, 100.0)
-    return float(x * r_d_arcsec)
+    return brentq(lambda t: np.log1p(t) - t - np.log(tail_fraction), 1.0, 100.0)
 
 
 def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):

@@ -84,6 +84,11 @@ class MassSupport:
 _CACHE: "OrderedDict[tuple, tuple]" = OrderedDict()
 
 
+def _floor_cdex(v: float) -> int:
+    """floor(100 v) [units of 0.01 dex] with the 1e-9 slack the supported maximum is rounded down with."""
+    return math.floor(v * 100.0 + 1e-9)
+
+
 def _radius_arcsec(lo: float, hi: float, nuisance: NuisancePriors, kpc_per_arcsec: float, tail: float) -> float:
     return hi_disk_radius_arcsec(_rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nuisance))[1] / kpc_per_arcsec,
                                  tail)
@@ -122,9 +127,13 @@ def mass_support(lens, z_source: float, centre_arcsec, prior: MassPrior, setting
             b = lo
         else:
             for _ in range(40):  # radius grows monotonically with the upper end
+                if _floor_cdex(a) == _floor_cdex(b):
+                    # a only grows and stays below b, and _floor_cdex is monotone: the 40 steps would end in this
+                    # same 0.01-dex bin, so ``top`` is already what they give (each step costs 289 r_d solves)
+                    break
                 m = 0.5 * (a + b)
                 a, b = (m, b) if _radius_arcsec(lo, m, nz, kpa, st.tail_fraction) <= usable else (a, m)
-        top = math.floor(a * 100.0 + 1e-9) / 100.0
+        top = _floor_cdex(a) / 100.0
         name = getattr(lens, "name", "?")
         if top - lo < MIN_SUPPORTED_DEX:
             raise FootprintError(
