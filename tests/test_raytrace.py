@@ -349,3 +349,72 @@ def test_default_settings_resolve_thin_disks(inc, pa):
                           min_pixels_per_thickness=1.5, search_half_size_arcsec=90)
     ref = magnify_hi_disk(lens, x, y, 0.725, 9.0, inc, pa, settings=ref_st)
     assert default.mu == pytest.approx(ref.mu, rel=2e-3)
+
+
+def _sis_map_lens():
+    """An SIE (theta_E = 10", q = 0.7) written as a 0.5" deflection map of 201^2 pixels (a DeflectionMapLens)."""
+    from hilens_infer.lens.deflection_map import DeflectionMapLens
+    from hilens_infer.lens.parametric import parse_lens_spec
+
+    sis = parse_lens_spec("sie:theta_e=10,q=0.7,pa=30", 0.375)
+    wcs = sis.frame.grid_wcs(201, 201, 0.5)
+    g = (np.arange(201) - 100.0) * 0.5
+    GX, GY = np.meshgrid(-g, g)
+    ae, an = (np.asarray(v) for v in sis.deflection_arcsec(jnp.asarray(GX), jnp.asarray(GY)))
+    return DeflectionMapLens.from_arrays(-ae, an, wcs, 0.375)
+
+
+@pytest.mark.parametrize("pixel,centre,radius", [(0.1, (0.5, 0.3), 3.0), (0.025, (2.0, -1.0), 1.2)])
+def test_one_ray_fast_path_is_the_general_builder_bit_for_bit(monkeypatch, pixel, centre, radius):
+    """The one-ray-per-pixel batch (_trace_batch_1) gives the grid of the general path bit for bit -- kept pixels,
+    their order, rays, critical-curve refinement -- and so the same ray table and magnifications (the map's caustic
+    crosses these circles: refined pixels are present)."""
+    from hilens_infer.raytrace import RayTable
+    from hilens_infer.raytrace import grid as G
+
+    lens = _sis_map_lens()
+    st = GridSettings(pixel_arcsec=pixel, search_half_size_arcsec=40.0)
+    fast = build_source_plane_grid(lens, 1.3, centre, radius, st)
+    monkeypatch.setattr(G, "_ONE_RAY_FAST", False)
+    ref = build_source_plane_grid(lens, 1.3, centre, radius, st)
+    assert fast.n_pixels > 1000 and ref.ref_rows.size > 0
+    for a in ("ij", "bx", "by", "rbx", "rby", "ref_rows"):
+        assert np.array_equal(getattr(fast, a), getattr(ref, a)), a
+    assert fast.info == ref.info
+    tf, tr = RayTable.from_grid(fast, keep_float64=False), RayTable.from_grid(ref, keep_float64=False)
+    sf, sr = tf.sorted_float32(), tr.sorted_float32()
+    for k in ("x", "y", "w", "shell_counts"):
+        assert np.array_equal(sf[k], sr[k]), k
+    # the split weights give the table of the per-ray weight array
+    full = RayTable(*ref.ray_arrays(), ref.centre_arcsec, ref.radius_arcsec, st.tail_fraction, keep_float64=False)
+    sa = full.sorted_float32()
+    for k in ("x", "y", "w", "shell_counts"):
+        assert np.array_equal(sf[k], sa[k]), k
+    assert sf["shell"] == sa["shell"]
+
+
+def test_shell_keys_equal_hypot_keys_at_shell_boundaries():
+    """_shell_keys (sqrt(dx^2 + dy^2), hypot where it could matter) gives the shell width and the keys that np.hypot
+    gives, also for rays put exactly on shell boundaries and on the farthest ray."""
+    from hilens_infer.raytrace.raytable import _shell_keys
+
+    rng = np.random.default_rng(5)
+    cx, cy = 0.3, -1.7
+    x = cx + rng.normal(0, 3, 300_000)
+    y = cy + rng.normal(0, 3, 300_000)
+    d = np.hypot(x - cx, y - cy)
+    shell = float(d.max()) / 65535.0
+    # rays on (and one ulp about) shell edges k * shell, at random angles
+    k = rng.integers(1, 65535, 20_000)
+    r = k * shell
+    r = np.concatenate([r, np.nextafter(r, 0), np.nextafter(r, np.inf)])
+    phi = rng.uniform(0, 2 * np.pi, r.size)
+    x = np.concatenate([x, cx + r * np.cos(phi), [cx]])
+    y = np.concatenate([y, cy + r * np.sin(phi), [cy]])
+    key, sh = _shell_keys(x, y, cx, cy)
+    d = np.hypot(x - cx, y - cy)
+    ref_shell = float(d.max()) / 65535.0
+    ref = np.empty(d.size, np.uint16)
+    ref[:] = np.minimum(d / ref_shell, 65535)
+    assert sh == ref_shell
+    assert np.array_equal(key, ref)

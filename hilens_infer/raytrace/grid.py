@@ -103,15 +103,22 @@ class SourcePlaneGrid:
             v = v.at[jnp.asarray(self.ref_rows)].set(vr)
         return v
 
-    def ray_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def ray_arrays(self, weights: str = "array") -> tuple:
         """(x, y, weight) of every ray that enters mu, NumPy (arcsec, arcsec, arcsec^2): plain sub-rays weighted
-        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped)."""
-        keep = self._normal_mask()
+        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped), in that order.
+        ``weights="split"`` gives (n_plain, plain weight, refined weight) instead of the per-ray array."""
         bx, by, rbx, rby = (np.asarray(a) for a in (self.bx, self.by, self.rbx, self.rby))
-        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
-        y = np.concatenate([by[keep].ravel(), rby.ravel()])
-        w = np.full(x.size, self.pixel_arcsec**2 / bx.shape[1])
-        w[int(keep.sum()) * bx.shape[1]:] = self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        if self.ref_rows.size:
+            keep = self._normal_mask()
+            bx, by = bx[keep], by[keep]
+        x = np.concatenate([bx.ravel(), rbx.ravel()])
+        y = np.concatenate([by.ravel(), rby.ravel()])
+        n0 = int(bx.size)
+        w0, w1 = self.pixel_arcsec**2 / bx.shape[1], self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        if weights == "split":
+            return x, y, (n0, w0, w1)
+        w = np.full(x.size, w0)
+        w[n0:] = w1
         return x, y, w
 
     def ray_table(self):
@@ -220,6 +227,9 @@ class _Static:
 #: rays traced per batch while a grid is built: only the rays of kept pixels outlive a batch, so the builder's
 #: temporaries stay ~30 MB whatever the grid (tracing a whole fine level at once held ~160 MB more)
 _TRACE_BATCH_RAYS = 1 << 18
+#: trace one-ray-per-pixel grids through :func:`_trace_batch_1` (the same numbers as the general path, which the
+#: tests compare it with by turning this off)
+_ONE_RAY_FAST = True
 
 
 def _sub_offsets(s: int) -> np.ndarray:
@@ -297,6 +307,17 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         kx, ky, kij = [], [], []
         for b0 in range(0, n, batch):
             b1 = min(n, b0 + batch)
+            if s == 1 and _ONE_RAY_FAST:  # one ray per pixel: the same numbers with fewer passes over the batch (_trace_batch_1)
+                k, cin, bmx, bmy, rk = _trace_batch_1(tracer, I[b0:b1], J[b0:b1], m, p, xs, ys, r2max, want_crit)
+                keep[b0:b1] = k
+                cell_in[b0:b1] = cin
+                if want_crit:
+                    mx[b0:b1] = bmx
+                    my[b0:b1] = bmy
+                kx.append(rk[0])
+                ky.append(rk[1])
+                kij.append(rk[2])
+                continue
             fi, fj = pixel_indices(I[b0:b1], J[b0:b1])
             rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (nb, m, m, s^2)
             rx = rx.reshape(b1 - b0, m * m, s * s)
@@ -365,9 +386,11 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     rbx = np.zeros((0, (s * st.refine_factor) ** 2))
     rby = np.zeros_like(rbx)
     if crit is not None and ij.shape[0]:
-        size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
-        rsize = st.refine_size_arcsec if st.refine_size_arcsec is not None else np.inf
-        ref_rows = np.nonzero(crit | (size > rsize))[0]
+        big = False  # no footprint limit: the size test (size > inf) is False everywhere, so it is skipped
+        if st.refine_size_arcsec is not None:
+            size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
+            big = size > st.refine_size_arcsec
+        ref_rows = np.nonzero(crit | big)[0]
         if ref_rows.size:
             sr = s * st.refine_factor
             roff = _sub_offsets(sr)
@@ -387,6 +410,44 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
                            centre_arcsec=(xs, ys), radius_arcsec=float(radius_arcsec), settings=st,
                            lens_name=getattr(lens, "name", type(lens).__name__), frame=getattr(lens, "frame", None),
                            info=info)
+
+
+def _trace_batch_1(tracer, I: np.ndarray, J: np.ndarray, m: int, p: float, xs: float, ys: float, r2max: float,
+                   want_crit: bool):
+    """One batch of :func:`build_source_plane_grid`'s ``trace_cells`` for one ray per pixel (supersample 1): the
+    coarse cells (I, J) (m x m pixels of ``p`` arcsec each) traced at their pixel centres. Returns (kept mask
+    (nb, m m), rays in the circle (centre ``xs``, ``ys``, squared radius ``r2max``; arcsec) per cell, float32
+    offsets x - xs and y - ys of every pixel (None without ``want_crit``), (kept x, kept y, kept lattice indices
+    (n_kept, 2) int32)).
+
+    The same numbers as the general path: the pixel centre -i p + (-0.0) is -i p, the mean over one sub-ray is
+    that ray, (x - xs)**2 is (x - xs) * (x - xs); the kept pixels come in the same (cell, pixel) order. Fewer passes:
+    the centres are formed per row and column, and the kept rays are gathered by index, not by boolean mask."""
+    nb, mm = I.size, m * m
+    a = np.arange(m)
+    cx = (-(I[:, None] * m + a)) * p  # (nb, m): x of pixel row a of each cell
+    cy = (J[:, None] * m + a) * p     # (nb, m): y of pixel column b
+    X = np.broadcast_to(cx[:, :, None], (nb, m, m)).reshape(-1)
+    Y = np.broadcast_to(cy[:, None, :], (nb, m, m)).reshape(-1)
+    rx, ry = tracer.points(X, Y)
+    del X, Y
+    dx = rx - xs
+    dy = ry - ys
+    d2 = dx * dx
+    d2 += dy * dy
+    inside = (d2 < r2max).reshape(nb, mm)
+    del d2
+    bmx = bmy = None
+    if want_crit:
+        bmx = dx.astype(np.float32).reshape(nb, mm)
+        bmy = dy.astype(np.float32).reshape(nb, mm)
+    del dx, dy
+    idx = np.flatnonzero(inside)
+    cell, pix = np.divmod(idx, mm)
+    ij = np.empty((idx.size, 2), np.int32)
+    ij[:, 0] = I[cell] * m + pix // m
+    ij[:, 1] = J[cell] * m + pix % m
+    return inside, np.count_nonzero(inside, axis=1), bmx, bmy, (rx[idx][:, None], ry[idx][:, None], ij)
 
 
 def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:

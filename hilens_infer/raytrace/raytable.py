@@ -58,21 +58,20 @@ class RayTable:
     """
 
     def __init__(self, bx, by, w, centre_arcsec, radius_arcsec: float, tail_fraction: float,
-                 keep_float64: bool = True):
+                 keep_float64: bool = True, *, w_split: tuple | None = None):
         cx, cy = (float(v) for v in centre_arcsec)
-        bx, by, w = (np.asarray(a, float).ravel() for a in (bx, by, w))
+        bx, by = (np.asarray(a, float).ravel() for a in (bx, by))
         self.n = n = int(bx.size)
+        if w_split is None:
+            w = np.asarray(w, float).ravel()
+        else:  # (n0, w0, w1): rays [0, n0) weigh w0, the rest w1 (a grid's plain and refined rays)
+            n0, w0, w1 = int(w_split[0]), float(w_split[1]), float(w_split[2])
         # sorted by distance quantised to 2^16 shells (a linear-time radix sort, ~5x faster than sorting
         # floats); a prefix cut at distance D keeps every ray of every shell starting within D, so every
-        # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535). Distances, keys and the
-        # sorted float32 offsets are formed in slices of _CHUNK rays: no full-length float64 temporaries.
-        sl = [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]
-        dist = lambda s: np.hypot(bx[s] - cx, by[s] - cy)  # noqa: E731
-        dmax = max((float(dist(s).max()) for s in sl), default=0.0)
-        shell = dmax / 65535.0 if dmax > 0 else 1.0
-        key = np.empty(n, np.uint16)
-        for s in sl:
-            key[s] = np.minimum(dist(s) / shell, 65535)
+        # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535). The distances are those of
+        # np.hypot, formed in slices of _CHUNK rays (_shell_keys: sqrt(dx^2 + dy^2), the few rays where that could
+        # round differently checked with hypot): no full-length float64 temporaries.
+        key, shell = _shell_keys(bx, by, cx, cy)
         order = np.argsort(key, kind="stable")
         self.n_chunks = max(1, -(-n // _CHUNK))
         self.size = self.n_chunks * _CHUNK
@@ -84,10 +83,12 @@ class RayTable:
         self.tail_fraction = float(tail_fraction)
         self._device: dict = {}
         self._host64 = None
-        sources = ((bx, cx, 1e6), (by, cy, 1e6), (w, 0.0, 0.0))  # padding: far away, weight 0
         if keep_float64:
+            if w_split is not None:
+                w = np.full(n, w1)
+                w[:n0] = w0
             host = []
-            for src, c0, fill in sources:
+            for src, c0, fill in ((bx, cx, 1e6), (by, cy, 1e6), (w, 0.0, 0.0)):  # padding: far away, weight 0
                 a = np.full(self.size, fill)
                 np.take(src, order, out=a[:n])
                 if c0:
@@ -99,13 +100,24 @@ class RayTable:
             # float32 chunks straight from the unsorted rays (device_put, not jnp.asarray: the latter compiles a
             # staging function per shape); the same numbers as the float64 route: float32(x - c)
             chunks = []
+            tmp = np.empty(min(n, _CHUNK))
             for c in range(self.n_chunks):
                 idx = order[c * _CHUNK:(c + 1) * _CHUNK]
+                k = idx.size
                 part = []
-                for src, c0, fill in sources:
-                    a = np.full(_CHUNK, fill, dtype=np.float32)
-                    a[: idx.size] = src[idx] - c0
+                for src, c0 in ((bx, cx), (by, cy)):
+                    a = np.full(_CHUNK, 1e6, dtype=np.float32)  # padding: far away, weight 0
+                    t = tmp[:k]
+                    np.take(src, idx, out=t)
+                    t -= c0
+                    a[:k] = t
                     part.append(jax.device_put(a))
+                a = np.zeros(_CHUNK, dtype=np.float32)
+                if w_split is None:
+                    a[:k] = w[idx]
+                else:  # the same float32 values as casting the gathered weights
+                    a[:k] = np.where(idx < n0, np.float32(w0), np.float32(w1))
+                part.append(jax.device_put(a))
                 chunks.append(tuple(part))
             self._device["float32"] = chunks
 
@@ -156,8 +168,11 @@ class RayTable:
 
     @classmethod
     def from_grid(cls, g: "SourcePlaneGrid", keep_float64: bool = True) -> "RayTable":
-        """The table of every ray of ``g`` with its quadrature weight."""
-        return cls(*g.ray_arrays(), g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction, keep_float64)
+        """The table of every ray of ``g`` with its quadrature weight (:meth:`SourcePlaneGrid.ray_arrays`; the
+        weights passed as the two values they take, not as a per-ray array)."""
+        x, y, w_split = g.ray_arrays(weights="split")
+        return cls(x, y, None, g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction, keep_float64,
+                   w_split=w_split)
 
     @property
     def nbytes(self) -> int:
@@ -217,6 +232,45 @@ class RayTable:
                 cnt[: part.size] = here[part]
                 acc[part] += np.asarray(fn(bx, by, w, q_all[idx], cnt))[: part.size]
         return acc
+
+
+def _shell_keys(bx: np.ndarray, by: np.ndarray, cx: float, cy: float) -> tuple[np.ndarray, float]:
+    """(uint16 shell index of every ray, shell width [arcsec]): d = hypot(x - cx, y - cy), shell = max(d) / 65535
+    (1 where max(d) = 0), key = min(d / shell, 65535) truncated, exactly as with np.hypot throughout.
+
+    np.hypot costs ~20 ns per ray; sqrt(dx^2 + dy^2) ~3 ns and differs from it by at most a few units in the last
+    place (|relative difference| <= 4 eps, eps = 2^-52). So the maximum is taken from the fast distances and
+    re-evaluated with hypot on every ray within 1e-13 of it, and a key is re-evaluated with hypot wherever
+    d / shell lies within 1e-13 (relative) of an integer, the only place where the truncation could differ:
+    the same keys and shell as hypot everywhere (tested against it in tests/test_raytrace.py)."""
+    n = int(bx.size)
+    sl = [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]
+    d = np.empty(n)
+    for s in sl:
+        dx = bx[s] - cx
+        dy = by[s] - cy
+        dx *= dx
+        dy *= dy
+        dx += dy
+        np.sqrt(dx, out=d[s])
+    dmax = 0.0
+    if n:
+        fast = float(d.max())
+        near = np.nonzero(d >= fast * (1.0 - 1e-13))[0]
+        dmax = float(np.hypot(bx[near] - cx, by[near] - cy).max())
+    shell = dmax / 65535.0 if dmax > 0 else 1.0
+    key = np.empty(n, np.uint16)
+    tol = 1e-13
+    for s in sl:
+        q = d[s]
+        q /= shell
+        f = q - np.floor(q)
+        risky = np.nonzero((f <= tol * q + 1e-300) | (f >= 1.0 - tol * q))[0]
+        if risky.size:  # at a shell boundary to rounding: the hypot distance decides, as before
+            r = risky + s.start
+            q[risky] = np.hypot(bx[r] - cx, by[r] - cy) / shell
+        key[s] = np.minimum(q, 65535)
+    return key, shell
 
 
 def warm_up(max_rays: int | None = None, precision: str = "float32") -> float:

@@ -122,10 +122,13 @@ def _chunked(fn, x, y):
     chunk = _TRACE_CHUNK
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
-        cx = np.zeros(chunk)
-        cy = np.zeros(chunk)
-        cx[: stop - start] = x[start:stop]
-        cy[: stop - start] = y[start:stop]
+        if stop - start == chunk:  # a whole chunk: passed as it is (the call copies it to the device anyway)
+            cx, cy = x[start:stop], y[start:stop]
+        else:  # the last, short one: zero-padded to the one compiled shape
+            cx = np.zeros(chunk)
+            cy = np.zeros(chunk)
+            cx[: stop - start] = x[start:stop]
+            cy[: stop - start] = y[start:stop]
         rx, ry = fn(cx, cy)
         ox[start:stop] = np.asarray(rx)[: stop - start]
         oy[start:stop] = np.asarray(ry)[: stop - start]
