@@ -366,9 +366,10 @@ def _sis_map_lens():
 
 @pytest.mark.parametrize("pixel,centre,radius", [(0.1, (0.5, 0.3), 3.0), (0.025, (2.0, -1.0), 1.2)])
 def test_one_ray_fast_path_is_the_general_builder_bit_for_bit(monkeypatch, pixel, centre, radius):
-    """The one-ray-per-pixel batch (_trace_batch_1) gives the grid of the general path bit for bit -- kept pixels,
-    their order, rays, critical-curve refinement -- and so the same ray table and magnifications (the map's caustic
-    crosses these circles: refined pixels are present)."""
+    """The one-ray-per-pixel batch (_trace_batch_1) and the critical-curve test restricted to cells with kept pixels
+    give the grid of the general path with the full test bit for bit -- kept pixels, their order, rays,
+    critical-curve refinement -- and so the same ray table (the map's caustic crosses these circles: refined pixels
+    are present); ray_arrays equals the boolean-mask concatenation it replaces."""
     from hilens_infer.raytrace import RayTable
     from hilens_infer.raytrace import grid as G
 
@@ -376,7 +377,15 @@ def test_one_ray_fast_path_is_the_general_builder_bit_for_bit(monkeypatch, pixel
     st = GridSettings(pixel_arcsec=pixel, search_half_size_arcsec=40.0)
     fast = build_source_plane_grid(lens, 1.3, centre, radius, st)
     monkeypatch.setattr(G, "_ONE_RAY_FAST", False)
+    full = G._crosses_critical_blocks
+    monkeypatch.setattr(G, "_crosses_critical_blocks", lambda I, J, bx, by, need=None: full(I, J, bx, by))
     ref = build_source_plane_grid(lens, 1.3, centre, radius, st)
+    keep = np.ones(ref.n_pixels, bool)
+    keep[ref.ref_rows] = False
+    x, y, w = ref.ray_arrays()
+    assert np.array_equal(x, np.concatenate([ref.bx[keep].ravel(), ref.rbx.ravel()]))
+    assert np.array_equal(y, np.concatenate([ref.by[keep].ravel(), ref.rby.ravel()]))
+    assert np.array_equal(w[:keep.sum()], np.full(keep.sum(), pixel**2)) and np.all(w[keep.sum():] == pixel**2 / 4)
     assert fast.n_pixels > 1000 and ref.ref_rows.size > 0
     for a in ("ij", "bx", "by", "rbx", "rby", "ref_rows"):
         assert np.array_equal(getattr(fast, a), getattr(ref, a)), a

@@ -108,12 +108,9 @@ class SourcePlaneGrid:
         p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped), in that order.
         ``weights="split"`` gives (n_plain, plain weight, refined weight) instead of the per-ray array."""
         bx, by, rbx, rby = (np.asarray(a) for a in (self.bx, self.by, self.rbx, self.rby))
-        if self.ref_rows.size:
-            keep = self._normal_mask()
-            bx, by = bx[keep], by[keep]
-        x = np.concatenate([bx.ravel(), rbx.ravel()])
-        y = np.concatenate([by.ravel(), rby.ravel()])
-        n0 = int(bx.size)
+        x = _without_rows(bx, self.ref_rows, rbx)
+        y = _without_rows(by, self.ref_rows, rby)
+        n0 = int(x.size - rbx.size)
         w0, w1 = self.pixel_arcsec**2 / bx.shape[1], self.pixel_arcsec**2 / max(rbx.shape[1], 1)
         if weights == "split":
             return x, y, (n0, w0, w1)
@@ -209,6 +206,30 @@ class SourcePlaneGrid:
         bx, by, w = self.ray_arrays()
         hist, _, _ = np.histogram2d(by, -bx, bins=[ye, -xe], weights=w)
         return hist / c**2, xe, ye
+
+
+def _without_rows(a: np.ndarray, rows: np.ndarray, tail: np.ndarray) -> np.ndarray:
+    """``a`` (n, k) without its rows ``rows`` (sorted, unique), flattened, followed by ``tail`` flattened: the
+    concatenation ``[a[keep].ravel(), tail.ravel()]``, copied slice by slice between the dropped rows (a boolean
+    gather costs ~10x more; the refined rows are a few thousand of millions)."""
+    k = a.shape[1] if a.ndim > 1 else 1
+    flat = a.reshape(-1)
+    n_keep = (a.shape[0] - rows.size) * k
+    out = np.empty(n_keep + tail.size, dtype=np.result_type(a, tail))
+    if rows.size > 50_000:  # many refined pixels (small grids of compact sources): one indexed gather
+        keep = np.ones(a.shape[0], bool)
+        keep[rows] = False
+        out[:n_keep] = a[keep].reshape(-1)
+    else:
+        o = prev = 0
+        for r in rows.tolist():
+            n = (r - prev) * k
+            out[o:o + n] = flat[prev * k:r * k]
+            o += n
+            prev = r + 1
+        out[o:n_keep] = flat[prev * k:]
+    out[n_keep:] = tail.reshape(-1)
+    return out
 
 
 class _Static:
@@ -371,7 +392,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         mx = np.concatenate([q[4] for q in parts]).reshape(-1, m, m)
         my = np.concatenate([q[5] for q in parts]).reshape(-1, m, m)
         parts = [q[:4] + (None, None) + q[6:] for q in parts]  # the per-part means: freed with mx, my below
-        crit = _crosses_critical_blocks(I, J, mx, my)
+        # flags are read for kept pixels only, so only for the cells that hold one (often half the traced cells)
+        crit = _crosses_critical_blocks(I, J, mx, my, need=keep.any(axis=1))
         del mx, my
         crit = crit.reshape(keep.shape)[keep]
     # lattice indices (int32: |i|, |j| < 2^31 pixels) and rays of the kept pixels, each list freed once joined
@@ -450,7 +472,8 @@ def _trace_batch_1(tracer, I: np.ndarray, J: np.ndarray, m: int, p: float, xs: f
     return inside, np.count_nonzero(inside, axis=1), bmx, bmy, (rx[idx][:, None], ry[idx][:, None], ij)
 
 
-def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray,
+                             need: np.ndarray | None = None) -> np.ndarray:
     """True for pixels next to a critical curve: the lattice triangles of neighbouring pixel centres
     around them map to the source plane with different orientations (det A changes sign).
 
@@ -460,12 +483,27 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
     lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans. Cells are taken in
     batches of ~2^20 pixels (every cell's result depends only on its own and its neighbours' positions), so
     the float32 temporaries stay a few MB whatever the grid's size.
+
+    ``need`` (n_cells booleans, default all): the cells whose flags are wanted; the others come back False
+    (unused by the caller). A flag depends only on the squares touching the pixel, i.e. on the orientations of the
+    squares of its own cell and of the cells at (I - 1, J), (I, J - 1), (I - 1, J - 1), so only those are
+    evaluated: the wanted flags are those of the full evaluation, bit for bit.
     """
     n, m, _ = bx.shape
     I0, J0 = int(I.min()) - 1, int(J.min()) - 1
     look = np.full((int(I.max()) - I0 + 2, int(J.max()) - J0 + 2), -1)
     look[I - I0, J - J0] = np.arange(n)
     batch = max(1, (1 << 20) // (m + 1) ** 2)
+    if need is None:
+        want = sq = np.arange(n)
+    else:
+        want = np.flatnonzero(need)
+        sq_mask = np.zeros(n, bool)
+        sq_mask[want] = True
+        for di, dj in ((-1, 0), (0, -1), (-1, -1)):  # the squares these cells' flags read
+            k = look[I[want] - I0 + di, J[want] - J0 + dj]
+            sq_mask[k[k >= 0]] = True
+        sq = np.flatnonzero(sq_mask)
 
     def nb(rows, di, dj):
         k = look[I[rows] - I0 + di, J[rows] - J0 + dj]
@@ -484,10 +522,10 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
 
     # float32 (positions are offsets from the source centre): only orientation signs are needed, and a sign
     # can flip by rounding only where |det A| is ~1e-6 of a pixel's area, on the curve itself (flagged anyway)
-    pos = np.empty((n, m, m), dtype=bool)
+    pos = np.empty((n, m, m), dtype=bool)  # rows outside ``sq`` are never read
     neg = np.empty((n, m, m), dtype=bool)
-    for b0 in range(0, n, batch):
-        rows = np.arange(b0, min(n, b0 + batch))
+    for b0 in range(0, sq.size, batch):
+        rows = sq[b0:b0 + batch]
         X, Y = pad_after(bx, rows), pad_after(by, rows)
         # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
         # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
@@ -511,9 +549,9 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
         Q[r, 0, 0] = S[k, m - 1, m - 1]
         return Q
 
-    out = np.empty((n, m, m), dtype=bool)
-    for b0 in range(0, n, batch):
-        rows = np.arange(b0, min(n, b0 + batch))
+    out = np.zeros((n, m, m), dtype=bool) if want.size < n else np.empty((n, m, m), dtype=bool)
+    for b0 in range(0, want.size, batch):
+        rows = want[b0:b0 + batch]
         flags = []
         for S in (pos, neg):
             Q = pad_before(S, rows)  # every square touches its 4 corner pixels
