@@ -22,8 +22,8 @@ Each unit runs the ``simulate_to_dir`` path without writing files: ``prepare_chu
 draw evaluation (``mu_s`` / ``mu_cpu_s``) and the rest; the number of compiles during the unit
 (``jaxcache.compile_stats``); then the median and the ratio of the median wall to the 0.6 s target, with
 ``os.getloadavg()``. By default the lens table and compilation caches live in a fresh temporary directory
-(``HILENS_CACHE``), so a Lenstool source's table is made as in a survey's first run (``--keep-cache``: use
-the user's caches). ``--save-mu PATH`` writes every unit's mu per draw (``.npz``) to compare code versions.
+(``HILENS_CACHE``, removed at the end), so a Lenstool source's table is made as in a survey's first run
+(``--keep-cache``: use the user's caches). ``--save-mu PATH`` writes every unit's mu per draw (``.npz``) to compare code versions.
 """
 from __future__ import annotations
 
@@ -185,6 +185,13 @@ def main(argv=None) -> int:
     if args.save_mu:
         np.savez(args.save_mu, **saved)
         print(f"mu per draw written to {args.save_mu}")
+    if os.environ.get("HILENS_SURVEY_BENCH_TMP") == os.environ.get("HILENS_CACHE"):  # the fresh caches made above
+        import shutil
+
+        from hilens_infer.jaxcache import wait_for_stored_kernels
+
+        wait_for_stored_kernels()  # background writes of compiled kernels into it end first
+        shutil.rmtree(os.environ["HILENS_CACHE"], ignore_errors=True)
     return 0
 
 
