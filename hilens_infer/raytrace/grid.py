@@ -103,15 +103,19 @@ class SourcePlaneGrid:
             v = v.at[jnp.asarray(self.ref_rows)].set(vr)
         return v
 
-    def ray_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def ray_arrays(self, weights: str = "array") -> tuple:
         """(x, y, weight) of every ray that enters mu, NumPy (arcsec, arcsec, arcsec^2): plain sub-rays weighted
-        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped)."""
-        keep = self._normal_mask()
+        p^2/s^2, the sub-rays of refined pixels p^2/(s r)^2 (their plain sub-rays dropped), in that order.
+        ``weights="split"`` gives (n_plain, plain weight, refined weight) instead of the per-ray array."""
         bx, by, rbx, rby = (np.asarray(a) for a in (self.bx, self.by, self.rbx, self.rby))
-        x = np.concatenate([bx[keep].ravel(), rbx.ravel()])
-        y = np.concatenate([by[keep].ravel(), rby.ravel()])
-        w = np.full(x.size, self.pixel_arcsec**2 / bx.shape[1])
-        w[int(keep.sum()) * bx.shape[1]:] = self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        x = _without_rows(bx, self.ref_rows, rbx)
+        y = _without_rows(by, self.ref_rows, rby)
+        n0 = int(x.size - rbx.size)
+        w0, w1 = self.pixel_arcsec**2 / bx.shape[1], self.pixel_arcsec**2 / max(rbx.shape[1], 1)
+        if weights == "split":
+            return x, y, (n0, w0, w1)
+        w = np.full(x.size, w0)
+        w[n0:] = w1
         return x, y, w
 
     def ray_table(self):
@@ -204,6 +208,30 @@ class SourcePlaneGrid:
         return hist / c**2, xe, ye
 
 
+def _without_rows(a: np.ndarray, rows: np.ndarray, tail: np.ndarray) -> np.ndarray:
+    """``a`` (n, k) without its rows ``rows`` (sorted, unique), flattened, followed by ``tail`` flattened: the
+    concatenation ``[a[keep].ravel(), tail.ravel()]``, copied slice by slice between the dropped rows (a boolean
+    gather costs ~10x more; the refined rows are a few thousand of millions)."""
+    k = a.shape[1] if a.ndim > 1 else 1
+    flat = a.reshape(-1)
+    n_keep = (a.shape[0] - rows.size) * k
+    out = np.empty(n_keep + tail.size, dtype=np.result_type(a, tail))
+    if rows.size > 50_000:  # many refined pixels (small grids of compact sources): one indexed gather
+        keep = np.ones(a.shape[0], bool)
+        keep[rows] = False
+        out[:n_keep] = a[keep].reshape(-1)
+    else:
+        o = prev = 0
+        for r in rows.tolist():
+            n = (r - prev) * k
+            out[o:o + n] = flat[prev * k:r * k]
+            o += n
+            prev = r + 1
+        out[o:n_keep] = flat[prev * k:]
+    out[n_keep:] = tail.reshape(-1)
+    return out
+
+
 class _Static:
     """Wraps static pytree aux data; equality by identity of the wrapped arrays keeps jit caching cheap."""
 
@@ -220,6 +248,9 @@ class _Static:
 #: rays traced per batch while a grid is built: only the rays of kept pixels outlive a batch, so the builder's
 #: temporaries stay ~30 MB whatever the grid (tracing a whole fine level at once held ~160 MB more)
 _TRACE_BATCH_RAYS = 1 << 18
+#: trace one-ray-per-pixel grids through :func:`_trace_batch_1` (the same numbers as the general path, which the
+#: tests compare it with by turning this off)
+_ONE_RAY_FAST = True
 
 
 def _sub_offsets(s: int) -> np.ndarray:
@@ -297,6 +328,17 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         kx, ky, kij = [], [], []
         for b0 in range(0, n, batch):
             b1 = min(n, b0 + batch)
+            if s == 1 and _ONE_RAY_FAST:  # one ray per pixel: the same numbers with fewer passes over the batch (_trace_batch_1)
+                k, cin, bmx, bmy, rk = _trace_batch_1(tracer, I[b0:b1], J[b0:b1], m, p, xs, ys, r2max, want_crit)
+                keep[b0:b1] = k
+                cell_in[b0:b1] = cin
+                if want_crit:
+                    mx[b0:b1] = bmx
+                    my[b0:b1] = bmy
+                kx.append(rk[0])
+                ky.append(rk[1])
+                kij.append(rk[2])
+                continue
             fi, fj = pixel_indices(I[b0:b1], J[b0:b1])
             rx, ry = tracer.points(-fi[..., None] * p + sub_dx, fj[..., None] * p + sub_dy)  # (nb, m, m, s^2)
             rx = rx.reshape(b1 - b0, m * m, s * s)
@@ -350,7 +392,8 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
         mx = np.concatenate([q[4] for q in parts]).reshape(-1, m, m)
         my = np.concatenate([q[5] for q in parts]).reshape(-1, m, m)
         parts = [q[:4] + (None, None) + q[6:] for q in parts]  # the per-part means: freed with mx, my below
-        crit = _crosses_critical_blocks(I, J, mx, my)
+        # flags are read for kept pixels only, so only for the cells that hold one (often half the traced cells)
+        crit = _crosses_critical_blocks(I, J, mx, my, need=keep.any(axis=1))
         del mx, my
         crit = crit.reshape(keep.shape)[keep]
     # lattice indices (int32: |i|, |j| < 2^31 pixels) and rays of the kept pixels, each list freed once joined
@@ -365,9 +408,11 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     rbx = np.zeros((0, (s * st.refine_factor) ** 2))
     rby = np.zeros_like(rbx)
     if crit is not None and ij.shape[0]:
-        size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
-        rsize = st.refine_size_arcsec if st.refine_size_arcsec is not None else np.inf
-        ref_rows = np.nonzero(crit | (size > rsize))[0]
+        big = False  # no footprint limit: the size test (size > inf) is False everywhere, so it is skipped
+        if st.refine_size_arcsec is not None:
+            size = np.maximum(rx.max(1) - rx.min(1), ry.max(1) - ry.min(1))
+            big = size > st.refine_size_arcsec
+        ref_rows = np.nonzero(crit | big)[0]
         if ref_rows.size:
             sr = s * st.refine_factor
             roff = _sub_offsets(sr)
@@ -389,7 +434,46 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
                            info=info)
 
 
-def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray) -> np.ndarray:
+def _trace_batch_1(tracer, I: np.ndarray, J: np.ndarray, m: int, p: float, xs: float, ys: float, r2max: float,
+                   want_crit: bool):
+    """One batch of :func:`build_source_plane_grid`'s ``trace_cells`` for one ray per pixel (supersample 1): the
+    coarse cells (I, J) (m x m pixels of ``p`` arcsec each) traced at their pixel centres. Returns (kept mask
+    (nb, m m), rays in the circle (centre ``xs``, ``ys``, squared radius ``r2max``; arcsec) per cell, float32
+    offsets x - xs and y - ys of every pixel (None without ``want_crit``), (kept x, kept y, kept lattice indices
+    (n_kept, 2) int32)).
+
+    The same numbers as the general path: the pixel centre -i p + (-0.0) is -i p, the mean over one sub-ray is
+    that ray, (x - xs)**2 is (x - xs) * (x - xs); the kept pixels come in the same (cell, pixel) order. Fewer passes:
+    the centres are formed per row and column, and the kept rays are gathered by index, not by boolean mask."""
+    nb, mm = I.size, m * m
+    a = np.arange(m)
+    cx = (-(I[:, None] * m + a)) * p  # (nb, m): x of pixel row a of each cell
+    cy = (J[:, None] * m + a) * p     # (nb, m): y of pixel column b
+    X = np.broadcast_to(cx[:, :, None], (nb, m, m)).reshape(-1)
+    Y = np.broadcast_to(cy[:, None, :], (nb, m, m)).reshape(-1)
+    rx, ry = tracer.points(X, Y)
+    del X, Y
+    dx = rx - xs
+    dy = ry - ys
+    d2 = dx * dx
+    d2 += dy * dy
+    inside = (d2 < r2max).reshape(nb, mm)
+    del d2
+    bmx = bmy = None
+    if want_crit:
+        bmx = dx.astype(np.float32).reshape(nb, mm)
+        bmy = dy.astype(np.float32).reshape(nb, mm)
+    del dx, dy
+    idx = np.flatnonzero(inside)
+    cell, pix = np.divmod(idx, mm)
+    ij = np.empty((idx.size, 2), np.int32)
+    ij[:, 0] = I[cell] * m + pix // m
+    ij[:, 1] = J[cell] * m + pix % m
+    return inside, np.count_nonzero(inside, axis=1), bmx, bmy, (rx[idx][:, None], ry[idx][:, None], ij)
+
+
+def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: np.ndarray,
+                             need: np.ndarray | None = None) -> np.ndarray:
     """True for pixels next to a critical curve: the lattice triangles of neighbouring pixel centres
     around them map to the source plane with different orientations (det A changes sign).
 
@@ -399,12 +483,27 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
     lands) are judged from the neighbours they have. Returns (n_cells, m, m) booleans. Cells are taken in
     batches of ~2^20 pixels (every cell's result depends only on its own and its neighbours' positions), so
     the float32 temporaries stay a few MB whatever the grid's size.
+
+    ``need`` (n_cells booleans, default all): the cells whose flags are wanted; the others come back False
+    (unused by the caller). A flag depends only on the squares touching the pixel, i.e. on the orientations of the
+    squares of its own cell and of the cells at (I - 1, J), (I, J - 1), (I - 1, J - 1), so only those are
+    evaluated: the wanted flags are those of the full evaluation, bit for bit.
     """
     n, m, _ = bx.shape
     I0, J0 = int(I.min()) - 1, int(J.min()) - 1
     look = np.full((int(I.max()) - I0 + 2, int(J.max()) - J0 + 2), -1)
     look[I - I0, J - J0] = np.arange(n)
     batch = max(1, (1 << 20) // (m + 1) ** 2)
+    if need is None:
+        want = sq = np.arange(n)
+    else:
+        want = np.flatnonzero(need)
+        sq_mask = np.zeros(n, bool)
+        sq_mask[want] = True
+        for di, dj in ((-1, 0), (0, -1), (-1, -1)):  # the squares these cells' flags read
+            k = look[I[want] - I0 + di, J[want] - J0 + dj]
+            sq_mask[k[k >= 0]] = True
+        sq = np.flatnonzero(sq_mask)
 
     def nb(rows, di, dj):
         k = look[I[rows] - I0 + di, J[rows] - J0 + dj]
@@ -423,10 +522,10 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
 
     # float32 (positions are offsets from the source centre): only orientation signs are needed, and a sign
     # can flip by rounding only where |det A| is ~1e-6 of a pixel's area, on the curve itself (flagged anyway)
-    pos = np.empty((n, m, m), dtype=bool)
+    pos = np.empty((n, m, m), dtype=bool)  # rows outside ``sq`` are never read
     neg = np.empty((n, m, m), dtype=bool)
-    for b0 in range(0, n, batch):
-        rows = np.arange(b0, min(n, b0 + batch))
+    for b0 in range(0, sq.size, batch):
+        rows = sq[b0:b0 + batch]
         X, Y = pad_after(bx, rows), pad_after(by, rows)
         # edge vectors along a (i) and b (j); the square with lower-left pixel (a, b) has two triangles:
         # (00, 10, 01) with orientation xa(a, b) yb(a, b) - xb(a, b) ya(a, b), and (11, 01, 10) with
@@ -450,9 +549,9 @@ def _crosses_critical_blocks(I: np.ndarray, J: np.ndarray, bx: np.ndarray, by: n
         Q[r, 0, 0] = S[k, m - 1, m - 1]
         return Q
 
-    out = np.empty((n, m, m), dtype=bool)
-    for b0 in range(0, n, batch):
-        rows = np.arange(b0, min(n, b0 + batch))
+    out = np.zeros((n, m, m), dtype=bool) if want.size < n else np.empty((n, m, m), dtype=bool)
+    for b0 in range(0, want.size, batch):
+        rows = want[b0:b0 + batch]
         flags = []
         for S in (pos, neg):
             Q = pad_before(S, rows)  # every square touches its 4 corner pixels
