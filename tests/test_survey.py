@@ -255,7 +255,13 @@ def test_flux_prediction_pools_models():
     for name, mu in (("a", 2.0), ("b", 8.0)):
         y = rng.uniform(lo, hi, 8000)
         draws.append(ModelDraws(name, y, np.full(y.size, mu), mu * 10**y / c, lo, hi, 10.0))
+    # a third model whose field holds only log M_HI < 9.2 (a small map): ~84 % of the prior beyond it, left out
+    y = rng.uniform(lo, 9.2, 8000)
+    draws.append(ModelDraws("c", y, np.full(y.size, 50.0), 50.0 * 10**y / c, lo, 9.2, 10.0))
     p = predict_flux(draws, rel, 0.0, "flat")
+    assert p.per_model["c"]["prior_beyond_support"] == pytest.approx(stats.norm.sf(-1.0), rel=1e-3)
+    assert not p.per_model["c"]["used"] and p.per_model["a"]["used"] and p.per_model["b"]["used"]
+    assert p.beyond_support == pytest.approx(0.0, abs=1e-6)
     assert p.per_model["a"]["mu_median"] == 2.0 and p.per_model["b"]["mu_median"] == 8.0
     for name, mu in (("a", 2.0), ("b", 8.0)):
         assert math.log10(p.per_model[name]["flux_jyhz_median"] * c / mu) == pytest.approx(9.5, abs=0.02)

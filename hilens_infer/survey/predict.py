@@ -14,7 +14,8 @@ draws' importance weights w_i = p_Rk(log M_HI,i) / q(log M_HI,i) turn the ensemb
 e.g. Owen 2013, "Monte Carlo theory, methods and examples", ch. 9; effective sample size
 ESS = (sum w)^2 / sum w^2, same source). The lensed flux of each draw is
 S_HI = mu_HI M_HI / (49.7 D_L^2) [Jy Hz] (METHOD.md), and the lens models are an equal-weight mixture
-(METHOD.md "Inference"), each model's weights normalised to 1 before pooling.
+(METHOD.md "Inference"), each model's weights normalised to 1 before pooling; a model whose field holds
+less than 95 % of a target's prior is left out of that target's pool (its draws describe a truncated prior).
 """
 from __future__ import annotations
 
@@ -141,9 +142,9 @@ class ModelDraws:
 @dataclass
 class FluxPrediction:
     """A target's predicted mu_HI, M_HI and lensed flux under one relation (quantiles 16/50/84 %), pooled over
-    lens models with equal weights; ``per_model`` holds each model's median mu_HI and flux, ``ess`` the
-    smallest effective sample size of a model, ``beyond_support`` the largest prior fraction a model's
-    map could not hold."""
+    the lens models used with equal weights; ``per_model`` holds each model's median mu_HI and flux, its ESS,
+    the prior fraction its draws miss and whether it was ``used``; ``ess`` the smallest effective sample size
+    of a used model, ``beyond_support`` the largest prior fraction a used model misses."""
 
     relation: str
     mu_q: np.ndarray
@@ -154,23 +155,33 @@ class FluxPrediction:
     beyond_support: float = 0.0
 
 
-def predict_flux(draws: list, relation, log_mstar_sd: float, relation_name: str = "") -> FluxPrediction:
-    """Pool ``draws`` (:class:`ModelDraws`, one per lens model) into a :class:`FluxPrediction` under ``relation``."""
+def predict_flux(draws: list, relation, log_mstar_sd: float, relation_name: str = "",
+                 max_beyond: float = 0.05) -> FluxPrediction:
+    """Pool ``draws`` (:class:`ModelDraws`, one per lens model) into a :class:`FluxPrediction` under ``relation``.
+
+    A model whose draws miss more than ``max_beyond`` of the prior (a map whose field cannot hold the larger
+    disks: its ensemble describes a truncated prior) is left out of the pool (``per_model[m]["used"]`` False);
+    if every model misses more, the one missing least is used alone and ``beyond_support`` says how much.
+    """
     if not draws:
         raise InputError("predict_flux needs the draws of at least one lens model")
-    vals_mu, vals_m, vals_f, wts = [], [], [], []
-    per, e_min, beyond = {}, float("inf"), 0.0
+    per, parts = {}, []
     for d in draws:
         w, b = importance_weights(d.log_mhi, relation, d.log_mstar, log_mstar_sd, d.q_lo, d.q_hi)
-        e = ess(w)
-        e_min, beyond = min(e_min, e), max(beyond, b)
         per[d.model] = {"mu_median": float(weighted_quantiles(d.mu, w, (Q50,))[0]),
                         "flux_jyhz_median": float(weighted_quantiles(d.flux_jyhz, w, (Q50,))[0]),
-                        "ess": e, "prior_beyond_support": b, "log_mstar": d.log_mstar}
+                        "ess": ess(w), "prior_beyond_support": b, "log_mstar": d.log_mstar, "used": False}
+        parts.append((d, w, b))
+    used = [t for t in parts if t[2] <= max_beyond] or [min(parts, key=lambda t: t[2])]
+    vals_mu, vals_m, vals_f, wts = [], [], [], []
+    e_min, beyond = float("inf"), 0.0
+    for d, w, b in used:
+        per[d.model]["used"] = True
+        e_min, beyond = min(e_min, per[d.model]["ess"]), max(beyond, b)
         vals_mu.append(d.mu)
         vals_m.append(d.log_mhi)
         vals_f.append(d.flux_jyhz)
-        wts.append(w / len(draws))
+        wts.append(w / len(used))
     mu, lm, fl, w = (np.concatenate(v) for v in (vals_mu, vals_m, vals_f, wts))
     return FluxPrediction(relation_name or getattr(relation, "name", "relation"), weighted_quantiles(mu, w),
                           weighted_quantiles(lm, w), weighted_quantiles(fl, w), per, e_min, beyond)

@@ -53,7 +53,7 @@ RELATIONS = ("maddox2015", "calette2018", "brown2017")
 TARGET_COLUMNS = ("rank", "cluster", "id", "name", "ra", "dec", "z", "z_is_spec", "log_mstar", "log_mstar_app",
                   "mu_im", "log_mhi", "log_mhi_lo68", "log_mhi_hi68", "mu_hi_median", "mu_hi_lo68", "mu_hi_hi68",
                   "flux_jyhz_median", "flux_jyhz_lo68", "flux_jyhz_hi68", "hours_5sigma", "band", "nu_obs_mhz",
-                  "n_models", "models", "ess_min", "prior_beyond_support", "merged_ids")
+                  "n_models", "models", "models_left_out", "ess_min", "prior_beyond_support", "merged_ids")
 _UNITS = {"ra": "deg", "dec": "deg", "log_mstar": "dex(solMass)", "log_mstar_app": "dex(solMass)",
           "log_mhi": "dex(solMass)", "log_mhi_lo68": "dex(solMass)", "log_mhi_hi68": "dex(solMass)",
           "flux_jyhz_median": "Jy Hz", "flux_jyhz_lo68": "Jy Hz", "flux_jyhz_hi68": "Jy Hz", "hours_5sigma": "h",
@@ -311,6 +311,13 @@ def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = Fa
                        {src.name: int(row) for row, src in kept})
 
 
+def _model_cannot_hold(error: str) -> bool:
+    """True for a task error that says the lens model cannot hold the target (an input or footprint error of the
+    ray tracer, e.g. no image found inside the model's field): the target is left out of that model, said in the
+    report. Anything else (a crashed worker, a bug) fails the survey."""
+    return error.startswith(("InputError:", "FootprintError:"))
+
+
 def _draws_of(plan: ClusterPlan, ens_dir) -> dict:
     """name -> [ModelDraws] from the ensemble chunk files."""
     chunks = find_chunks(ens_dir)
@@ -395,8 +402,11 @@ def _target_row(plan: ClusterPlan, src: Source, pred: FluxPrediction, cfg: Surve
            "mu_hi_lo68": float(pred.mu_q[0]), "mu_hi_hi68": float(pred.mu_q[2]), "flux_jyhz_median": f50,
            "flux_jyhz_lo68": float(pred.flux_q[0]), "flux_jyhz_hi68": float(pred.flux_q[2]),
            "hours_5sigma": float(hours), "band": band, "nu_obs_mhz": NU_HI_MHZ / (1 + src.z),
-           "n_models": len(plan.coverage[src.name]),
-           "models": ";".join(lens_label(s) for s in plan.coverage[src.name]), "ess_min": float(pred.ess),
+           "n_models": sum(1 for v in pred.per_model.values() if v["used"]),
+           "models": ";".join(m for m, v in pred.per_model.items() if v["used"]),
+           "models_left_out": ";".join(
+               f"{m} (field holds {100 * (1 - v['prior_beyond_support']):.0f} % of the prior)"
+               for m, v in pred.per_model.items() if not v["used"]), "ess_min": float(pred.ess),
            "prior_beyond_support": float(pred.beyond_support),
            "merged_ids": ";".join(str(v) for v in src.extra["catalogue"]["merged_ids"])}
     for spec in plan.input.lens_specs:
@@ -481,10 +491,21 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     log(f"simulating {len(tasks)} ensembles ({'resuming' if resume else 'fresh'})")
     rep = run_tasks(tasks, scheduler=scheduler, n_workers=n_workers, resume=True, progress=progress, desc="survey")
     reports.append(rep)
-    if rep.n_failed:
+    hard = [r for r in rep.failed if not _model_cannot_hold(r.error)]
+    if hard:
         log(rep.summary())
-        raise HilensError(f"{rep.n_failed} ensemble(s) failed (listed above); run the same command again to retry "
+        raise HilensError(f"{len(hard)} ensemble(s) failed (listed above); run the same command again to retry "
                           f"them (finished ones are kept)")
+    for r in rep.failed:  # the model cannot hold this target (no image found, outside its field): leave it out
+        for plan in plans:
+            if r.source in plan.coverage and r.lens_spec in plan.coverage[r.source]:
+                plan.coverage[r.source].remove(r.lens_spec)
+                plan.uncovered.setdefault(r.source, {})[r.lens_spec] = r.error[:200]
+                plan.notes.append(f"{r.source}: left out of {lens_label(r.lens_spec)} ({r.error[:160]})")
+                if not plan.coverage[r.source]:
+                    plan.sources = [s for s in plan.sources if s.name != r.source]
+                    plan.notes.append(f"{r.source}: no lens model holds it; not a target")
+        log(f"  note: {r.label} left out: {r.error[:160]}")
     if cfg.emulators:
         n_fit = fit_survey_emulators(plans, out, log=log, progress=progress)
         log(f"emulators: {n_fit} fitted into {out / 'emulators'}")
