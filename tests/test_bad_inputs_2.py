@@ -206,7 +206,7 @@ def case_emulators_simset(tmp, shared, capsys):
     _raises(FileFormatError, r"s__t__c0000.nc: this is a netCDF-4/HDF5 file \(a SimulationSet chunk, or a "
                              r"posterior\), not an emulator JSON file \(hilens emulate writes them\)",
             lambda: load_emulator(p))
-    _cli_exit_err(["reconstruct", "--emulators", str(p), "--flux", "1", "--sigma", "0.2", "--prior", "uniform:7,11",
+    _cli_exit_err(["reconstruct", "--emulators", str(p), "--flux", "1", "--sigma", "0.2", "--prior", "loguniform:7,11",
                    "--out", str(tmp / "post.nc")], r"not an emulator JSON file", capsys)
 
 
