@@ -8,8 +8,10 @@ run, not after minutes of sampling. Uses only ``errors``.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
+import uuid
 from pathlib import Path
 
 from .errors import InputError
@@ -70,17 +72,23 @@ def check_output_dir(path, what: str = "--out") -> Path:
     return p
 
 
-def write_text_atomic(path, text: str) -> Path:
-    """Write ``text`` (UTF-8) to ``path`` atomically: a temporary file in the same folder, then ``os.replace``, so
-    that an interrupted run (Ctrl-C, a crash) leaves the old file or none, never a half-written one."""
-    import uuid
-
+@contextlib.contextmanager
+def atomic_target(path):
+    """Context manager yielding a temporary path beside ``path``; on a clean exit it replaces ``path``
+    (``os.replace``), on any error it is removed: an interrupted writer leaves the old file or none."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
     try:
-        tmp.write_text(text, encoding="utf-8")
+        yield tmp
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
-    return path
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_target`), so that an interrupted run (Ctrl-C,
+    a crash) leaves the old file or none, never a half-written one."""
+    with atomic_target(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(path)

@@ -6,14 +6,13 @@ interrupted run resumes without losing or duplicating draws. Imports config and 
 """
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
 
 from ..errors import FileFormatError, InputError
+from ..outputs import atomic_target
 from ..simset import CHECKSUM_ATTR, DRAW_DIM, data_checksum, find_chunk_files, open_simsets, validate_simset
 from .config import ChunkSpec
 from .lenses import lens_tag
@@ -29,15 +28,10 @@ def write_chunk(ds: xr.Dataset, path) -> Path:
     checksum (:func:`hilens_infer.simset.data_checksum`) so that any later change to the file is detected."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
     ds = ds.copy()
     ds.attrs[CHECKSUM_ATTR] = data_checksum(ds)
-    try:
+    with atomic_target(p) as tmp:
         ds.to_netcdf(tmp, engine="netcdf4")
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return p
 
 
