@@ -317,6 +317,12 @@ def test_hilens_survey_end_to_end_resume_and_refusal(tmp_path, capsys):
     argv = ["survey", "--cluster", "abell370", "--catalogue", str(cat), "--magnifications", str(mag),
             "--lens", SIS, "--n", "300", "--chunk", "150", "--max-targets", "2", "--out", str(out),
             "--scheduler", "sync", "--quiet", "--compare", "maddox2015"]
+    # the A370 file given as another cluster's: refused during planning, and nothing is written
+    wrong = list(argv)
+    wrong[wrong.index("--cluster") + 1] = "abell2744"
+    assert main(wrong) == 2
+    assert "this is the A370clu file (abell370), not abell2744" in capsys.readouterr().err
+    assert not out.exists() or not any(out.iterdir())
     assert main(argv) == 0
     t = _targets(out / "targets.csv")
     assert [r["rank"] for r in t] == ["1", "2"]

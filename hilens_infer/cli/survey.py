@@ -19,7 +19,8 @@ _HELP_REL = "M*->M_HI relation that ranks the targets: maddox2015 (default; numb
 def register(sub) -> None:
     """Add the ``survey`` command."""
     p = sub.add_parser("survey", help="find and rank the HI targets of cluster fields from a galaxy catalogue",
-                       description=__doc__.split("\n\n")[0])
+                       description="A cluster field's galaxy catalogue (Pagul et al. 2021) -> selection (i)-(vii) -> "
+                                   "every target through every lens model -> ranked targets (docs/survey.md).")
     p.add_argument("--cluster", action="append", required=True, help="abell370, abell2744 or abells1063 (repeatable)")
     p.add_argument("--catalogue", action="append", default=None,
                    help="photometry CSV of the Pagul et al. 2021 release (one per --cluster)")

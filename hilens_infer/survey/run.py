@@ -40,8 +40,8 @@ from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load
 from ..simulate.priors import MassPrior
 from ..simulate.support import FootprintWarning, mass_support
 from ..sources import Source, write_source
-from .pagul import (PagulCriteria, PagulMagnifications, check_pair, pagul_candidates, read_pagul_magnifications,
-                    read_pagul_photometry)
+from .pagul import (PAGUL_FIELDS, PagulCriteria, PagulMagnifications, check_pair, pagul_candidates,
+                    read_pagul_magnifications, read_pagul_photometry)
 from .predict import FluxPrediction, ModelDraws, best_hours, predict_flux, proposal_for
 
 __all__ = ["SurveyConfig", "ClusterInput", "ClusterPlan", "SurveyResult", "plan_cluster", "run_survey",
@@ -134,6 +134,11 @@ class ClusterInput:
     select_model: str | None = None
 
     def __post_init__(self):
+        key = str(self.cluster).lower().replace(" ", "").replace("-", "")
+        if key not in PAGUL_FIELDS:
+            raise InputError(f"--cluster {self.cluster!r}: expected one of {', '.join(PAGUL_FIELDS)} (the fields of the "
+                             f"Pagul et al. 2021 catalogues)")
+        object.__setattr__(self, "cluster", key)
         if not self.lens_specs:
             raise InputError(f"cluster {self.cluster}: no lens model given (--lens)")
         object.__setattr__(self, "lens_specs", tuple(str(s) for s in self.lens_specs))
@@ -473,20 +478,20 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     manifest = _manifest(inputs, cfg)
     resume = _check_out(out, manifest)
     check_output_dir(out)
-    write_text_atomic(out / "survey.json", json.dumps(manifest, indent=1))
     plans, reports = [], []
-    for ci in inputs:
+    for ci in inputs:  # nothing is written before every cluster is planned (a bad input leaves the folder as it was)
         log(f"[{ci.cluster}] selecting from {Path(ci.photometry).name} through {lens_label(ci.selection_spec)}")
-        ens = out / "ensembles" / ci.cluster
-        plan = plan_cluster(ci, cfg, ens, resume)
+        plan = plan_cluster(ci, cfg, out / "ensembles" / ci.cluster, resume)
         log("\n".join(f"  {k:<90s} {v:5d}" for k, v in plan.selection.counts))
         log(f"  -> {len(plan.sources)} targets x their covering models = {len(plan.tasks)} ensembles of {cfg.n} draws")
         for n in plan.notes:
             log(f"  note: {n}")
-        for s in plan.sources:
-            write_source(s, out / "sources" / ci.cluster / f"{s.name}.toml",
-                         header=f"{s.name}: selected by hilens survey (criteria (i)-(vii), docs/survey.md)")
         plans.append(plan)
+    write_text_atomic(out / "survey.json", json.dumps(manifest, indent=1))
+    for plan in plans:
+        for s in plan.sources:
+            write_source(s, out / "sources" / plan.input.cluster / f"{s.name}.toml",
+                         header=f"{s.name}: selected by hilens survey (criteria (i)-(vii), docs/survey.md)")
     tasks = [t for p in plans for t in p.tasks]
     log(f"simulating {len(tasks)} ensembles ({'resuming' if resume else 'fresh'})")
     rep = run_tasks(tasks, scheduler=scheduler, n_workers=n_workers, resume=True, progress=progress, desc="survey")
