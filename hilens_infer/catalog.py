@@ -248,7 +248,8 @@ class Candidates:
     ``mu_catalogue``: a magnification column of the file (None: from the lens model); ``mu_err``
     (per-row uncertainty of it, or None); ``system_names``: per-row name of a published multiple-image
     system (None or "" where none), linking detections exactly as an image catalogue does; ``record``:
-    per-row dict of extra provenance kept in a selected source's ``[catalogue]`` table.
+    per-row dict of extra provenance for a selected source's ``[catalogue]`` table (added to, or replacing, the
+    file, id, z kind and redshift interval the selection records itself).
     """
 
     path: str
@@ -332,9 +333,8 @@ def hffds_candidates(cat: HFFCatalogue, criteria: SelectionCriteria) -> Candidat
              ("iv", f"(iv) not a cluster member (id <= {criteria.member_id_min})", ids <= criteria.member_id_min),
              ("v", "(v) spec-z, or photo-z with (u68 - l68) < 0.2 u68", good_z)]
 
-    def record(r: int) -> dict:
-        return {"file": Path(cat.paths["cat"]).name, "id": int(ids[r]), "z_kind": "spec" if spec[r] else "phot",
-                "l68": float(l68[r]), "u68": float(u68[r])}
+    def record(r: int) -> dict:  # the EAZY interval as written (also for a spec-z, whose own interval is +-0.01 (1+z))
+        return {"l68": float(l68[r]), "u68": float(u68[r])}
 
     return Candidates(cat.paths["cat"], ids, cat["ra"], cat["dec"], z, zlo, zhi, spec, cat["lmass"], err, masks,
                       mu_catalogue=cat[col] if col is not None else None, mu_source=col or "", mu_err=mu_err,

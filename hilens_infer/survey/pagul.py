@@ -40,7 +40,7 @@ from ..schema import nearest_key_hint
 
 __all__ = ["PAGUL_FIELDS", "PHOTOMETRY_COLUMNS", "PagulPhotometry", "PagulMagnifications", "PagulCriteria",
            "read_pagul_photometry", "read_pagul_magnifications", "pagul_candidates", "pagul_files",
-           "system_of_name"]
+           "system_of_name", "cluster_key", "check_pair"]
 
 #: cluster (the project's name, as in models/lenses) -> (file tag of the release, its FIELD value)
 PAGUL_FIELDS = {"abell370": ("a370", "A370clu"), "abell2744": ("a2744", "A2744clu"),
@@ -121,7 +121,9 @@ def _cluster_of_field(field_value: str) -> str | None:
     return None
 
 
-def _check_cluster(cluster: str | None) -> str | None:
+def cluster_key(cluster: str | None) -> str | None:
+    """The project's name of a cluster of the release (``abell370``, ``abell2744``, ``abells1063``; case, blanks
+    and hyphens ignored), None for None; anything else is an :class:`InputError` listing the three."""
     if cluster is None:
         return None
     key = str(cluster).lower().replace(" ", "").replace("-", "")
@@ -137,7 +139,7 @@ def read_pagul_photometry(path, cluster: str | None = None) -> PagulPhotometry:
     Returns a :class:`PagulPhotometry`; errors are :class:`FileFormatError` naming the file, line and column.
     """
     p = Path(path)
-    want = _check_cluster(cluster)
+    want = cluster_key(cluster)
     text = _decode(p)
     rows = list(csv.reader(io.StringIO(text)))
     if not rows or not any(c.strip() for c in rows[0]):
@@ -272,7 +274,7 @@ def read_pagul_magnifications(path, cluster: str | None = None) -> PagulMagnific
     ``cluster``: the file's ``cluster`` column must name it. Returns a :class:`PagulMagnifications`.
     """
     p = Path(path)
-    want = _check_cluster(cluster)
+    want = cluster_key(cluster)
     lines = _decode(p).splitlines()
     headers, data = [], []
     for lineno, raw in enumerate(lines, start=1):
@@ -371,7 +373,7 @@ def read_pagul_magnifications(path, cluster: str | None = None) -> PagulMagnific
 
 def pagul_files(cluster: str, directory) -> tuple[Path, Path]:
     """(photometry CSV, magnification file) of ``cluster`` under ``directory`` (the release's file names)."""
-    key = _check_cluster(cluster)
+    key = cluster_key(cluster)
     tag = PAGUL_FIELDS[key][0]
     d = Path(directory)
     return d / f"photometry_cluster_{tag}.csv", d / f"magnifications_{tag}.cat"
@@ -514,8 +516,7 @@ def pagul_candidates(phot: PagulPhotometry, criteria: SelectionCriteria, pcrit: 
     bib = phot["SIMBAD_RVZ_BIBCODE"] if "SIMBAD_RVZ_BIBCODE" in phot.columns else [""] * n
 
     def record(r: int) -> dict:
-        rec = {"file": Path(phot.path).name, "id": int(phot.ids[r]), "z_kind": "spec" if spec[r] else "phot",
-               "l68": float(z_lo[r]), "u68": float(z_hi[r])}
+        rec = {}
         if names[r]:
             rec["simbad_main_id"] = names[r]
         if spec[r] and bib[r]:

@@ -40,7 +40,7 @@ from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load
 from ..simulate.priors import MassPrior
 from ..simulate.support import FootprintWarning, mass_support
 from ..sources import Source, write_source
-from .pagul import (PAGUL_FIELDS, PagulCriteria, PagulMagnifications, check_pair, pagul_candidates,
+from .pagul import (PagulCriteria, cluster_key, PagulMagnifications, check_pair, pagul_candidates,
                     read_pagul_magnifications, read_pagul_photometry)
 from .predict import FluxPrediction, ModelDraws, best_hours, predict_flux, proposal_for
 
@@ -134,11 +134,7 @@ class ClusterInput:
     select_model: str | None = None
 
     def __post_init__(self):
-        key = str(self.cluster).lower().replace(" ", "").replace("-", "")
-        if key not in PAGUL_FIELDS:
-            raise InputError(f"--cluster {self.cluster!r}: expected one of {', '.join(PAGUL_FIELDS)} (the fields of the "
-                             f"Pagul et al. 2021 catalogues)")
-        object.__setattr__(self, "cluster", key)
+        object.__setattr__(self, "cluster", cluster_key(self.cluster))
         if not self.lens_specs:
             raise InputError(f"cluster {self.cluster}: no lens model given (--lens)")
         object.__setattr__(self, "lens_specs", tuple(str(s) for s in self.lens_specs))
@@ -238,9 +234,12 @@ def model_image_catalogues(lens_specs) -> list:
     return out
 
 
-def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = False) -> ClusterPlan:
+def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = False,
+                 relations: dict | None = None) -> ClusterPlan:
     """Read, select and plan one cluster (module docstring); nothing is ray traced here but the selection's
-    point magnifications and source-plane positions."""
+    point magnifications and source-plane positions. ``relations``: name -> relation for ``cfg.relations``
+    (default: read with :func:`hi.scaling.relation_by_name`)."""
+    relations = relations or {r: relation_by_name(r) for r in cfg.relations}
     cosmo = default_cosmology()
     phot = read_pagul_photometry(ci.photometry, ci.cluster)
     mags = None
@@ -248,11 +247,15 @@ def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = Fa
         mags = read_pagul_magnifications(ci.magnifications, ci.cluster)
         check_pair(phot, mags)
     crit = SelectionCriteria.for_cluster(ci.cluster, merge_kpc=cfg.merge_kpc, flux_min_jyhz=cfg.flux_min_jyhz,
-                                         relation=relation_by_name(cfg.relation))
-    sel_lens = load_lens_cached(ci.selection_spec)
-    if abs(float(sel_lens.z_lens) - CLUSTER_REDSHIFTS[ci.cluster]) > 0.01:
-        raise InputError(f"--lens {ci.selection_spec}: z_lens = {float(sel_lens.z_lens):g}, but {ci.cluster} is at "
-                         f"z = {CLUSTER_REDSHIFTS[ci.cluster]:g} (a model of another cluster?)")
+                                         relation=relations[cfg.relation])
+    lenses = {}
+    for spec in ci.lens_specs:
+        lens = load_lens_cached(spec)
+        if abs(float(lens.z_lens) - CLUSTER_REDSHIFTS[ci.cluster]) > 0.01:
+            raise InputError(f"--lens {spec}: z_lens = {float(lens.z_lens):g}, but {ci.cluster} is at "
+                             f"z = {CLUSTER_REDSHIFTS[ci.cluster]:g} (a model of another cluster?)")
+        lenses[spec] = lens
+    sel_lens = lenses[ci.selection_spec]
     cand = pagul_candidates(phot, crit, cfg.photometry)
     image_cats = model_image_catalogues(ci.lens_specs)
     sel = select_candidates(cand, sel_lens, crit, cluster=ci.cluster, lens_spec=ci.selection_spec, cosmology=cosmo,
@@ -261,16 +264,9 @@ def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = Fa
     if cfg.max_targets is not None and len(kept) > cfg.max_targets:
         kept.sort(key=lambda t: -float(sel.arrays["flux_pred_jyhz"][t[0]]))
         kept = sorted(kept[:cfg.max_targets], key=lambda t: t[0])
-    rels = [relation_by_name(r) for r in cfg.relations]
+    rels = list(relations.values())
     coverage, mu_im, proposal, uncovered, tasks = {}, {}, {}, {}, []
     notes = [f"multiple images linked by {lens_label(s)}'s image catalogue {p.name}" for s, p in image_cats]
-    lenses = {}
-    for spec in ci.lens_specs:
-        lens = load_lens_cached(spec)
-        if abs(float(lens.z_lens) - CLUSTER_REDSHIFTS[ci.cluster]) > 0.01:
-            raise InputError(f"--lens {spec}: z_lens = {float(lens.z_lens):g}, but {ci.cluster} is at "
-                             f"z = {CLUSTER_REDSHIFTS[ci.cluster]:g}")
-        lenses[spec] = lens
     sources = []
     for row, src in kept:
         cov, mus = [], {}
@@ -472,8 +468,7 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     names = [ci.cluster for ci in inputs]
     if len(set(names)) != len(names):
         raise InputError(f"cluster given twice: {', '.join(sorted({n for n in names if names.count(n) > 1}))}")
-    for r in cfg.relations:
-        relation_by_name(r)
+    rels = {r: relation_by_name(r) for r in cfg.relations}  # read (and checked) before any work
     out = Path(out_dir)
     manifest = _manifest(inputs, cfg)
     resume = _check_out(out, manifest)
@@ -481,7 +476,7 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     plans, reports = [], []
     for ci in inputs:  # nothing is written before every cluster is planned (a bad input leaves the folder as it was)
         log(f"[{ci.cluster}] selecting from {Path(ci.photometry).name} through {lens_label(ci.selection_spec)}")
-        plan = plan_cluster(ci, cfg, out / "ensembles" / ci.cluster, resume)
+        plan = plan_cluster(ci, cfg, out / "ensembles" / ci.cluster, resume, rels)
         log("\n".join(f"  {k:<90s} {v:5d}" for k, v in plan.selection.counts))
         log(f"  -> {len(plan.sources)} targets x their covering models = {len(plan.tasks)} ensembles of {cfg.n} draws")
         for n in plan.notes:
@@ -515,7 +510,6 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
         n_fit = fit_survey_emulators(plans, out, log=log, progress=progress)
         log(f"emulators: {n_fit} fitted into {out / 'emulators'}")
     rows, ranking = [], {}
-    rels = {r: relation_by_name(r) for r in cfg.relations}
     preds_all: dict = {}
     for plan in plans:
         draws = _draws_of(plan, out / "ensembles" / plan.input.cluster)
