@@ -50,14 +50,20 @@ def _accepted() -> str:
     return ", ".join(ACCEPTED_UNITS)
 
 
+def check_convention(convention: str, what: str = "flux") -> str:
+    """``convention`` if it is one of :data:`VELOCITY_CONVENTIONS`, else an InputError naming ``what``."""
+    if convention not in VELOCITY_CONVENTIONS:
+        raise InputError(f"{what}: velocity convention must be one of {', '.join(VELOCITY_CONVENTIONS)}, "
+                         f"got {convention!r}")
+    return convention
+
+
 def jyhz_per_jy_kms(z, convention: str = "rest", *, what: str = "flux"):
     """Jy Hz per Jy km/s of a velocity-integrated HI flux at redshift ``z`` (module docstring for the formulas;
     Meyer et al. 2017, PASA 34, e052): ``"rest"`` nu_HI / ((1+z) c), ``"optical"`` nu_HI / ((1+z)^2 c),
     ``"radio"`` nu_HI / c, with nu_HI in Hz and c in km/s. ``z`` >= 0 (scalar or array); ``what`` names the
     input in errors."""
-    if convention not in VELOCITY_CONVENTIONS:
-        raise InputError(f"{what}: velocity convention must be one of {', '.join(VELOCITY_CONVENTIONS)}, "
-                         f"got {convention!r}")
+    check_convention(convention, what)
     if z is None:
         raise InputError(f"{what}: a velocity-integrated flux (Jy km/s) needs the source redshift z to convert to "
                          f"Jy Hz (nu_obs = nu_HI / (1 + z)); give z (or emulators that carry z_source)")
@@ -115,9 +121,7 @@ def flux_to_jyhz(value, z=None, *, convention: str = "rest", what: str = "flux")
     (1 Jy Hz = 1e-26 W m^-2); velocity-integrated ones by S[Jy Hz] = S[Jy km/s] x :func:`jyhz_per_jy_kms`
     (Meyer et al. 2017, PASA 34, e052). ``what`` names the input (``--flux``, ``sigma_jyhz``, ...) in errors.
     """
-    if convention not in VELOCITY_CONVENTIONS:
-        raise InputError(f"{what}: velocity convention must be one of {', '.join(VELOCITY_CONVENTIONS)}, "
-                         f"got {convention!r}")
+    check_convention(convention, what)
     if isinstance(value, (str, bytes)):
         value = parse_flux(value.decode() if isinstance(value, bytes) else value, what=what)
     if not hasattr(value, "unit"):

@@ -56,26 +56,42 @@ def source_redshift(name: str, z) -> float:
     return in_range(name, z, 0.0, Z_SOURCE_MAX, lo_open=True)
 
 
-def check_environment() -> None:
-    """Validate the numeric ``HILENS_*`` environment variables before any work (InputError naming the variable):
-    ``HILENS_GRID_CACHE_MB`` (>= 0 megabytes) and ``HILENS_GRID_THREADS`` (a positive integer). Called by the
-    ``hilens`` entry point right after the arguments are parsed, and by the grid store on its first look-up,
-    so a bad value fails at once on a warm and on an empty cache alike."""
+def env_grid_cache_mb(default: float) -> float:
+    """``$HILENS_GRID_CACHE_MB`` (the grid store's cap, megabytes: a finite number >= 0), else ``default``."""
     import os
 
     raw = os.environ.get("HILENS_GRID_CACHE_MB")
-    if raw is not None:
-        try:
-            mb = float(raw)
-        except ValueError:
-            raise InputError(f"HILENS_GRID_CACHE_MB must be a number of megabytes, got {raw!r}") from None
-        if not (mb >= 0 and math.isfinite(mb)):
-            raise InputError(f"HILENS_GRID_CACHE_MB must be >= 0, got {raw!r}")
+    if raw is None:
+        return float(default)
+    try:
+        mb = float(raw)
+    except ValueError:
+        raise InputError(f"HILENS_GRID_CACHE_MB must be a number of megabytes, got {raw!r}") from None
+    if not (mb >= 0 and math.isfinite(mb)):
+        raise InputError(f"HILENS_GRID_CACHE_MB must be >= 0, got {raw!r}")
+    return mb
+
+
+def env_grid_threads(default: int) -> int:
+    """``$HILENS_GRID_THREADS`` (threads tracing the level grids of one call: a positive integer), else ``default``."""
+    import os
+
     raw = os.environ.get("HILENS_GRID_THREADS")
-    if raw is not None:
-        try:
-            n = int(raw)
-        except ValueError:
-            n = 0
-        if n < 1:
-            raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}")
+    if raw is None:
+        return int(default)
+    try:
+        n = int(raw)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise InputError(f"HILENS_GRID_THREADS must be a positive integer, got {raw!r}")
+    return n
+
+
+def check_environment() -> None:
+    """Validate the numeric ``HILENS_*`` environment variables before any work (InputError naming the variable):
+    ``HILENS_GRID_CACHE_MB`` and ``HILENS_GRID_THREADS`` (their one reader each: :func:`env_grid_cache_mb`,
+    :func:`env_grid_threads`). Called by the ``hilens`` entry point right after the arguments are parsed, and by
+    the grid store on its first look-up, so a bad value fails at once on a warm and on an empty cache alike."""
+    env_grid_cache_mb(0.0)
+    env_grid_threads(1)

@@ -138,7 +138,8 @@ def test_table_flux_units(tmp_path):
     with pytest.raises(FileFormatError, match=r"bad.csv:3: column 'flux_unit': .*accepted:.*mJy km/s"):
         P.read_population_table(bad)
     bad.write_text("\n".join(text[:4] + [text[4].replace("optical", "lsr")]))
-    with pytest.raises(FileFormatError, match=r"bad.csv:5: column 'velocity_convention': 'lsr'"):
+    with pytest.raises(FileFormatError, match=r"bad.csv:5: column 'velocity_convention': velocity convention must be one of "
+                                              r"rest, optical, radio, got 'lsr'"):
         P.read_population_table(bad)
 
 

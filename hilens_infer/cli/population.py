@@ -21,7 +21,6 @@ import json
 import math
 import sys
 
-from ..errors import InputError
 from ._paths import emulator_draws, finite_float, int_at_least, output_dir, output_file
 
 

@@ -19,6 +19,7 @@ it, is skipped) or UTF-16 with its byte-order mark. Imports emulator, schema and
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -123,17 +124,23 @@ def _num(path, line, col, text) -> float:
     return v
 
 
+@functools.lru_cache(maxsize=32)
+def _unit_quantity(unit: str):
+    """1 of ``unit`` as an astropy Quantity (parsed once per unit string: tables repeat one unit on every row)."""
+    from ..units import parse_flux
+
+    return parse_flux(f"1 {unit}", what="column 'flux_unit'")
+
+
 def _row_to_jyhz(path, line, r, nums) -> tuple:
     """A row's flux and sigma in Jy Hz from its ``flux_unit`` / ``velocity_convention`` (module docstring)."""
-    from ..units import VELOCITY_CONVENTIONS, flux_to_jyhz, parse_flux
+    from ..units import check_convention, flux_to_jyhz
 
     conv = r.get("velocity_convention") or "rest"
-    if conv not in VELOCITY_CONVENTIONS:
-        raise FileFormatError(path, f"column 'velocity_convention': {conv!r} is not one of "
-                                    f"{', '.join(VELOCITY_CONVENTIONS)}", line=line)
     unit = r.get("flux_unit") or ""
     try:
-        one = parse_flux(f"1 {unit}", what="column 'flux_unit'") if unit else 1.0
+        check_convention(conv, "column 'velocity_convention'")
+        one = _unit_quantity(unit) if unit else 1.0
         return tuple(flux_to_jyhz(nums[c] * one, nums["z"], convention=conv, what="column 'flux_unit'")
                      for c in ("flux_jyhz", "sigma_jyhz"))
     except InputError as exc:

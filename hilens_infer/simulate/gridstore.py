@@ -43,6 +43,7 @@ import jax
 import numpy as np
 
 from ..errors import InputError
+from ..validate import env_grid_cache_mb
 from ..lens.cache import cosmology_fingerprint, model_hash_memo, write_npz_atomic
 from ..raytrace import RayTable
 
@@ -69,14 +70,7 @@ def grid_store_dir() -> Path | None:
 
 
 def _cap_bytes() -> int:
-    raw = os.environ.get("HILENS_GRID_CACHE_MB", str(DEFAULT_CAP_MB))
-    try:
-        mb = float(raw)
-    except ValueError:
-        raise InputError(f"HILENS_GRID_CACHE_MB must be a number of megabytes, got {raw!r}") from None
-    if not mb >= 0:
-        raise InputError(f"HILENS_GRID_CACHE_MB must be >= 0, got {raw!r}")
-    return int(mb * 1e6)
+    return int(env_grid_cache_mb(DEFAULT_CAP_MB) * 1e6)
 
 
 def store_key(lens, z_source: float, centre_arcsec, radius_arcsec: float, settings, cosmology) -> tuple | None:
