@@ -19,7 +19,7 @@ _apply_seed_shift()     # no-op unless HILENS_TEST_SEED is set (tests on other r
 _enable_persistent_cache()  # warns (never fails) when the folder cannot be written
 _listen()               # compile counter (jaxcache.compile_stats)
 
-__version__ = "0.1.0"
+from ._version import __version__  # noqa: E402
 
 __all__ = ["__version__", "Magnifier"]
 

@@ -39,7 +39,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .calibration import FAST_GRID_SETTINGS, ForwardModel, bias_experiment, fresh_key, quadrature_posteriors, \
     run_sbc, plot_sbc, to_jsonable
 

@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from jax.scipy.special import logsumexp, ndtr
 
-from . import __version__
+from ._version import __version__
 from .errors import FileFormatError, InputError, read_text
 from .schema import check_keys
 from .simset import open_simsets, parse_prior_attr

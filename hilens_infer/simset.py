@@ -36,7 +36,7 @@ import numpy as np
 import xarray as xr
 from scipy import stats as _stats
 
-from . import __version__
+from ._version import __version__
 from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, InputError
 

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import sys
 
-from .. import __version__
+from .._version import __version__
 from ..errors import HilensError
 
 #: command-group modules, in the order they appear in ``hilens --help``

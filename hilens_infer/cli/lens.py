@@ -272,7 +272,7 @@ def export_lens_maps(model, out_dir, pixel_arcsec: float, size_arcsec, *, centre
     Returns a dict: ``files`` {product: Path}, ``nx``, ``ny``, ``pixel_arcsec``, ``multiplane``,
     ``z_source``, ``cosmology``.
     """
-    from .. import __version__
+    from .._version import __version__
     from ..lens.deflection_map import EffectiveDeflectionLens, write_hff_maps
 
     cosmo = cosmology or resolve_cosmology(model, "model")

@@ -13,7 +13,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..cosmology import Cosmology
 from ..emulator import Emulator, EmulatorWarning
 from ..errors import InputError

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import xarray as xr
 
-from .. import __version__
+from .._version import __version__
 from ..simset import DRAW_DIM
 from ..sources import Source
 from .config import ChunkSpec, SimulationConfig

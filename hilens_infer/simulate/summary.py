@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import xarray as xr
 
-from .. import __version__
+from .._version import __version__
 from ..cosmology import Cosmology, default_cosmology
 from ..raytrace import HI_DISK, GridSettings, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
 from ..simset import DRAW_DIM

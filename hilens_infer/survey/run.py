@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..campaign import CampaignTask, run_tasks
 from ..catalog import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
 from ..cosmology import NU_HI_MHZ, default_cosmology

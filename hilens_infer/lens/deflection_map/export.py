@@ -32,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from astropy.io import fits
 
+from ..._version import __version__
 from ...cosmology import Cosmology, default_cosmology
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
@@ -292,8 +293,6 @@ def write_hff_maps(model, out_dir, prefix: str | None = None, pixel_arcsec: floa
         zinfo[p] = (z, e)
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    from ... import __version__
-
     written = {}
     for p in list(prods) + list(magnif):
         hdr = wcs.to_header()
