@@ -53,6 +53,8 @@ from hilens_infer.raytrace import GridSettings, warm_up_tracer  # noqa: E402
 from hilens_infer.simulate import (SimulationConfig, chunk_plan, load_lens_cached, simulate_chunk,  # noqa: E402
                                    warm_up)
 from hilens_infer.sources import Source, load_source, shared_data_dir  # noqa: E402
+from hilens_infer.jaxcache import enable as enable_jax_cache  # noqa: E402
+enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
 TARGET_S = 30 * 60
 

@@ -78,6 +78,8 @@ def _child(args) -> None:
     from hilens_infer.lens.deflection_map import open_hff_lens
     from hilens_infer.simulate import SimulationConfig, simulate
     from hilens_infer.sources import Source
+    from hilens_infer.jaxcache import enable as enable_jax_cache
+    enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
     # the finite-difference curl check of the reader trips on the SIS cusp (one pixel): the maps are ours
     lens = open_hff_lens(args.maps, ZL, check_gradient=False)

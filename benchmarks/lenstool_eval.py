@@ -36,6 +36,8 @@ import hilens_infer  # noqa: F401  (x64)
 from hilens_infer.lens import lenstool as LT
 from hilens_infer.lens.lenstool import plane as LT_plane
 from hilens_infer.lens import profiles as P
+from hilens_infer.jaxcache import enable as enable_jax_cache
+enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1].parent / "shared/data/hff_lenstool/abell2744/cats/best.par"
 

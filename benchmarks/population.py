@@ -22,6 +22,8 @@ import numpy as np  # noqa: E402
 
 from hilens_infer import population as P  # noqa: E402
 from hilens_infer.population.sbc import population_sbc  # noqa: E402
+from hilens_infer.jaxcache import enable as enable_jax_cache  # noqa: E402
+enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
 EMUS = [[P.gaussian_emulator(m, sd, slope_per_dex=-0.1, z_source=1.0, name=f"g{i}")]
         for i, (m, sd) in enumerate(((0.3, 0.10), (0.8, 0.15), (1.3, 0.25)))]

@@ -29,6 +29,8 @@ from hilens_infer.lens.parametric import Component, ParametricLens
 from hilens_infer.raytrace import (HI_DISK, GridSettings, build_source_plane_grid, find_images, hi_disk_params,
                                    hi_disk_radius_arcsec)
 from hilens_infer.sky import SkyFrame
+from hilens_infer.jaxcache import enable as enable_jax_cache
+enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
 Z_LENS, Z_SOURCE, LOG_MHI = 0.375, 0.725, 9.8
 

@@ -43,6 +43,8 @@ def main(argv=None) -> int:
     from hilens_infer.cosmology import default_cosmology
     from hilens_infer.emulator import fit_emulator
     from hilens_infer.simset import SyntheticMuModel, synthetic_simset
+    from hilens_infer.jaxcache import enable as enable_jax_cache
+    enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
     print(f"jax {jax.__version__}, devices {jax.devices()}, cpu count {os.cpu_count()}")
     models = [SyntheticMuModel(base=0.45), SyntheticMuModel(base=0.35, slope=-0.08, amp2=0.15),

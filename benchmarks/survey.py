@@ -105,6 +105,8 @@ def run_unit_benchmark(n: int, k: int = 6) -> dict:
     from hilens_infer.sources import shared_data_dir
     from hilens_infer.survey import pagul_candidates, pagul_files, predict_flux, proposal_for, read_pagul_photometry
     from hilens_infer.survey.predict import ModelDraws
+    from hilens_infer.jaxcache import enable as enable_jax_cache
+    enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
     spec = "abell370-williams-v4"
     ph, _ = pagul_files("abell370", shared_data_dir() / "hff_pagul21")

@@ -172,6 +172,8 @@ def main(argv=None) -> int:
 
     import hilens_infer
     from hilens_infer.simulate import SimulationConfig
+    from hilens_infer.jaxcache import enable as enable_jax_cache
+    enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
     print(f"hilens_infer from {Path(hilens_infer.__file__).parent}; {os.cpu_count()} cores; "
           f"HILENS_CACHE={os.environ.get('HILENS_CACHE', '(default)')}; loadavg at start "

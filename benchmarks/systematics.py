@@ -93,6 +93,8 @@ def main(argv=None) -> int:
     matplotlib.use("Agg")
     from hilens_infer.lens.registry import expand_lens_specs
     from hilens_infer.systematics import compare_lens_models
+    from hilens_infer.jaxcache import enable as enable_jax_cache
+    enable_jax_cache()  # the persistent compilation cache, as the hilens command has it
 
     out = Path(args.out)
     results, rows, scored = {}, [], {}

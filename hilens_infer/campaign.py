@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
+from . import jaxcache
 from .errors import InputError
 from .simulate import (SimulationConfig, chunk_is_valid, chunk_path, chunk_plan, config_hash, lens_label,
                        simulate_to_dir, resolve_realisations)
@@ -164,6 +165,7 @@ def task_is_done(task: CampaignTask) -> bool:
 def run_task(task: CampaignTask) -> TaskResult:
     """Run one task (in a worker); never raises: failures come back as ``ok=False`` with the error."""
     t0 = time.perf_counter()
+    jaxcache.enable()  # the worker's compilation cache, once per process
     try:
         res = simulate_to_dir(task.source, task.lens_spec, task.config, task.out_dir, z_lens=task.z_lens,
                               resume=task.resume, slots=task.slots)

@@ -1,15 +1,21 @@
-"""JAX compilation: the persistent compilation cache (on by default) and a compile counter.
+"""JAX compilation: the persistent compilation cache, stored kernels and a compile counter.
 
 Persistent cache. XLA compiles every jitted kernel once per process (tens to hundreds of ms each); JAX can
-store the compiled executables on disk and reuse them in later processes. :func:`enable_persistent_cache`
-runs when ``hilens_infer`` is imported, so CLI calls, notebooks and Dask workers (which import the package)
-share one cache. Its folder, in order:
+store the compiled executables on disk and reuse them in later processes. Importing the package does not switch
+it on: :func:`enable` does, once per process, and the entry points call it (``hilens``'s ``cli.main``, the
+construction of a :class:`~hilens_infer.Magnifier`, each campaign task in its Dask worker). From Python, call
+``hilens_infer.jaxcache.enable()`` before the first simulation to share the CLI's cache::
+
+    import hilens_infer.jaxcache
+    hilens_infer.jaxcache.enable()      # the folder used, or None (off, or not writable: a warning says why)
+
+Its folder (:func:`hilens_infer.settings.jax_cache_dir`), in order:
 
 * ``$HILENS_JAX_CACHE_DIR`` (relocates the compilation cache alone);
 * ``$HILENS_CACHE/jax`` (``HILENS_CACHE`` is the package's cache root, also used by ``lens/cache.py``);
 * ``~/.cache/hilens/jax``.
 
-``HILENS_JAX_CACHE=0`` (or ``off``/``false``/``no``) turns it off. A folder or cache the user set in JAX itself
+``HILENS_JAX_CACHE=0`` (or ``off``/``false``/``no``) keeps it off. A folder or cache the user set in JAX itself
 (``JAX_COMPILATION_CACHE_DIR`` or ``jax.config``) is left as it is. A folder that cannot be created or written only
 warns (the package then compiles in memory as JAX always does). Every kernel is cached, however fast its
 compile (``jax_persistent_cache_min_compile_time_secs = 0``): ours take 0.02-0.5 s each and are many. The folder
@@ -20,12 +26,14 @@ Stored executables. :func:`stored_kernel` keeps a hot kernel's compiled executab
 (``jax.experimental.serialize_executable``), keyed by the package's source hash, the machine and whatever the
 caller says the program depends on: a later process loads it in ~20 ms, where even a warm JAX cache traces and
 lowers the Python again for its key (0.1-0.3 s per kernel, under the GIL). Used for the ray-table evaluator and the
-deflection-map tracers. Each file starts with the SHA-256 of its contents, checked before anything is deserialized:
-a damaged file (one bit flipped in its machine code aborts the process when loaded) is deleted and compiled again.
+deflection-map tracers, and only while the persistent cache is on (otherwise the jitted function is used as it
+is). Each file starts with the SHA-256 of its contents, checked before anything is deserialized: a damaged file
+(one bit flipped in its machine code aborts the process when loaded) is deleted and compiled again.
 
 Compile counter. :func:`compile_stats` returns running totals of XLA compilations in this process (and their
 seconds: tracing, lowering to MLIR and the backend compile, or the persistent-cache read that replaces it),
-from ``jax.monitoring`` events; the benchmarks and tests take differences of two snapshots.
+from ``jax.monitoring`` events counted from :func:`enable` or the first :func:`compile_stats` call on; the
+benchmarks and tests take differences of two snapshots.
 """
 from __future__ import annotations
 
@@ -42,36 +50,42 @@ from pathlib import Path
 import jax
 import numpy as np
 
-_OFF = ("0", "off", "false", "no")
+from .settings import jax_cache_dir, jax_cache_on
+
 _STATE = {"dir": None, "reason": "not initialised"}
 
 _LOCK = threading.Lock()
 _STATS = {"backend_compiles": 0, "cache_hits": 0, "compile_s": 0.0, "trace_s": 0.0, "lower_s": 0.0}
 _LISTENING = False
+_ENABLED = False
 
 
-def default_jax_cache_dir() -> Path:
-    """Folder of the persistent compilation cache: ``$HILENS_JAX_CACHE_DIR``, else ``$HILENS_CACHE/jax``, else
-    ``~/.cache/hilens/jax``."""
-    env = os.environ.get("HILENS_JAX_CACHE_DIR")
-    if env:
-        return Path(env).expanduser()
-    root = os.environ.get("HILENS_CACHE")
-    return (Path(root).expanduser() if root else Path.home() / ".cache" / "hilens") / "jax"
+def enable() -> Path | None:
+    """Switch on the persistent compilation cache (:func:`enable_persistent_cache` with the folder of the
+    environment) and the compile counter, once per process: later calls change nothing. Returns the cache's
+    folder, or None when it is off (``HILENS_JAX_CACHE=0``) or not writable."""
+    global _ENABLED
+    with _LOCK:
+        first, _ENABLED = not _ENABLED, True
+    if first:
+        listen()
+        enable_persistent_cache()
+    return persistent_cache_status()["dir"]
 
 
 def enable_persistent_cache(path=None) -> Path | None:
-    """Point JAX's persistent compilation cache at ``path`` (default :func:`default_jax_cache_dir`); returns the
+    """Point JAX's persistent compilation cache at ``path`` (default :func:`hilens_infer.settings.jax_cache_dir`),
+    every call (:func:`enable` is the once-per-process switch of the entry points); returns the
     folder used, or None when it is off (``HILENS_JAX_CACHE=0``), set by the user in JAX already (then that folder
     is returned), or not writable (a warning says why)."""
-    if path is None and os.environ.get("HILENS_JAX_CACHE", "1").strip().lower() in _OFF:
+    if path is None and not jax_cache_on():
         _STATE.update(dir=None, reason="HILENS_JAX_CACHE is off")
         return None
     user = jax.config.jax_compilation_cache_dir
     if path is None and user:
         _STATE.update(dir=Path(user), reason="set by the user in JAX")
         return Path(user)
-    d = Path(path).expanduser() if path is not None else default_jax_cache_dir()
+    d = Path(path).expanduser() if path is not None else jax_cache_dir()
     try:
         d.mkdir(parents=True, exist_ok=True)
         probe = d / f".probe-{os.getpid()}-{uuid.uuid4().hex[:8]}"
@@ -123,7 +137,9 @@ def listen() -> None:
 
 def compile_stats() -> dict:
     """Running totals of this process: ``compiles`` (XLA compilations run), ``cache_hits`` (executables read from
-    the persistent cache instead), ``compile_s`` (seconds of tracing + lowering + compiling or cache reads)."""
+    the persistent cache instead), ``compile_s`` (seconds of tracing + lowering + compiling or cache reads),
+    counted from the first call of this or :func:`enable` on."""
+    listen()
     with _LOCK:
         s = dict(_STATS)
     return {"compiles": s["backend_compiles"] - s["cache_hits"], "cache_hits": s["cache_hits"],
@@ -142,12 +158,12 @@ _EXECUTABLE_FORMAT = 2
 _EXEC_MAGIC = b"HILENS-XLA-EXEC-2\n"
 
 
-def _pack_executable(body: bytes) -> bytes:
+def pack_executable(body: bytes) -> bytes:
     """The file bytes of a stored executable: magic, SHA-256 of ``body``, ``body``."""
     return _EXEC_MAGIC + hashlib.sha256(body).digest() + body
 
 
-def _unpack_executable(raw: bytes) -> bytes | None:
+def unpack_executable(raw: bytes) -> bytes | None:
     """``body`` of a stored executable's file, or None when the file is not one or its checksum fails: machine
     code with one bit flipped can abort the process when it is loaded (LLVM ``Unable to allocate section
     memory``), so nothing is deserialized before its SHA-256 is checked."""
@@ -250,7 +266,7 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
     path = folder / "executables" / f"{name}-{digest[:32]}.bin"
     if path.exists():
         try:
-            body = _unpack_executable(path.read_bytes())
+            body = unpack_executable(path.read_bytes())
             if body is None:          # damaged (or an older layout): never deserialized; removed, compiled again
                 path.unlink(missing_ok=True)
                 raise ValueError(f"{path}: checksum mismatch")
@@ -296,7 +312,7 @@ def _save(path: Path, text: str, compiled, example_args) -> None:
             return
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
-        tmp.write_bytes(_pack_executable(pickle.dumps((text, payload, in_tree, out_tree),
+        tmp.write_bytes(pack_executable(pickle.dumps((text, payload, in_tree, out_tree),
                                                       protocol=pickle.HIGHEST_PROTOCOL)))
         os.replace(tmp, path)
     except Exception:  # noqa: BLE001 -- not serializable here, or an unwritable folder: nothing is stored

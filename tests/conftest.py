@@ -5,6 +5,10 @@ from pathlib import Path
 import pytest
 
 import hilens_infer  # noqa: F401  (enables JAX x64 before any test builds arrays)
+import hilens_infer.jaxcache
+
+# the persistent compilation cache and compile counter, on for the whole session as in the CLI
+hilens_infer.jaxcache.enable()
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -450,6 +450,7 @@ _KERNEL_SCRIPT = """
 import sys
 import numpy as np, jax, jax.numpy as jnp
 from hilens_infer import jaxcache
+jaxcache.enable()
 f = jax.jit(lambda x: jnp.sin(x) * 2.0 + jnp.cumsum(x))
 k = jaxcache.stored_kernel("bad-inputs-test", f, np.zeros(64))
 print(repr(float(np.asarray(k(np.ones(64)))[-1])))
@@ -481,9 +482,9 @@ def case_kernel_bitflip(tmp, shared, capsys):
     assert again.returncode == 0, (again.returncode, again.stderr[-2000:])
     assert again.stdout == first.stdout
     # the damaged file was not used: deleted and written again, with a checksum that holds
-    from hilens_infer.jaxcache import _unpack_executable
+    from hilens_infer.jaxcache import unpack_executable
     now = files[0].read_bytes()
-    assert now != bytes(raw) and _unpack_executable(now) is not None
+    assert now != bytes(raw) and unpack_executable(now) is not None
 
 
 # ---- concurrent runs, another source's folder, Ctrl-C -----------------------------------------
@@ -493,6 +494,7 @@ import numpy as np, jax, jax.numpy as jnp
 from hilens_infer import jaxcache
 from hilens_infer.raytrace import RayTable
 from hilens_infer.simulate import gridstore
+jaxcache.enable()
 rng = np.random.default_rng(int(sys.argv[1]))
 n = 20000
 desc = {"test": "two runs, one cache"}
@@ -526,9 +528,9 @@ def case_two_runs_one_cache(tmp, shared, capsys):
         assert p.returncode == 0, err[-2000:]
         assert out.strip().endswith("bad 0"), out          # never a half-written or mixed grid read back
     assert not [f for f in (tmp / "grids").iterdir() if f.suffix != ".npz"]     # no temporary file left
-    from hilens_infer.jaxcache import _unpack_executable
+    from hilens_infer.jaxcache import unpack_executable
     for f in (tmp / "jax" / "executables").glob("two-runs-*.bin"):
-        assert _unpack_executable(f.read_bytes()) is not None
+        assert unpack_executable(f.read_bytes()) is not None
 
 
 def _fake_chunk(tmp, name, chash):

@@ -81,14 +81,14 @@ def test_stored_kernel_ignores_a_file_made_for_another_description(folder):
     x = np.linspace(0.1, 2.0, 512)
     jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(2))
     (path,) = _files(folder)
-    text, payload, in_tree, out_tree = pickle.loads(jaxcache._unpack_executable(path.read_bytes()))
-    path.write_bytes(jaxcache._pack_executable(pickle.dumps((text.replace('"jax"', '"jax-other"'), payload, in_tree,
+    text, payload, in_tree, out_tree = pickle.loads(jaxcache.unpack_executable(path.read_bytes()))
+    path.write_bytes(jaxcache.pack_executable(pickle.dumps((text.replace('"jax"', '"jax-other"'), payload, in_tree,
                                                              out_tree))))
     jaxcache._STORED.clear()
     g = jaxcache.stored_kernel("test-kernel", _kernel, x, np.int32(2))
     jaxcache.wait_for_stored_kernels()
     assert float(g(x, np.int32(2))) == float(_kernel(x, np.int32(2)))
-    assert pickle.loads(jaxcache._unpack_executable(path.read_bytes()))[0] == text
+    assert pickle.loads(jaxcache.unpack_executable(path.read_bytes()))[0] == text
 
 
 def test_stored_kernel_is_the_function_itself_when_the_cache_is_off(folder, monkeypatch):

@@ -9,11 +9,12 @@ import pytest
 import jax.numpy as jnp
 
 from hilens_infer.errors import InputError
-from hilens_infer.lens.cache import (cached_deflection_grid, default_cache_dir, evaluate_deflection_grid,
-                                     grid_cache_key, model_fingerprint, model_hash)
+from hilens_infer.lens.cache import (cached_deflection_grid, evaluate_deflection_grid, grid_cache_key,
+                                     model_fingerprint, model_hash)
 from hilens_infer.lens.deflection_map import DeflectionMapLens
 from hilens_infer.lens.lenstool import load_lens_model
 from hilens_infer.lens.parametric import parse_lens_spec
+from hilens_infer.settings import cache_root
 
 SPEC = "sie:theta_e=15,q=0.8,pa=20,core=1.5,ra=39.97134,dec=-1.58226,z=0.375+shear:gamma=0.03,pa=10"
 X = np.linspace(-20.0, 20.0, 41)
@@ -101,12 +102,12 @@ def test_corrupt_or_mismatching_file_is_recomputed(tmp_path):
 
 def test_cache_dir_from_environment_and_unwritable_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("HILENS_CACHE", str(tmp_path / "envcache"))
-    assert default_cache_dir() == tmp_path / "envcache"
+    assert cache_root() == tmp_path / "envcache"
     lens = parse_lens_spec(SPEC)
     _, _, info = cached_deflection_grid(lens, X[:5], Y[:4], return_info=True)
     assert info["path"].parent == tmp_path / "envcache" and info["path"].exists()
     monkeypatch.delenv("HILENS_CACHE")
-    assert default_cache_dir() == __import__("pathlib").Path.home() / ".cache" / "hilens"
+    assert cache_root() == __import__("pathlib").Path.home() / ".cache" / "hilens"
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.warns(UserWarning, match="could not write"):

@@ -9,6 +9,7 @@ from hilens_infer import jaxcache
 from hilens_infer.errors import InputError
 from hilens_infer.lens.parametric import parse_lens_spec
 from hilens_infer.raytrace import GridSettings, magnify_hi_disk
+from hilens_infer.settings import jax_cache_dir
 from hilens_infer.simulate import Magnifier, magnify_draws
 
 SIS_SPEC = "sis:theta_e=20,ra=39.97134,dec=-1.58226,z=0.375"
@@ -134,7 +135,7 @@ def test_persistent_cache_switch_and_unwritable_folder(tmp_path, monkeypatch):
     with pytest.warns(RuntimeWarning, match="cannot be written"):
         assert jaxcache.enable_persistent_cache(blocker / "jax") is None
     monkeypatch.setenv("HILENS_JAX_CACHE_DIR", str(tmp_path / "elsewhere"))
-    assert jaxcache.default_jax_cache_dir() == tmp_path / "elsewhere"
+    assert jax_cache_dir() == tmp_path / "elsewhere"
     monkeypatch.delenv("HILENS_JAX_CACHE_DIR")
     monkeypatch.setenv("HILENS_CACHE", str(tmp_path / "root"))
-    assert jaxcache.default_jax_cache_dir() == tmp_path / "root" / "jax"
+    assert jax_cache_dir() == tmp_path / "root" / "jax"

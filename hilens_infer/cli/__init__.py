@@ -44,9 +44,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 1
     try:
-        from ..validate import check_environment
+        from ..jaxcache import enable as enable_jax_cache
+        from ..settings import check_environment
 
         check_environment()           # HILENS_* variables, before any work
+        enable_jax_cache()            # persistent compilation cache (HILENS_JAX_CACHE, HILENS_JAX_CACHE_DIR)
         return int(args.func(args) or 0)
     except HilensError as exc:
         print(f"hilens: error: {exc}", file=sys.stderr)

@@ -28,17 +28,17 @@ def _folder_size(d: Path | None) -> tuple[int, int]:
 def cache_folders() -> dict:
     """``{name: {"dir", "enabled", "files", "bytes"}}`` of the compilation cache, the grid store and the deflection
     cache (the deflection cache's folder holds the other two by default: its own files are its ``*.npz``)."""
-    from ..jaxcache import default_jax_cache_dir, persistent_cache_status
-    from ..lens.cache import default_cache_dir
+    from ..jaxcache import persistent_cache_status
+    from ..settings import cache_root, jax_cache_dir
     from ..simulate.gridstore import grid_store_dir, store_info
 
-    jax_dir = persistent_cache_status()["dir"] or default_jax_cache_dir()
+    jax_dir = persistent_cache_status()["dir"] or jax_cache_dir()
     out = {"compiled_kernels": {"dir": str(jax_dir), "enabled": persistent_cache_status()["dir"] is not None}}
     out["compiled_kernels"]["files"], out["compiled_kernels"]["bytes"] = _folder_size(Path(jax_dir))
     g = store_info()
     out["level_grids"] = {"dir": g["dir"] or str(grid_store_dir() or ""), "enabled": g["enabled"],
                           "files": g["files"], "bytes": g["bytes"], "cap_bytes": g["cap_bytes"]}
-    d = default_cache_dir()
+    d = cache_root()
     defl = list(d.glob("*.npz")) if d.exists() else []
     out["deflection_fields"] = {"dir": str(d), "enabled": True, "files": len(defl),
                                 "bytes": int(sum(p.stat().st_size for p in defl))}

@@ -25,7 +25,6 @@ from __future__ import annotations
 from ._paths import emulator_draws, flux_value, output_dir, output_file
 
 import json
-import os
 import sys
 import warnings
 from pathlib import Path
@@ -164,19 +163,6 @@ def _validate(emu_path, sims, args) -> int:
     return 0 if ok else 1
 
 
-def _enable_compile_cache() -> None:
-    """Persist XLA compilations between CLI calls (``HILENS_JAX_CACHE``; '0' disables)."""
-    loc = os.environ.get("HILENS_JAX_CACHE", str(Path.home() / ".cache" / "hilens" / "jax"))
-    if loc in ("0", ""):
-        return
-    try:
-        import jax
-        Path(loc).mkdir(parents=True, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", loc)
-    except Exception:  # noqa: BLE001 - the cache is an optimisation only
-        pass
-
-
 def _cmd_reconstruct(args) -> int:
     try:
         return _reconstruct(args)
@@ -188,7 +174,6 @@ def _reconstruct(args) -> int:
     from .. import infer
     from ..emulator import load_emulator
 
-    _enable_compile_cache()
     prior = infer.parse_prior(args.prior)
     built = None
     if args.emulators and (args.source or args.lens):

@@ -25,7 +25,7 @@ Files and trust
 ---------------
 ``<cache_dir>/<key>.npz`` (uncompressed NumPy archive: ``ax``, ``ay`` (ny, nx) arcsec, the grid
 axes ``x``, ``y``, the ``key`` and the JSON ``description``). ``cache_dir`` is the argument, else
-``$HILENS_CACHE``, else ``~/.cache/hilens``. Files are written atomically (a temporary file in the
+``settings.cache_root()`` (``$HILENS_CACHE``, else ``~/.cache/hilens``). Files are written atomically (a temporary file in the
 same directory, flushed and ``os.replace``-d onto the final name), so a reader never sees a half
 written file. A file that cannot be read, or whose stored key, grid, shapes or finiteness do not
 match, is recomputed and overwritten -- never trusted. A cache directory that cannot be written
@@ -47,8 +47,9 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..settings import cache_root
 
-__all__ = ["CACHE_FORMAT", "EVALUATION_VERSION", "default_cache_dir", "cosmology_fingerprint",
+__all__ = ["CACHE_FORMAT", "EVALUATION_VERSION", "cosmology_fingerprint",
            "model_fingerprint", "model_hash", "grid_cache_key", "cached_deflection_grid", "evaluate_deflection_grid",
            "is_multiplane"]
 
@@ -58,12 +59,6 @@ CACHE_FORMAT = 1
 EVALUATION_VERSION = 1
 #: points per model evaluation (bounds memory: ~ a few hundred bytes per point in the kernels)
 DEFAULT_CHUNK_POINTS = 1 << 18
-
-
-def default_cache_dir() -> Path:
-    """``$HILENS_CACHE`` if set, else ``~/.cache/hilens``."""
-    env = os.environ.get("HILENS_CACHE")
-    return Path(env).expanduser() if env else Path.home() / ".cache" / "hilens"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -324,7 +319,7 @@ def cached_deflection_grid(model, x_arcsec_1d, y_arcsec_1d, cache_dir=None, z_so
     x_arcsec_1d, y_arcsec_1d:
         Grid axes, frame offsets in arcsec (x East, y North); the grid is their outer product.
     cache_dir:
-        Directory of the cache files (default :func:`default_cache_dir`).
+        Directory of the cache files (default :func:`hilens_infer.settings.cache_root`).
     z_source:
         Source redshift; required for models with several lens planes (the effective deflection
         for that redshift, part of the key), ignored otherwise (the D_LS/D_S = 1 deflection does
@@ -346,7 +341,7 @@ def cached_deflection_grid(model, x_arcsec_1d, y_arcsec_1d, cache_dir=None, z_so
     y = _axis("y_arcsec_1d", y_arcsec_1d)
     desc = _description(model, x, y, z_source, cosmology)
     key = hashlib.sha256(_canonical_json(desc).encode()).hexdigest()
-    d = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
+    d = Path(cache_dir).expanduser() if cache_dir is not None else cache_root()
     path = d / f"{key}.npz"
     got = _load(path, key, x, y) if path.exists() else None
     if got is not None:

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
+from ..jaxcache import stored_kernel
 from .hidisk import hi_disk_radius_arcsec
 
 if TYPE_CHECKING:
@@ -341,8 +342,6 @@ def _evaluator32():
     call does not rebuild the example arrays."""
     hit = _EVAL32.get(_CHUNK)
     if hit is None:
-        from ..jaxcache import stored_kernel
-
         z = np.zeros(_CHUNK, np.float32)
         hit = _EVAL32[_CHUNK] = stored_kernel("eval_chunk32", _eval_chunk32, z, z, z, np.zeros((_EVAL_BATCH, 7)),
                                               np.zeros(_EVAL_BATCH, np.int32))

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
+from ..jaxcache import persistent_cache_status, stored_kernel
 
 #: rays per jitted call of a tracer (bounds memory): every call is padded to whole chunks of this one shape, so a
 #: lens has one compiled tracer (a map tracer compiles in ~0.3 s; a second, smaller shape for short calls cost one
@@ -73,8 +74,6 @@ def _jitted(lens, z_source=None, cosmology=None):
             if np.shape(x) != (_TRACE_CHUNK,) or np.shape(y) != (_TRACE_CHUNK,):
                 return inner(leaves, x, y)
             if not resolved:
-                from ..jaxcache import persistent_cache_status, stored_kernel
-
                 key = _stored_key(lens, z_source, cosmology) if persistent_cache_status()["dir"] else None
                 resolved.append(inner if key is None else stored_kernel("tracer", inner, leaves, x, y, key=key))
             return resolved[0](leaves, x, y)

@@ -42,7 +42,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from ..validate import env_grid_threads
+from ..settings import grid_threads
 from ..hi.disk import Q_MIN, solve_rd_kpc_numpy
 from ..jaxcache import compile_stats
 from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
@@ -279,7 +279,7 @@ def _join_compile_ahead() -> None:
 def _grid_workers() -> int:
     """Threads that trace the grids of one call: ``$HILENS_GRID_THREADS``, else min(2, cores) (more would mostly add
     memory: each grid being traced holds its kept rays and a batch; campaign workers, one per core, set 1)."""
-    return env_grid_threads(min(2, os.cpu_count() or 1))
+    return grid_threads(min(2, os.cpu_count() or 1))
 
 
 def _grid_trimmed(*args):

@@ -43,7 +43,7 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from ..validate import env_grid_cache_mb
+from ..settings import grid_cache_dir, grid_cache_mb, grid_cache_on
 from ..lens.cache import cosmology_fingerprint, model_hash_memo, write_npz_atomic
 from ..raytrace import RayTable
 
@@ -53,24 +53,17 @@ STORE_FORMAT = 1
 BUILDER_VERSION = 1
 #: default size cap of the folder (MB)
 DEFAULT_CAP_MB = 2048
-_OFF = ("0", "off", "false", "no")
 _WARNED = {"unwritable": False}
 #: model_hash per lens object (hashing a 1500^2 map's arrays takes ~50 ms): weak keys, so lenses are not kept alive
 
 
 def grid_store_dir() -> Path | None:
     """The store's folder, or None when ``HILENS_GRID_CACHE`` turns it off (module docstring)."""
-    if os.environ.get("HILENS_GRID_CACHE", "1").strip().lower() in _OFF:
-        return None
-    env = os.environ.get("HILENS_GRID_CACHE_DIR")
-    if env:
-        return Path(env).expanduser()
-    root = os.environ.get("HILENS_CACHE")
-    return (Path(root).expanduser() if root else Path.home() / ".cache" / "hilens") / "grids"
+    return grid_cache_dir() if grid_cache_on() else None
 
 
 def _cap_bytes() -> int:
-    return int(env_grid_cache_mb(DEFAULT_CAP_MB) * 1e6)
+    return int(grid_cache_mb(DEFAULT_CAP_MB) * 1e6)
 
 
 def store_key(lens, z_source: float, centre_arcsec, radius_arcsec: float, settings, cosmology) -> tuple | None:

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..jaxcache import enable as enable_jax_cache
 from ..raytrace import GridSettings
 from ..validate import LOG_MHI_RANGE, in_range, source_redshift
 from .grids import compile_ahead, magnify_draws, prepare_level_grids, source_q_min
@@ -64,6 +65,7 @@ class Magnifier:
                  ra_deg: float | None = None, dec_deg: float | None = None, centre_arcsec=None,
                  log_mhi_range=(8.0, 11.0), r_c: float | None = None, q_min: float | None = None,
                  settings: GridSettings | None = None, cosmology: Cosmology | None = None, position: str = "auto"):
+        enable_jax_cache()  # the persistent compilation cache, once per process
         if isinstance(lens, str):
             from ..lens.registry import load_lens
 
