@@ -6,16 +6,13 @@ loses ~1e-7 relative, which becomes percent-level errors in magnification next t
 
 Nothing else happens at import. JAX's persistent compilation cache is switched on by the entry points (the
 ``hilens`` command, :class:`Magnifier`, campaign workers); from Python call ``hilens_infer.jaxcache.enable()``
-(:mod:`hilens_infer.jaxcache`).
+(:mod:`hilens_infer.jaxcache`). Seeds become JAX keys and NumPy generators in :mod:`hilens_infer.random`.
 """
 import jax
 
 jax.config.update("jax_enable_x64", True)
 
-from ._testing import apply_seed_shift as _apply_seed_shift  # noqa: E402
 from ._version import __version__  # noqa: E402
-
-_apply_seed_shift()     # no-op unless HILENS_TEST_SEED is set (tests on other random numbers)
 
 __all__ = ["__version__", "Magnifier"]
 

@@ -35,6 +35,7 @@ import numpy as np
 import optax
 from jax.scipy.special import logsumexp, ndtr
 
+from . import random as hrandom
 from ._version import __version__
 from .errors import FileFormatError, InputError, read_text
 from .schema import check_keys
@@ -727,7 +728,7 @@ def fit_emulator(simsets, config: EmulatorConfig | None = None, **overrides) -> 
     ys = (y - y_loc) / y_scale
     t = (x - lo) / (hi - lo)
     basis_np = np.asarray(bspline_basis(t, knots, int(cfg.degree)))  # (N, B)
-    key = jax.random.PRNGKey(int(cfg.seed))
+    key = hrandom.key(int(cfg.seed))
     p0 = _init_coefs(t, ys, {"knots": knots, "degree": int(cfg.degree)}, k_comp, n_basis, key)
     p0 = jax.tree_util.tree_map(jnp.asarray, p0)
     basis = jnp.asarray(basis_np)

@@ -32,5 +32,5 @@ def shared_data() -> Path:
     return d
 
 
-# HILENS_TEST_SEED=K (K != 0) shifts every integer seed by K in the tests, the package and its Dask workers:
-# it is applied when hilens_infer is imported (hilens_infer/_testing.py), above.
+# HILENS_TEST_SEED=K (K != 0) shifts every integer seed by K in the package, its Dask workers and the tests' own
+# seeds: hilens_infer.random applies it (key(seed), rng(seed)); tests make their keys and generators there too.

@@ -12,11 +12,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-import jax
 import numpy as np
 import pytest
 from astropy.io import fits
 
+from hilens_infer import random as hrandom
 from hilens_infer.errors import FileFormatError, FootprintError, InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -185,7 +185,7 @@ def case_emulate_folder(tmp, shared, capsys):
     from hilens_infer.emulator import fit_emulator
     from hilens_infer.simset import synthetic_simset
     from hilens_infer.simulate.files import write_chunk
-    ds = synthetic_simset(jax.random.PRNGKey(1), 600, seed=1)
+    ds = synthetic_simset(hrandom.key(1), 600, seed=1)
     for k, sl in enumerate((slice(0, 300), slice(300, 600))):
         write_chunk(ds.isel(draw=sl), tmp / f"s__t__c{k:04d}.nc")
     emu = fit_emulator(tmp, adam_steps=20, lbfgs_steps=0)
@@ -195,9 +195,9 @@ def case_emulate_folder(tmp, shared, capsys):
 def case_validate_thin_bins(tmp, shared, capsys):
     from hilens_infer.emulator import fit_emulator, validate_emulator
     from hilens_infer.simset import synthetic_simset
-    ds = synthetic_simset(jax.random.PRNGKey(2), 600, seed=2)
+    ds = synthetic_simset(hrandom.key(2), 600, seed=2)
     emu = fit_emulator(ds, adam_steps=20, lbfgs_steps=0)
-    held = synthetic_simset(jax.random.PRNGKey(3), 30, seed=3)
+    held = synthetic_simset(hrandom.key(3), 30, seed=3)
     _raises(InputError, r"needs >= 10 held-out draws in every one of the 5 mass bins.*fewer bins",
             lambda: validate_emulator(emu, held, n_bins=5))
 
@@ -215,7 +215,7 @@ def case_posterior_from_netcdf(tmp, shared, capsys):
     import arviz as az
 
     from hilens_infer.infer import save_posterior
-    idata = az.from_dict(posterior={"log_mhi": np.random.default_rng(0).normal(9.5, 0.1, (2, 50))})
+    idata = az.from_dict(posterior={"log_mhi": hrandom.rng(0).normal(9.5, 0.1, (2, 50))})
     p = save_posterior(idata, tmp / "sub" / "posterior.nc")
     back = az.from_netcdf(str(p))                        # the documented way, default engine
     assert np.array_equal(back.posterior["log_mhi"].values, idata.posterior["log_mhi"].values)
@@ -226,7 +226,7 @@ def case_chunk_changed(tmp, shared, capsys):
 
     from hilens_infer.simset import open_simsets, synthetic_simset
     from hilens_infer.simulate.files import write_chunk
-    p = write_chunk(synthetic_simset(jax.random.PRNGKey(4), 50, seed=4), tmp / "s__t__c0000.nc")
+    p = write_chunk(synthetic_simset(hrandom.key(4), 50, seed=4), tmp / "s__t__c0000.nc")
     ds = xr.load_dataset(p)
     ds["mu"].values[7] *= 1.01
     ds.to_netcdf(tmp / "s__t__c0001.nc")
@@ -238,7 +238,7 @@ def case_emulator_unknown_key(tmp, shared, capsys):
 
     from hilens_infer.emulator import fit_emulator, load_emulator
     from hilens_infer.simset import synthetic_simset
-    emu = fit_emulator(synthetic_simset(jax.random.PRNGKey(5), 400, seed=5), adam_steps=10, lbfgs_steps=0)
+    emu = fit_emulator(synthetic_simset(hrandom.key(5), 400, seed=5), adam_steps=10, lbfgs_steps=0)
     d = emu.to_dict()
     d["model"]["sd_flor_dex"] = d["model"].pop("sd_floor_dex")
     p = tmp / "emu.json"

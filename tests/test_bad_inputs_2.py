@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from astropy.io import fits
 
+from hilens_infer import random as hrandom
 from hilens_infer.errors import FileFormatError, InputError
 from test_bad_inputs import Case, _cli_exit2, _raises
 
@@ -202,7 +203,7 @@ def case_emulators_simset(tmp, shared, capsys):
     from hilens_infer.emulator import load_emulator
     from hilens_infer.simset import synthetic_simset
     from hilens_infer.simulate.files import write_chunk
-    p = write_chunk(synthetic_simset(jax.random.PRNGKey(4), 20, seed=4), tmp / "s__t__c0000.nc")
+    p = write_chunk(synthetic_simset(hrandom.key(4), 20, seed=4), tmp / "s__t__c0000.nc")
     _raises(FileFormatError, r"s__t__c0000.nc: this is a netCDF-4/HDF5 file \(a SimulationSet chunk, or a "
                              r"posterior\), not an emulator JSON file \(hilens emulate writes them\)",
             lambda: load_emulator(p))
@@ -299,7 +300,7 @@ def case_emulate_duplicate_chunks(tmp, shared, capsys):
 
     from hilens_infer.simset import DuplicateChunkWarning, open_simsets, synthetic_simset
     from hilens_infer.simulate.files import write_chunk
-    ds = synthetic_simset(jax.random.PRNGKey(1), 60, seed=1)
+    ds = synthetic_simset(hrandom.key(1), 60, seed=1)
     ps = [write_chunk(ds.isel(draw=slice(30 * k, 30 * (k + 1))), tmp / f"s__t__c{k:04d}.nc") for k in range(2)]
     (tmp / "copy").mkdir()
     shutil.copy(ps[0], tmp / "copy" / "again.nc")
@@ -492,10 +493,11 @@ _STORE_SCRIPT = """
 import sys
 import numpy as np, jax, jax.numpy as jnp
 from hilens_infer import jaxcache
+from hilens_infer import random as hrandom
 from hilens_infer.raytrace import RayTable
 from hilens_infer.simulate import gridstore
 jaxcache.enable()
-rng = np.random.default_rng(int(sys.argv[1]))
+rng = hrandom.rng(int(sys.argv[1]))
 n = 20000
 desc = {"test": "two runs, one cache"}
 bad = 0
@@ -538,7 +540,7 @@ def _fake_chunk(tmp, name, chash):
 
     from hilens_infer.simset import synthetic_simset
     from hilens_infer.simulate.files import write_chunk
-    ds = synthetic_simset(jax.random.PRNGKey(9), 10, seed=9)
+    ds = synthetic_simset(hrandom.key(9), 10, seed=9)
     ds.attrs.update({"config_hash": chash, "chunk": 0, "source": "b"})
     return write_chunk(ds, tmp / name)
 
@@ -585,7 +587,7 @@ def case_interrupted_writes(tmp, shared, capsys):
         return half
 
     d = tmp / "sims"
-    ds = synthetic_simset(jax.random.PRNGKey(3), 20, seed=3)
+    ds = synthetic_simset(hrandom.key(3), 20, seed=3)
     orig = xr.Dataset.to_netcdf
     xr.Dataset.to_netcdf = interrupting(orig)
     try:

@@ -32,6 +32,7 @@ from astropy.io import fits
 from astropy.wcs import WCS
 from scipy import ndimage
 
+from hilens_infer import random as hrandom
 from hilens_infer.hi.disk import projected_surface_density, solve_rd_kpc
 
 ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
@@ -236,7 +237,7 @@ def test_williams_map_mu_matches_brute_force(shared_data):
                       f"hlsp_frontier_model_abells1063_williams_v4_{a}-arcsec-deflect.fits" for a in "xy")
     bilinear = WilliamsBrute(x_path, y_path, lens.z_lens, src.z, lens.frame, order=1)
     # the reader is independent: it must give the package's bilinear beta (both exact at map pixel centres)
-    rng = np.random.default_rng(10)
+    rng = hrandom.rng(10)
     xs, ys = centre[0] + rng.uniform(-40.0, 40.0, 2000), centre[1] + rng.uniform(-40.0, 40.0, 2000)
     bx, by = (np.asarray(b) for b in lens.source_positions(xs, ys, src.z))
     ox, oy = bilinear(xs, ys)

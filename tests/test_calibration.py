@@ -7,10 +7,10 @@ issue's acceptance checks on the demo source with fresh ray-traced mocks (1000 S
 import math
 import warnings
 
-import jax
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 import hilens_infer  # noqa: F401
 from hilens_infer import calibration as C
 from hilens_infer.cosmology import default_cosmology
@@ -25,7 +25,7 @@ PRIOR = LogUniformPrior(8.0, 11.0)
 @pytest.fixture(scope="module")
 def fake():
     """A fake ensemble with a skewed, bimodal p(log mu | log M) and its emulator (fitted quickly)."""
-    ds = synthetic_simset(jax.random.PRNGKey(3), 3000, (8.0, 11.0), SyntheticMuModel(), source="fake",
+    ds = synthetic_simset(hrandom.key(3), 3000, (8.0, 11.0), SyntheticMuModel(), source="fake",
                           lens_model="fake-lens", z_source=0.7)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -37,7 +37,7 @@ def fake():
 # statistics helpers
 # ------------------------------------------------------------------------------------------------
 def test_sbc_ranks_and_uniformity():
-    rng = np.random.default_rng(0)
+    rng = hrandom.rng(0)
     n, L = 2000, 99
     truth = rng.normal(size=n)
     draws = rng.normal(size=(n, L))  # calibrated: truth and draws from the same distribution
@@ -117,7 +117,7 @@ def test_quadrature_agrees_with_raw_draw_grid_posterior(fake):
     fl = np.array([0.5, 3.0, 15.0, 60.0])
     levels = [0.16, 0.5, 0.84]
     q = C.quadrature_posteriors(emu, fl, fl / 5, PRIOR).quantile(levels)
-    rng = np.random.default_rng(11)
+    rng = hrandom.rng(11)
     n = ds.sizes["draw"]
     boots = [ds.isel(draw=rng.integers(0, n, n)) for _ in range(20)]
     for i, f in enumerate(fl):

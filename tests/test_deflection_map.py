@@ -16,6 +16,7 @@ import pytest
 from astropy.io import fits
 from astropy.wcs import WCS
 
+from hilens_infer import random as hrandom
 import hilens_infer  # noqa: F401
 from hilens_infer.cosmology import default_cosmology
 from hilens_infer.errors import FileFormatError, FootprintError, InputError
@@ -209,7 +210,7 @@ def test_protocol_and_geometry(maplens):
 
 def test_exact_at_pixel_centres(maplens, sis):
     n, p = 160, 0.5
-    rng = np.random.default_rng(0)
+    rng = hrandom.rng(0)
     i, j = rng.integers(0, n, 500), rng.integers(0, n, 500)
     i[:4], j[:4] = [0, n - 1, 0, n - 1], [0, 0, n - 1, n - 1]  # corners too
     x, y = -(i - (n - 1) / 2) * p, (j - (n - 1) / 2) * p
@@ -221,7 +222,7 @@ def test_exact_at_pixel_centres(maplens, sis):
 
 
 def test_bilinear_error_within_h2_over_8_bound(maplens, sis):
-    rng = np.random.default_rng(1)
+    rng = hrandom.rng(1)
     x, y = rng.uniform(-39, 39, 1500), rng.uniform(-39, 39, 1500)
     x[:200], y[:200] = rng.uniform(1, 14, 200), rng.uniform(-11, 3, 200)  # oversample the core
     ae, an = maplens.deflection_arcsec(x, y)
@@ -238,7 +239,7 @@ def test_bilinear_error_within_h2_over_8_bound(maplens, sis):
 
 
 def test_bicubic_third_order_better(maplens, sis):
-    rng = np.random.default_rng(2)
+    rng = hrandom.rng(2)
     x, y = rng.uniform(-39, 39, 3000), rng.uniform(-39, 39, 3000)
     te, tn = sis.deflection_arcsec(x, y)
     e_lin = np.hypot(*(np.asarray(a - t) for a, t in zip(maplens.deflection_arcsec(x, y), (te, tn))))
@@ -303,7 +304,7 @@ def test_source_radec_matches_independent(manual, frame_kind):
     m = manual
     frame = None if frame_kind == "reference" else SkyFrame(m["ra_l"], m["dec_l"])
     L = read_hff_maps(m["x"], m["y"], ZL, frame=frame)
-    rng = np.random.default_rng(3)
+    rng = hrandom.rng(3)
     i, j = rng.integers(0, m["n"], 40), rng.integers(0, m["n"], 40)
     ra, dec = m["w"].all_pix2world(i.astype(float), j.astype(float), 0)
     # independent: gnomonic plane of CRVAL (vector formulas), analytic deflection, back to RA/Dec
@@ -328,7 +329,7 @@ def test_pixels_variant_equals_arcsec(manual, tmp_path):
     La = read_hff_maps(m["x"], m["y"], ZL)
     Lp = read_hff_maps(xp, yp, ZL)
     assert Lp.meta.unit == "pixels"
-    rng = np.random.default_rng(4)
+    rng = hrandom.rng(4)
     x, y = rng.uniform(-25, 25, 500), rng.uniform(-25, 25, 500)
     np.testing.assert_allclose(np.asarray(Lp.deflection_arcsec(x, y)), np.asarray(La.deflection_arcsec(x, y)),
                                rtol=0, atol=1e-12)
@@ -474,7 +475,7 @@ def test_rotated_wcs_matches_unrotated(tmp_path, sis):
     Lr = read_hff_maps(*write_pair(tmp_path, axr, ayr, wr, stem="r30"), ZL)
     _, u = make_wcs(n, p, 30.0)
     np.testing.assert_allclose(Lr.meta.jacobian, u * p, atol=1e-12)
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     x, y = rng.uniform(-24, 24, 1500), rng.uniform(-24, 24, 1500)  # inside both (rotated half-width >= 35")
     x[:150], y[:150] = rng.uniform(2, 13, 150), rng.uniform(-9, 1, 150)
     te, tn = (np.asarray(a) for a in sis.deflection_arcsec(x, y))
@@ -585,7 +586,7 @@ def test_hlsp_names_find_pair_and_recentred_grid(tmp_path, sis):
     # read back in the model's frame: matches the analytic lens to interpolation (+ float32) error
     L = open_hff_lens(tmp_path, ZL, prefix="hlsp_frontier_model_abell370", frame=sis.frame)
     assert L.name == "hlsp_frontier_model_abell370_test_v1"
-    rng = np.random.default_rng(6)
+    rng = hrandom.rng(6)
     x, y = rng.uniform(-14, 42, 800), rng.uniform(-14, 42, 800)
     x, y = x[np.asarray(L.inside(x, y))], y[np.asarray(L.inside(x, y))]
     te, tn = (np.asarray(a) for a in sis.deflection_arcsec(x, y))
@@ -608,7 +609,7 @@ def test_reexport_of_a_map_model(tmp_path, maplens):
 def test_with_frame_consistent(maplens, sis):
     fr = SkyFrame(*map(float, maplens.frame.to_radec(10.0, -5.0)))
     L2 = maplens.with_frame(fr)
-    rng = np.random.default_rng(7)
+    rng = hrandom.rng(7)
     x, y = rng.uniform(-30, 30, 200), rng.uniform(-30, 30, 200)
     ra, dec = maplens.frame.to_radec(x, y)
     x2, y2 = fr.to_offsets(ra, dec)
@@ -639,7 +640,7 @@ def test_large_float32_map_memmap(tmp_path):
     t0 = time.perf_counter()
     L = read_hff_maps(*paths, ZL)
     t_read = time.perf_counter() - t0
-    rng = np.random.default_rng(8)
+    rng = hrandom.rng(8)
     x, y = rng.uniform(-290, 290, 10**6), rng.uniform(-290, 290, 10**6)
     ae, an = L.deflection_arcsec(x, y)
     # linear maps are interpolated exactly: alpha_x(file) = (i - 1500) 1e-3 with i = 1499.5 - x/p

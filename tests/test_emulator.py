@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
+from hilens_infer import random as hrandom
 import hilens_infer  # noqa: F401
 from hilens_infer import emulator as E
 from hilens_infer.errors import FileFormatError, InputError
@@ -28,12 +29,12 @@ def truth():
 
 @pytest.fixture(scope="module")
 def train(truth):
-    return synthetic_simset(jax.random.PRNGKey(1), N_FIT, (8.0, 11.0), truth, seed=1, lens_model="A")
+    return synthetic_simset(hrandom.key(1), N_FIT, (8.0, 11.0), truth, seed=1, lens_model="A")
 
 
 @pytest.fixture(scope="module")
 def heldout(truth):
-    return synthetic_simset(jax.random.PRNGKey(2), N_FIT, (8.0, 11.0), truth, seed=2, lens_model="A")
+    return synthetic_simset(hrandom.key(2), N_FIT, (8.0, 11.0), truth, seed=2, lens_model="A")
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +59,8 @@ def test_synthetic_simset_schema_and_physics(train):
 
 
 def test_synthetic_is_deterministic():
-    a = synthetic_simset(jax.random.PRNGKey(5), 100)
-    b = synthetic_simset(jax.random.PRNGKey(5), 100)
+    a = synthetic_simset(hrandom.key(5), 100)
+    b = synthetic_simset(hrandom.key(5), 100)
     xr.testing.assert_identical(a, b)
 
 
@@ -98,8 +99,8 @@ def test_validate_simset_bad_values(train):
 
 
 def test_open_simsets_concatenates_chunks(tmp_path):
-    a = synthetic_simset(jax.random.PRNGKey(3), 500, seed=3)
-    b = synthetic_simset(jax.random.PRNGKey(4), 700, seed=4)
+    a = synthetic_simset(hrandom.key(3), 500, seed=3)
+    b = synthetic_simset(hrandom.key(4), 700, seed=4)
     pa, pb = tmp_path / "a.nc", tmp_path / "b.nc"
     a.to_netcdf(pa)
     b.to_netcdf(pb)
@@ -107,7 +108,7 @@ def test_open_simsets_concatenates_chunks(tmp_path):
     assert ds.sizes["draw"] == 1200
     assert ds.attrs["seed"] == "3,4" and ds.attrs["n_chunks"] == 2
     np.testing.assert_array_equal(ds.mu.values[:500], a.mu.values)
-    other = synthetic_simset(jax.random.PRNGKey(4), 700, lens_model="other")
+    other = synthetic_simset(hrandom.key(4), 700, lens_model="other")
     with pytest.raises(InputError, match="lens_model"):
         open_simsets([a, other])
     with pytest.raises(FileFormatError):
@@ -158,7 +159,7 @@ _jq = jax.jit(E.mixture_quantile, static_argnums=4)
 
 @pytest.mark.parametrize("seed", range(4))
 def test_mixture_quantile_inverts_cdf(seed):
-    lw, m, s = _random_mixture(jax.random.PRNGKey(seed))
+    lw, m, s = _random_mixture(hrandom.key(seed))
     z = jnp.linspace(-6.0, 6.0, 49)
     y = np.asarray(_jq(lw, m, s, z, 30))
     ref = np.array([_ref_quantile(lw, m, s, float(v)) for v in z])
@@ -170,7 +171,7 @@ def test_mixture_quantile_inverts_cdf(seed):
 
 
 def test_mixture_quantile_gradients_match_finite_differences():
-    lw, m, s = _random_mixture(jax.random.PRNGKey(7))
+    lw, m, s = _random_mixture(hrandom.key(7))
 
     def f(shift, z):
         return E.mixture_quantile(lw, m + shift * jnp.arange(m.size) / m.size, s * (1 + shift), z, n_iter=30)
@@ -188,7 +189,7 @@ def test_mixture_quantile_gradients_match_finite_differences():
 # ---- fitting ---------------------------------------------------------------------------------------
 
 def test_fit_is_deterministic_and_roundtrips(tmp_path):
-    ds = synthetic_simset(jax.random.PRNGKey(9), 3000, seed=9)
+    ds = synthetic_simset(hrandom.key(9), 3000, seed=9)
     e1 = E.fit_emulator(ds, adam_steps=300, lbfgs_steps=0)
     e2 = E.fit_emulator(ds, adam_steps=300, lbfgs_steps=0)
     np.testing.assert_array_equal(e1.coef_mean, e2.coef_mean)
@@ -217,11 +218,11 @@ def test_fit_is_deterministic_and_roundtrips(tmp_path):
 
 
 def test_fit_rejects_bad_input():
-    ds = synthetic_simset(jax.random.PRNGKey(9), 200)
+    ds = synthetic_simset(hrandom.key(9), 200)
     with pytest.raises(InputError, match="too few"):
         E.fit_emulator(ds)
     with pytest.raises(InputError, match="n_components"):
-        E.fit_emulator(synthetic_simset(jax.random.PRNGKey(9), 3000), n_components=0)
+        E.fit_emulator(synthetic_simset(hrandom.key(9), 3000), n_components=0)
     with pytest.raises(InputError, match="mu"):
         E.fit_emulator(ds.drop_vars("mu"))
 
@@ -258,7 +259,7 @@ def test_emulator_matches_exact_truth(emu, truth):
 
 
 def test_emulator_sample_matches_quantiles(emu):
-    d = np.asarray(emu.sample(jax.random.PRNGKey(0), jnp.array([8.4, 10.2]), 40000))
+    d = np.asarray(emu.sample(hrandom.key(0), jnp.array([8.4, 10.2]), 40000))
     assert d.shape == (40000, 2)
     for j, x in enumerate((8.4, 10.2)):
         q = np.asarray(emu.quantiles(x, jnp.array([0.16, 0.5, 0.84])))
@@ -296,7 +297,7 @@ def test_validate_emulator_on_heldout(emu, heldout, tmp_path):
 
 def test_validate_emulator_detects_a_wrong_emulator(emu):
     """The check has power: draws from a lens model 0.05 dex brighter fail it."""
-    shifted = synthetic_simset(jax.random.PRNGKey(3), 10000, (8.0, 11.0), SyntheticMuModel(base=0.50),
+    shifted = synthetic_simset(hrandom.key(3), 10000, (8.0, 11.0), SyntheticMuModel(base=0.50),
                                lens_model="A")
     v = E.validate_emulator(emu, shifted, n_bins=5)
     assert not v.passed()

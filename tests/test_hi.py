@@ -1,6 +1,7 @@
 """Tests of hilens_infer.hi: scaling relations, Obreschkow profile normalisation, r_d solver, projected thin disk."""
 import math
 
+from hilens_infer import random as hrandom
 import hilens_infer  # noqa: F401  (x64 before any array is built)
 
 import jax
@@ -379,7 +380,7 @@ def test_numpy_rd_solver_is_the_jax_solver():
     offsets at and just past the tangent case."""
     from hilens_infer.hi import solve_rd_kpc_numpy
 
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     lm = np.concatenate([rng.uniform(7.0, 11.5, 3000), np.full(6, 9.0)])
     rc = np.concatenate([np.exp(rng.normal(-0.1, 0.6, 3000)), np.full(6, 0.9)])
     lim = float(max_log_dhi_offset(9.0, 0.9))

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from hilens_infer import random as hrandom
 import hilens_infer  # noqa: F401
 from hilens_infer import infer as I
 from hilens_infer.infer.stack import _prepare
@@ -36,8 +37,8 @@ def flux_of(log_mhi, log_mu):
 
 @pytest.fixture(scope="module")
 def sims():
-    a = synthetic_simset(jax.random.PRNGKey(11), 8000, (8.0, 11.0), SyntheticMuModel(), lens_model="A", seed=11)
-    b = synthetic_simset(jax.random.PRNGKey(12), 8000, (8.0, 11.0), MODEL_B, lens_model="B", seed=12)
+    a = synthetic_simset(hrandom.key(11), 8000, (8.0, 11.0), SyntheticMuModel(), lens_model="A", seed=11)
+    b = synthetic_simset(hrandom.key(12), 8000, (8.0, 11.0), MODEL_B, lens_model="B", seed=12)
     return a, b
 
 
@@ -237,7 +238,7 @@ def test_pointwise_log_likelihood_of_limits_and_detections():
     the model (no sampler)."""
     fm = np.array([[[1.0, 5.0], [2.0, 9.0]]])  # (chain, draw, source)
     ll, rep = I.pointwise_log_likelihood(fm, np.array([1.5, 6.0]), np.array([0.5, 2.0]), np.array([False, True]),
-                                         jax.random.PRNGKey(0))
+                                         hrandom.key(0))
     np.testing.assert_allclose(ll[..., 0], stats.norm.logpdf(1.5, fm[..., 0], 0.5), rtol=1e-12)
     np.testing.assert_allclose(ll[..., 1], stats.norm.logcdf((6.0 - fm[..., 1]) / 2.0), rtol=1e-12)
     assert rep.shape == fm.shape and np.all(np.isfinite(rep))
@@ -267,7 +268,7 @@ def test_uninformative_flux_returns_the_prior(emus):
 
 
 def test_convergence_warning_on_bad_chains():
-    rng = np.random.default_rng(0)
+    rng = hrandom.rng(0)
     x = rng.normal(size=(4, 100, 1)) + np.arange(4)[:, None, None]  # chains disagree
     fake = az.from_dict(posterior={"log_mhi": x, "log_mu": x}, sample_stats={"diverging": np.zeros((4, 100, 1), bool)},
                         coords={"source": ["g1"]}, dims={"log_mhi": ["source"], "log_mu": ["source"],
@@ -281,7 +282,7 @@ def test_convergence_warning_on_bad_chains():
 
 def test_grid_posterior_against_analytic():
     """With a (nearly) fixed mu the grid posterior is p(M) Normal(S0 | mu M / C, sigma), known in closed form."""
-    ds = synthetic_simset(jax.random.PRNGKey(0), 20000, (8.0, 11.0), lambda k, x: 0.5 + 1e-4 * jax.random.normal(k, x.shape))
+    ds = synthetic_simset(hrandom.key(0), 20000, (8.0, 11.0), lambda k, x: 0.5 + 1e-4 * jax.random.normal(k, x.shape))
     s0, sig = flux_of(9.5, 0.5), flux_of(9.5, 0.5) / 6
     g = I.grid_posterior(ds, s0, sig, PRIOR, n_grid=800)
     x = g.log_mhi
@@ -293,7 +294,7 @@ def test_grid_posterior_against_analytic():
         I.grid_posterior(ds, s0, 0.0, PRIOR)
     with pytest.raises(InputError, match="flux"):
         I.grid_posterior(ds, float("nan"), 1.0, PRIOR)
-    other = synthetic_simset(jax.random.PRNGKey(1), 1000, source="elsewhere")
+    other = synthetic_simset(hrandom.key(1), 1000, source="elsewhere")
     with pytest.raises(InputError, match="different sources"):
         I.grid_posterior([ds, other], s0, sig, PRIOR)
 
@@ -323,7 +324,7 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
         emu_paths.append(out)
     assert "nll_per_draw_nats" in capsys.readouterr().out
     held = tmp_path / "held.nc"
-    synthetic_simset(jax.random.PRNGKey(99), 8000, (8.0, 11.0), SyntheticMuModel(), lens_model="A").to_netcdf(held)
+    synthetic_simset(hrandom.key(99), 8000, (8.0, 11.0), SyntheticMuModel(), lens_model="A").to_netcdf(held)
     fig = tmp_path / "pit.png"
     args = ap.parse_args(["emulate", "validate", str(emu_paths[0]), str(held), "--figure", str(fig)])
     rc = args.func(args)
@@ -406,8 +407,8 @@ def big():
 
     The emulators are fitted on the first 40000 of them (the fit costs ~linear in N; 8000 per mass bin
     keep the emulator's own quantile noise ~0.005 dex, inside the 0.01 dex budget of :func:`_compare`)."""
-    a = synthetic_simset(jax.random.PRNGKey(21), 200000, (8.0, 11.0), SyntheticMuModel(), lens_model="A", seed=21)
-    b = synthetic_simset(jax.random.PRNGKey(22), 200000, (8.0, 11.0), MODEL_B, lens_model="B", seed=22)
+    a = synthetic_simset(hrandom.key(21), 200000, (8.0, 11.0), SyntheticMuModel(), lens_model="A", seed=21)
+    b = synthetic_simset(hrandom.key(22), 200000, (8.0, 11.0), MODEL_B, lens_model="B", seed=22)
     fit = slice(0, 40000)
     return (a, b), [fit_emulator(a.isel(draw=fit)), fit_emulator(b.isel(draw=fit))]
 

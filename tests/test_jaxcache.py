@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 from hilens_infer import jaxcache
 
 
@@ -110,7 +111,7 @@ def test_map_tracer_runs_a_stored_executable_with_the_jitted_numbers(folder, mon
     g = (np.arange(81) - 40.0) * 0.5
     GX, GY = np.meshgrid(-g, g)
     ae, an = (np.asarray(v) for v in sis.deflection_arcsec(jnp.asarray(GX), jnp.asarray(GY)))
-    rng = np.random.default_rng(3)
+    rng = hrandom.rng(3)
     x, y = rng.uniform(-15, 15, 70000), rng.uniform(-15, 15, 70000)  # two chunks, the second padded
 
     def trace(lens):

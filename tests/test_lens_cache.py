@@ -8,6 +8,7 @@ import pytest
 
 import jax.numpy as jnp
 
+from hilens_infer import random as hrandom
 from hilens_infer.errors import InputError
 from hilens_infer.lens.cache import (cached_deflection_grid, evaluate_deflection_grid, grid_cache_key,
                                      model_fingerprint, model_hash)
@@ -205,7 +206,7 @@ def test_vectorised_log_ratio_and_atan2_are_exact_to_a_few_ulp():
 
     from hilens_infer.lens.profiles import atan2_vec as _atan2_vec, log_ratio as _log_ratio
 
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     u, v = rng.uniform(-340, 340, (2, 20000))
     keep = np.abs(u - v) > 1                       # reference ln(a/b): one rounding of a/b, |ln| > 1
     a = np.concatenate([np.exp(u[keep]), 1 + rng.uniform(-1e-6, 1e-6, 5000)])
@@ -237,7 +238,7 @@ def test_fast_plane_evaluation_equals_the_profile_kernels(shared_data, folder):
 
     plane = read_lenstool(shared_data / "hff_lenstool" / folder / "best.par").planes[0]
     c = plane._consts
-    rng = np.random.default_rng(7)
+    rng = hrandom.rng(7)
     xs = np.array([p.x_arcsec for p in plane.potentials])
     ys = np.array([p.y_arcsec for p in plane.potentials])
     x = np.concatenate([rng.uniform(-90, 90, 1000), xs, xs + 1e-3, xs + 0.05])   # centres and near them

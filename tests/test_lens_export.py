@@ -20,6 +20,7 @@ from astropy.io import fits
 
 import jax.numpy as jnp
 
+from hilens_infer import random as hrandom
 from hilens_infer.cli.lens import default_region, export_lens_maps, lens_figure, select_systems
 from hilens_infer.cli.lens import main as lens_main
 from hilens_infer.errors import InputError
@@ -53,7 +54,7 @@ def _second_difference_bounds(lens_map, x, y):
 def _random_interior(lens_map, n, seed=0):
     """Random points at least 2 pixels inside the map (the 4 x 4 windows stay inside)."""
     fx0, fx1, fy0, fy1 = lens_map.footprint()
-    rng = np.random.default_rng(seed)
+    rng = hrandom.rng(seed)
     m = 2.5 * lens_map.pixel_scale_arcsec[0]
     return rng.uniform(fx0 + m, fx1 - m, n), rng.uniform(fy0 + m, fy1 - m, n)
 

@@ -21,6 +21,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from hilens_infer import random as hrandom
 from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS, Cosmology
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.lens import lenstool as L
@@ -222,7 +223,7 @@ def test_x_centre_wcs_uses_the_linear_lenstool_offset():
 
 def test_kernel_matches_a_port_of_lenstools_c():
     """Random dPIEs (elliptical, near-threshold and circular) + shear vs the C code transcribed."""
-    rng = np.random.default_rng(7)
+    rng = hrandom.rng(7)
     pots = []
     for i in range(40):
         e = [0.0, 1e-4, 4.5e-4, rng.uniform(0.01, 0.9)][i % 4]     # eps ~ e/2: circular, circular, elliptical
@@ -248,7 +249,7 @@ def test_kernel_matches_a_port_of_lenstools_c():
 # =============================================================================================
 @pytest.mark.parametrize("ref", [(39.97134, -1.58226), (342.18322, -44.530889), (3.586259, -30.400174)])
 def test_frame_conversions_are_exact_and_lenstool_is_linear(ref):
-    rng = np.random.default_rng(3)
+    rng = hrandom.rng(3)
     xl = rng.uniform(-150, 150, 200)
     yl = rng.uniform(-150, 150, 200)
     xi, yi = _lt_to_internal(xl, yl, *ref)
@@ -268,7 +269,7 @@ def test_frame_conversions_are_exact_and_lenstool_is_linear(ref):
 
 def test_deflection_arcsec_agrees_with_source_positions_and_jit():
     m = _par(MINI_PAR)
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     x = jnp.asarray(rng.uniform(-60, 60, 100))
     y = jnp.asarray(rng.uniform(-60, 60, 100))
     eff = float(m.cosmology.lens_efficiency(m.z_lens, 2.0))
@@ -430,7 +431,7 @@ def test_bayes_columns_must_match_bestopt_and_fallback_without_samples(tmp_path)
     assert r.potentials[0].x_arcsec == 1.5 and r.potentials[0].v_disp_kms == 850
     assert r.potentials[1] == m.potentials[1] and r.metadata["realisation"]["chi2"] == 5
     a = [x.name for x in m.random_realisations(2, key=4)]
-    assert a == [x.name for x in m.random_realisations(2, key=jax.random.PRNGKey(4))] and len(set(a)) == 2
+    assert a == [x.name for x in m.random_realisations(2, key=hrandom.key(4))] and len(set(a)) == 2
     with pytest.raises(InputError, match="only 3 samples"):
         m.random_realisations(4)
     with pytest.raises(InputError, match=r"\[0, 2\]"):

@@ -4,6 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 import hilens_infer
 from hilens_infer import jaxcache
 from hilens_infer.errors import InputError
@@ -25,7 +26,7 @@ def lens():
 
 
 def _draws(n, seed):
-    rng = np.random.default_rng(seed)
+    rng = hrandom.rng(seed)
     return {"log_mhi": rng.uniform(8.5, 10.5, n), "r_c": np.exp(rng.normal(-0.1, 0.3, n)),
             "inc_deg": rng.uniform(0, 80, n), "pa_deg": rng.uniform(0, 180, n)}
 

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 from hilens_infer.cosmology import default_cosmology
 from hilens_infer.errors import InputError
 from hilens_infer.lens import parametric as mod
@@ -16,7 +17,7 @@ from hilens_infer.lens.parametric import (Component, ParametricLens, format_lens
 from hilens_infer.sky import SkyFrame
 
 RA0, DEC0 = 39.97, -1.58
-RNG = np.random.default_rng(7)
+RNG = hrandom.rng(7)
 GX = jnp.asarray(RNG.uniform(-80, 80, 500))
 GY = jnp.asarray(RNG.uniform(-80, 80, 500))
 
@@ -88,7 +89,7 @@ def test_total_deflection_is_the_sum_of_kernels():
 
 @pytest.mark.parametrize("chunk,block", [(997, 16), (4096, 7), (100000, 300)])
 def test_stacked_chunked_dpie_equals_loop(chunk, block):
-    comps = _random_dpies(40, np.random.default_rng(3), circular_every=5)
+    comps = _random_dpies(40, hrandom.rng(3), circular_every=5)
     lens = ParametricLens("dpies", SkyFrame(RA0, DEC0), 0.3, comps, chunk_size=chunk, comp_block=block)
     x = jnp.asarray(RNG.uniform(-100, 100, 5000))
     y = jnp.asarray(RNG.uniform(-100, 100, 5000))
@@ -182,7 +183,7 @@ def test_einstein_ring_sis():
 
 
 def test_with_params_reuses_compilation_and_vmaps():
-    comps = _random_dpies(20, np.random.default_rng(11), circular_every=4) + [
+    comps = _random_dpies(20, hrandom.rng(11), circular_every=4) + [
         Component("sie", {"theta_e": 5.0, "q": 0.8, "phi_rad": 0.3}, 2.0, 1.0),
         Component("shear", {"gamma1": 0.03, "gamma2": -0.02})]
     lens = ParametricLens("m", SkyFrame(RA0, DEC0), 0.35, comps)
@@ -288,7 +289,7 @@ def test_component_validation():
 @pytest.mark.slow
 def test_cluster_scale_dpie_stack_is_finite_and_bounded():
     # 260 dPIE on 2.25e6 points: runs in bounded memory (chunks x component blocks) and stays finite
-    comps = _random_dpies(260, np.random.default_rng(5), circular_every=13)
+    comps = _random_dpies(260, hrandom.rng(5), circular_every=13)
     lens = ParametricLens("cluster", SkyFrame(RA0, DEC0), 0.3, comps)
     g = jnp.linspace(-75, 75, 1500)
     x, y = jnp.meshgrid(g, g)
@@ -296,7 +297,7 @@ def test_cluster_scale_dpie_stack_is_finite_and_bounded():
     assert ax.shape == (1500, 1500)
     assert bool(jnp.all(jnp.isfinite(ax)) & jnp.all(jnp.isfinite(ay)))
     # spot-check a few points against the plain loop
-    idx = np.random.default_rng(0).integers(0, 1500, size=(20, 2))
+    idx = hrandom.rng(0).integers(0, 1500, size=(20, 2))
     px = x[idx[:, 0], idx[:, 1]]
     py = y[idx[:, 0], idx[:, 1]]
     lx = sum(np.asarray(c.deflection_arcsec(px, py)[0]) for c in comps)

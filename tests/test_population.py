@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 import math
 
-import jax
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 from hilens_infer import population as P
 from hilens_infer.errors import FileFormatError, InputError
 
@@ -17,7 +17,7 @@ EMUS = [[P.gaussian_emulator(m, sd, slope_per_dex=-0.1, z_source=1.0, name=f"g{i
 
 
 def _sample(n, relation=(9.3, 0.8, 0.25), seed=0, snr=5.0, limit=3.0):
-    return P.mock_sample(jax.random.PRNGKey(seed), [EMUS[j % 3] for j in range(n)], np.full(n, 1.0), relation,
+    return P.mock_sample(hrandom.key(seed), [EMUS[j % 3] for j in range(n)], np.full(n, 1.0), relation,
                          snr=snr, limit_nsigma=limit)
 
 
@@ -190,7 +190,7 @@ def test_population_log_likelihood_is_the_absolute_marginal():
     tab = P.tables_for(s)
     data = population_data(s, tab)
     post = {"alpha": np.array([[9.3, 9.6]]), "beta": np.array([[0.8, 0.5]]), "sigma": np.array([[0.25, 0.4]])}
-    ll, rep = _pointwise(jax.random.PRNGKey(0), data, tab, post, s.sigma_jyhz)
+    ll, rep = _pointwise(hrandom.key(0), data, tab, post, s.sigma_jyhz)
     assert ll.shape == rep.shape == (1, 2, 2)
     m, sdm = s.mstar_prior()
     for d in range(2):
@@ -313,7 +313,7 @@ def test_redshift_term_gamma_is_recovered_when_asked_for():
     asserted on the recovery test's fit above, which needs no fit of its own)."""
     n = 40
     z = np.linspace(0.2, 3.0, n)
-    s = P.mock_sample(jax.random.PRNGKey(5), [EMUS[j % 3] for j in range(n)], z, (9.3, 0.8, 0.2, 1.5), snr=8.0,
+    s = P.mock_sample(hrandom.key(5), [EMUS[j % 3] for j in range(n)], z, (9.3, 0.8, 0.2, 1.5), snr=8.0,
                       limit_nsigma=3.0)
     a = P.fit_population(s, fit_gamma=True, num_warmup=300, num_samples=400, seed=0)
     sm = P.summarize(a)

@@ -9,10 +9,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from hilens_infer import random as hrandom
 from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS
 from hilens_infer.lens import profiles as P
 
-RNG = np.random.default_rng(20240607)
+RNG = hrandom.rng(20240607)
 # points in a 120" box around the origin, avoiding exact centres
 PX = jnp.asarray(RNG.uniform(-60, 60, 400))
 PY = jnp.asarray(RNG.uniform(-60, 60, 400))
@@ -501,7 +502,7 @@ def test_property_nfw_curl_free(x, y, ks, rs):
 
 
 def test_atan2_fast_matches_arctan2():
-    rng = np.random.default_rng(1)
+    rng = hrandom.rng(1)
     y = np.concatenate([rng.normal(size=20000) * 10.0 ** rng.uniform(-8, 8, 20000), [0.0, 0.0, 1.0, -1.0, 0.0, 2.0, -3.0]])
     x = np.concatenate([rng.normal(size=20000) * 10.0 ** rng.uniform(-8, 8, 20000), [0.0, 1.0, 0.0, 0.0, -1.0, 2.0, -3.0]])
     got = np.asarray(jax.jit(P.atan2_fast)(jnp.asarray(y), jnp.asarray(x)))

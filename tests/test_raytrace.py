@@ -8,6 +8,7 @@ import pytest
 from astropy.io import fits
 from astropy.wcs import WCS
 
+from hilens_infer import random as hrandom
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import InputError
 from hilens_infer.lens import profiles as P
@@ -153,7 +154,7 @@ def test_source_plane_magnification_map_sis():
 
 def test_many_draws_equal_single_draws_and_are_reproducible():
     st = GridSettings(search_half_size_arcsec=40)
-    rng = np.random.default_rng(3)
+    rng = hrandom.rng(3)
     n = 7
     p = hi_disk_params(np.full(n, 9.5), np.exp(rng.normal(-0.1, 0.3, n)), rng.uniform(0, 90, n),
                        rng.uniform(0, 180, n), 4.0, 1.0, 0.725)
@@ -407,7 +408,7 @@ def test_shell_keys_equal_hypot_keys_at_shell_boundaries():
     gives, also for rays put exactly on shell boundaries and on the farthest ray."""
     from hilens_infer.raytrace.raytable import _shell_keys
 
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     cx, cy = 0.3, -1.7
     x = cx + rng.normal(0, 3, 300_000)
     y = cy + rng.normal(0, 3, 300_000)

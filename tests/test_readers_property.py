@@ -13,7 +13,6 @@ import shutil
 import tomllib
 from pathlib import Path
 
-import jax
 import numpy as np
 import pytest
 import xarray as xr
@@ -21,6 +20,7 @@ from astropy.io import fits
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
+from hilens_infer import random as hrandom
 from hilens_infer.emulator import fit_emulator, load_emulator
 from hilens_infer.errors import FileFormatError, HilensError
 from hilens_infer.lens.deflection_map import read_hff_maps
@@ -315,7 +315,7 @@ def test_source_misspelt_key_or_wrong_type_is_an_error(tmp_path, path, data):
 @pytest.fixture(scope="module")
 def chunk(tmp_path_factory):
     d = tmp_path_factory.mktemp("chunk")
-    ds = synthetic_simset(jax.random.PRNGKey(3), 400, seed=3)
+    ds = synthetic_simset(hrandom.key(3), 400, seed=3)
     p = write_chunk(ds, d / "demo__lens__c0000.nc")
     return p, open_simsets(p)
 
@@ -375,7 +375,7 @@ def test_chunk_value_or_attribute_change_is_an_error(tmp_path, chunk, data):
 @pytest.fixture(scope="module")
 def emulator_file(tmp_path_factory):
     d = tmp_path_factory.mktemp("emu")
-    ds = synthetic_simset(jax.random.PRNGKey(5), 1500, seed=5)
+    ds = synthetic_simset(hrandom.key(5), 1500, seed=5)
     emu = fit_emulator(ds, adam_steps=150, lbfgs_steps=0)
     return emu.save(d / "emu.json"), emu
 

@@ -2,12 +2,12 @@
 import json
 import math
 
-import jax
 import numpy as np
 import pytest
 import xarray as xr
 from scipy import stats
 
+from hilens_infer import random as hrandom
 from hilens_infer import simulate as S
 from hilens_infer.simulate import grids as S_grids
 from hilens_infer.simulate import lenses as S_lenses
@@ -58,13 +58,13 @@ def test_mass_prior_specs_and_errors():
 
 def test_draw_distributions_follow_method_priors():
     n = 20000
-    d = S.draw_parameters(jax.random.PRNGKey(1), n, S.MassPrior.parse("uniform:8,11"))
+    d = S.draw_parameters(hrandom.key(1), n, S.MassPrior.parse("uniform:8,11"))
     assert stats.kstest((d["log_mhi"] - 8) / 3, "uniform").pvalue > 1e-3
     assert stats.kstest(d["pa_deg"] / 180.0, "uniform").pvalue > 1e-3 and d["pa_deg"].max() < 180
     assert stats.kstest(np.cos(np.radians(d["inc_deg"])), "uniform").pvalue > 1e-3  # density sin(i)
     lr = np.log(d["r_c"])
     assert abs(lr.mean() + 0.1) < 0.01 and abs(lr.std() - 0.3) < 0.01
-    f = S.draw_parameters(jax.random.PRNGKey(2), n, S.MassPrior.parse("uniform:8,11"), FIXED)
+    f = S.draw_parameters(hrandom.key(2), n, S.MassPrior.parse("uniform:8,11"), FIXED)
     assert f["inc_deg"].min() >= 0 and f["inc_deg"].max() <= 90  # folded back at 90
     assert f["pa_deg"].min() >= 0 and f["pa_deg"].max() < 180  # wrapped mod 180
     # PA ~ Normal(175, 10) wrapped: circular mean (period 180) is 175
@@ -80,7 +80,7 @@ def test_draw_distributions_follow_method_priors():
 def test_mstar_prior_propagates_hierarchically():
     src = SRC.with_stellar_mass(10.0, 0.2, 4.0, 0.0)
     p = S.MassPrior.parse("mstar", src)
-    d = p.sample(jax.random.PRNGKey(3), 40000)
+    d = p.sample(hrandom.key(3), 40000)
     m_int = 10.0 - math.log10(4.0)
     assert d["log_mstar"].mean() == pytest.approx(m_int, abs=0.01)
     mean, sc = (np.asarray(v) for v in MADDOX2015(d["log_mstar"]))
@@ -251,7 +251,7 @@ def test_open_ensemble_refuses_overlapping_chunks(tmp_path):
 
 # --------------------------------------------------------------------------------------------- summaries
 def test_summaries_on_a_known_ensemble():
-    ds = synthetic_simset(jax.random.PRNGKey(0), 4000, (8.0, 11.0))
+    ds = synthetic_simset(hrandom.key(0), 4000, (8.0, 11.0))
     b = S.mu_mhi_bands(ds, edges=np.array([8.0, 9.0, 10.0, 11.0]))
     x, mu = ds["log_mhi"].values, ds["mu"].values
     sel = (x >= 9) & (x < 10)
@@ -341,7 +341,7 @@ def test_ray_table_equals_the_grid_sum_and_prefix_is_exact_to_the_tail():
     lens = parse_lens_spec(SIS_SPEC)
     st = GridSettings(pixel_arcsec=0.2, search_half_size_arcsec=50)
     centre = (0.0, 0.5)  # on the caustic: an Einstein ring, refined pixels on the critical curve
-    d = S.draw_parameters(jax.random.PRNGKey(4), 8, S.MassPrior.parse("uniform:8,9"))
+    d = S.draw_parameters(hrandom.key(4), 8, S.MassPrior.parse("uniform:8,9"))
     p = hi_disk_params(d["log_mhi"], d["r_c"], d["inc_deg"], d["pa_deg"], *centre, 1.0, PLANCK15)
     p = {k: np.asarray(v) for k, v in p.items()}
     rd = p["r_d_arcsec"]

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from hilens_infer import random as hrandom
 from hilens_infer.catalog import SelectionCriteria, select_candidates
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import FileFormatError, InputError
@@ -231,7 +232,7 @@ def test_importance_weights_recover_the_prior():
     assert (lo, hi) == (pytest.approx(9.5 - 3 * sd, abs=1e-3), pytest.approx(9.5 + 2.5 * sd, abs=1e-3))
     grid = np.linspace(6, 13, 2001)
     assert np.allclose(log_mhi_prior_density(grid, rel, 10.0, 0.3), stats.norm.pdf(grid, 9.5, sd), atol=1e-9)
-    rng = np.random.default_rng(1)
+    rng = hrandom.rng(1)
     y = rng.uniform(lo, hi, 20000)
     w, beyond = importance_weights(y, rel, 10.0, 0.3, lo, hi)
     want_beyond = stats.norm.cdf(-3) + stats.norm.sf(2.5)
@@ -247,7 +248,7 @@ def test_flux_prediction_pools_models():
     """Two models of constant mu (2 and 8), equal weights: the pooled flux median lies between, each model's
     median is its own mu times the prior's median mass."""
     rel = TabulatedRelation("flat", (8.0, 12.0), (-0.5, -0.5), (0.3, 0.3), source="test")
-    rng = np.random.default_rng(2)
+    rng = hrandom.rng(2)
     lo, hi = 8.0, 11.0
     z = 0.6
     c = 49.7 * float(PLANCK15.luminosity_distance_mpc(z)) ** 2

@@ -9,6 +9,7 @@ import json
 import numpy as np
 import pytest
 
+from hilens_infer import random as hrandom
 from hilens_infer import simulate as S
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import InputError
@@ -32,7 +33,7 @@ FAST = GridSettings(pixel_arcsec=0.2, search_half_size_arcsec=60, min_pixels_per
 
 
 def _draws(n, seed=0):
-    rng = np.random.default_rng(seed)
+    rng = hrandom.rng(seed)
     return {"log_mhi": rng.uniform(9.0, 9.5, n), "r_c": np.exp(rng.normal(-0.1, 0.3, n)),
             "inc_deg": np.concatenate([[72.0], rng.uniform(20, 72, n - 1)]), "pa_deg": rng.uniform(0, 180, n)}
 
@@ -58,7 +59,7 @@ def test_auto_mode_picks_slow_models_only(tmp_path):
 def test_table_is_exact_at_nodes_falls_back_outside_and_refuses_other_redshifts(tmp_path):
     t = tabulate_lens(TWO, (-10, 10, -12, 8), ZS, pixel_arcsec=0.1, cosmology=PLANCK15, cache_dir=tmp_path,
                       outer_box=(-30, 30, -30, 30), outer_pixel_arcsec=0.5)
-    rng = np.random.default_rng(1)
+    rng = hrandom.rng(1)
     n_in = 2000
     # off-node points inside the fine box, outer-table nodes outside it, other points outside it
     x = np.concatenate([rng.uniform(-9.5, 9.5, n_in), [-20.0, 25.5, 13.0, -29.5], [15.123, -27.77]])
@@ -162,7 +163,7 @@ def test_science_targets_mu_through_table_within_1e3_of_direct(shared_data, tmp_
     centre = src.source_offsets(lens, PLANCK15, "auto")
     M, inc = np.meshgrid([9.0, 9.5, 10.0], [30.0, 72.0])
     n = M.size
-    rng = np.random.default_rng(5)
+    rng = hrandom.rng(5)
     d = {"log_mhi": M.ravel(), "r_c": np.exp(rng.normal(-0.1, 0.3, n)), "inc_deg": inc.ravel(),
          "pa_deg": rng.uniform(0, 180, n)}
     kw = dict(settings=TARGET_SETTINGS, cosmology=PLANCK15, nuisance=NuisancePriors(), log_mhi_range=(9.0, 10.0),

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import jax
 import numpy as np
 
+from .. import random as hrandom
 from ..raytrace import GridSettings
 from ..simulate import SimulationConfig, draw_parameters, load_lens_cached, magnify_draws, source_q_min
 from ..sources import Source, load_source
@@ -104,4 +105,4 @@ class ForwardModel:
 
 def fresh_key(seed: int, stream: int = 0):
     """The JAX key of fresh draws for study ``seed``: fold_in(fold_in(PRNGKey(seed), FRESH_KEY_TAG), stream)."""
-    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(int(seed)), FRESH_KEY_TAG), int(stream))
+    return jax.random.fold_in(jax.random.fold_in(hrandom.key(int(seed)), FRESH_KEY_TAG), int(stream))

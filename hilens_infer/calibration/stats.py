@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from .. import random as hrandom
 from ..errors import InputError
 
 #: nominal central-interval levels and their quantiles (the 16/84 and 2.5/97.5 % of infer.summarize)
@@ -50,7 +51,7 @@ def rank_uniformity(ranks, n_draws: int, n_bins: int = 20, seed: int = 0) -> dic
     expected = r.size * per
     chi2 = float(np.sum((counts - expected) ** 2 / expected))
     p_chi2 = float(stats.chi2.sf(chi2, b - 1))
-    u = (r + np.random.default_rng(seed).uniform(size=r.size)) / (L + 1.0)
+    u = (r + hrandom.rng(seed).uniform(size=r.size)) / (L + 1.0)
     ks = stats.kstest(u, "uniform")
     return {"chi2": chi2, "dof": b - 1, "p_chi2": p_chi2, "ks_stat": float(ks.statistic), "p_ks": float(ks.pvalue),
             "counts": counts.tolist(), "expected": expected.tolist(), "n_bins": b, "n_draws": L}

@@ -13,6 +13,7 @@ from typing import Sequence
 import jax
 import numpy as np
 
+from .. import random as hrandom
 from .._version import __version__
 from ..cosmology import Cosmology
 from ..emulator import Emulator, EmulatorWarning
@@ -107,7 +108,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
             use_flux[:] = bool(use_flux.any())  # one model for the whole plate
     else:
         use_flux = np.full(n_src, parametrisation == "flux")
-    key = jax.random.PRNGKey(int(seed))
+    key = hrandom.key(int(seed))
     k_init, k_run, k_prior = jax.random.split(key, 3)
     knots_t = tuple(float(v) for v in prep.knots)
     n_c, n_s = int(num_chains), int(num_samples)

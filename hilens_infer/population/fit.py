@@ -12,6 +12,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from .. import random as hrandom
 from ..errors import InputError
 from .likelihood import (LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables,
                          marginal_log_l, replicate_fluxes)
@@ -118,7 +119,7 @@ def run_nuts(datas, hyper: Hyperpriors, *, fit_gamma: bool = False, num_warmup: 
     stacked = jax.tree_util.tree_map(lambda *xs: jnp.repeat(jnp.stack([jnp.asarray(x) for x in xs]), c, axis=0),
                                      *datas)
     ha = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n_pop * c,)), hyper.arrays())
-    key = jax.random.PRNGKey(int(seed))
+    key = hrandom.key(int(seed))
     z0 = _init_points(jax.random.fold_in(key, 1), hyper, n_pop * c, datas[0].log_l.shape[0], parametrisation,
                       fit_gamma)
     runner = _runner(parametrisation, bool(fit_gamma), int(num_warmup), int(num_samples), float(target_accept_prob),
@@ -161,7 +162,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     t2 = time.perf_counter()
     post = {k: np.asarray(s[k]) for k in POP_PARAMS + (("gamma",) if fit_gamma else ())}
     if parametrisation == "marginal":
-        post["log_mhi"], post["log_mstar"] = _draw_sources(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 2),
+        post["log_mhi"], post["log_mstar"] = _draw_sources(jax.random.fold_in(hrandom.key(int(seed)), 2),
                                                            data, post)
     else:
         post["log_mhi"] = np.asarray(s["log_mhi"])
@@ -169,7 +170,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     if log_mu:
         x = post["log_mhi"]  # (C, D, N)
         c, d, n = x.shape
-        y = draw_log_mu(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 1), tab,
+        y = draw_log_mu(jax.random.fold_in(hrandom.key(int(seed)), 1), tab,
                         np.moveaxis(x, -1, 0).reshape(n, c * d))
         post["log_mu"] = np.moveaxis(y.reshape(n, c, d), 0, -1)
     t3 = time.perf_counter()
@@ -180,7 +181,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
              "mstar_prior_sd": sd}
     groups = {}
     if pointwise:
-        log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
+        log_lik, flux_rep = _pointwise(jax.random.fold_in(hrandom.key(int(seed)), 3), data, tab, post,
                                        sample.sigma_jyhz)
         groups = {"log_likelihood": {"flux_obs": log_lik}, "posterior_predictive": {"flux_obs": flux_rep}}
     t4 = time.perf_counter()

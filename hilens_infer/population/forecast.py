@@ -13,9 +13,9 @@ from __future__ import annotations
 
 import time
 
-import jax
 import numpy as np
 
+from .. import random as hrandom
 from ..errors import InputError
 from .fit import POP_PARAMS, population_data, run_nuts, tables_for
 from .model import Hyperpriors, check_relation
@@ -49,7 +49,7 @@ def forecast(targets: PopulationSample, hours, *, target_counts=None, relation=N
             sg = noise_for_hours(h / n, sub.z, band)
             datas, det = [], []
             for r in range(int(n_repeats)):
-                s = mock_sample(jax.random.PRNGKey(int(seed) * 1000 + r), sub.emulators, sub.z, rel,
+                s = mock_sample(hrandom.key(int(seed) * 1000 + r), sub.emulators, sub.z, rel,
                                 weights=sub.weights, hyper=hyper, mstar_obs=m[:n], sigma_jyhz=sg,
                                 mu_im=sub.mu_im, err_log_mstar=float(np.median(sub.err_log_mstar_im)),
                                 err_mu_frac=float(np.median(sub.err_mu_im / sub.mu_im)), limit_nsigma=limit_nsigma)

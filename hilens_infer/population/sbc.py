@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import jax
 import numpy as np
 
+from .. import random as hrandom
 from ..calibration.stats import interval_coverage, rank_uniformity, sbc_ranks
 from ..errors import InputError
 from .fit import POP_PARAMS, population_data, run_nuts, tables_for
@@ -89,7 +90,7 @@ def population_sbc(emulators, n_populations: int, n_sources: int, hyper: Hyperpr
     hyper = hyper or Hyperpriors()
     if n_populations < 2 or n_sources < 1:
         raise InputError(f"need n_populations >= 2 and n_sources >= 1, got {n_populations}, {n_sources}")
-    key = jax.random.PRNGKey(int(seed))
+    key = hrandom.key(int(seed))
     t0 = time.perf_counter()
     samples, datas, truths, naive = [], [], {k: [] for k in POP_PARAMS}, {"alpha": [], "beta": []}
     for p in range(int(n_populations)):

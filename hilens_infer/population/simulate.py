@@ -25,6 +25,7 @@ import math
 import jax
 import numpy as np
 
+from .. import random as hrandom
 from ..calibration.util import _log_c
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, clamped_knots
@@ -246,7 +247,7 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
 
     zz = np.full(n, float(z))
     sg = noise_for_hours(float(hours), zz, band) if hours is not None else None
-    sample = mock_sample(jax.random.PRNGKey(int(seed)), [[emus[k]] for k in pos_of], zz, relation, snr=snr,
+    sample = mock_sample(hrandom.key(int(seed)), [[emus[k]] for k in pos_of], zz, relation, snr=snr,
                          sigma_jyhz=sg, limit_nsigma=limit_nsigma, mu_sampler=mu_sampler, mstar_mean=mstar_mean,
                          mstar_sd=mstar_sd, err_log_mstar=err_log_mstar, err_mu_frac=err_mu_frac,
                          names=[f"src{j:04d}_pos{pos_of[j]}" for j in range(n)],

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .. import random as hrandom
 from ..sources import Source
 from .priors import MassPrior, NuisancePriors, spawn
 
@@ -21,11 +22,9 @@ KEY_DERIVATION = ("numpy PCG64(SeedSequence(seed, spawn_key=(chunk,))), then spa
 
 
 def chunk_rng(seed: int, chunk: int) -> np.random.Generator:
-    """The generator of chunk ``chunk`` of an ensemble with ``seed`` (module docstring)."""
-    from .._testing import seed_offset  # HILENS_TEST_SEED (tests only)
-
-    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(seed) + seed_offset(),
-                                                                      spawn_key=(int(chunk),))))
+    """The generator of chunk ``chunk`` of an ensemble with ``seed`` (module docstring; shifted by
+    ``HILENS_TEST_SEED`` in :func:`hilens_infer.random.rng`)."""
+    return hrandom.rng(seed, spawn_key=(int(chunk),))
 
 
 def _fold_deg(i_deg):

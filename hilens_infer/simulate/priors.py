@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import truncnorm
 
+from .. import random as hrandom
 from ..errors import InputError
 from ..hi.scaling import MADDOX2015, MaddoxRelation
 from ..sources import Source
@@ -35,7 +36,7 @@ def generator(rng) -> np.random.Generator:
     if isinstance(rng, np.random.SeedSequence):
         return np.random.Generator(np.random.PCG64(rng))
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, bool):
-        return np.random.default_rng(int(rng))  # PCG64(SeedSequence(seed)); HILENS_TEST_SEED shifts it
+        return hrandom.rng(int(rng))  # PCG64(SeedSequence(seed)); HILENS_TEST_SEED shifts it
     try:
         import jax
 

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ... import random as hrandom
 from ...cosmology import Cosmology
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
@@ -308,7 +309,7 @@ class LenstoolModel:
             raise InputError(f"asked for {n} realisations but {self._bayes_samples().samples.path} has only "
                              f"{avail} samples")
         if not hasattr(key, "shape"):
-            key = jax.random.PRNGKey(int(key))
+            key = hrandom.key(int(key))
         idx = np.asarray(jax.random.choice(key, avail, shape=(int(n),), replace=False))
         return [self.realisation(int(i)) for i in idx]
 
