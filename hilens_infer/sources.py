@@ -76,6 +76,7 @@ import numpy as np
 
 from .cosmology import Cosmology, default_cosmology
 from .errors import FileFormatError, FootprintError, InputError
+from .paths import BUILTIN_SOURCES as REPO_SOURCES, resolve_data_path, shared_data_dir, source_search_path  # noqa: F401
 from .schema import check_keys, check_type, find_key_line, nearest_key_hint
 from .validate import finite, in_range
 
@@ -86,37 +87,12 @@ __all__ = [
     "check_in_footprint", "pa_from_source_paper", "PROFILED_TARGETS", "COMPARISON_TARGETS", "write_profiled_targets",
 ]
 
-#: repository folder with the source files shipped with the project
-REPO_SOURCES = Path(__file__).resolve().parents[1] / "models" / "sources"
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
 
 # --------------------------------------------------------------------------------------------
 # paths
 # --------------------------------------------------------------------------------------------
-def shared_data_dir() -> Path:
-    """The shared data directory: ``$HILENS_SHARED_DATA``, else ``../shared/data`` beside the repository."""
-    env = os.environ.get("HILENS_SHARED_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[2] / "shared" / "data"
-
-
-def resolve_data_path(p: str | os.PathLike, base: Path | None = None) -> Path:
-    """Absolute path of a path recorded in a source file (kept if absolute, else under ``base`` or the shared data)."""
-    pth = Path(p)
-    if pth.is_absolute():
-        return pth
-    return (base or shared_data_dir()) / pth
-
-
-def source_search_path() -> list[Path]:
-    """Folders searched for ``<stem>.toml``: ``$HILENS_SOURCES`` entries, then the repository's models/sources."""
-    out = [Path(d) for d in os.environ.get("HILENS_SOURCES", "").split(os.pathsep) if d]
-    out.append(REPO_SOURCES)
-    return out
-
-
 def find_source_file(spec: str | os.PathLike) -> Path:
     """The TOML file for ``spec``: an existing path, or a stem looked up in :func:`source_search_path`."""
     s = str(spec).strip()

@@ -594,7 +594,7 @@ def _figures(validation: dict) -> str:
 
 def run_list(args) -> int:
     """``hilens lens list [--cluster C] [--json]``."""
-    from ..sources import shared_data_dir
+    from ..paths import shared_data_dir
 
     rows = lens_list_rows(args.cluster)
     if args.json:

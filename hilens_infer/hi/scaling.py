@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
+from ..paths import shared_data_dir
 from ..validate import finite, in_range
 
 # ---- Wang et al. 2016 (MNRAS 460, 2143) HI size-mass relation ----------------------------------------
@@ -285,8 +286,6 @@ def relation_by_name(spec, data_dir=None):
     if low in ("maddox2015", "maddox", "default"):
         return MADDOX2015
     if data_dir is None:
-        from ..sources import shared_data_dir
-
         data_dir = shared_data_dir()
     if low in RELATION_FILES:
         path = Path(data_dir) / "hi_scaling" / RELATION_FILES[low]

@@ -34,7 +34,7 @@ nearest key)::
     chi2_pos_header = 617.8
 
 Data paths are relative to the shared data directory (``HILENS_SHARED_DATA``, else ``../shared/data``
-beside the repository; :func:`hilens_infer.sources.shared_data_dir`) unless absolute; a missing file is
+beside the repository; :func:`hilens_infer.paths.shared_data_dir`) unless absolute; a missing file is
 a FileFormatError naming the key, the file and ``HILENS_SHARED_DATA``. ``z_lens`` of a Lenstool descriptor
 must agree with the ``.par`` file. The loaded model carries the descriptor's record
 (:meth:`LensDescriptor.record`: name, cluster, team, method, version, reference, files, validation):
@@ -51,14 +51,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import FileFormatError, InputError
+from ..paths import BUILTIN_LENSES, resolve_data_path, shared_data_dir
 from ..schema import check_keys, check_type, find_key_line
 
 __all__ = ["REPO_LENSES", "VALIDATION_KEYS", "LensDescriptor", "builtin_lenses", "read_lens_descriptor",
            "load_lens_descriptor", "lens_catalogue", "lens_clusters", "expand_lens_specs", "lens_descriptor_record",
            "load_lens"]
 
-#: built-in lens descriptors
-REPO_LENSES = Path(__file__).resolve().parents[2] / "models" / "lenses"
+#: built-in lens descriptors (package data, :data:`hilens_infer.paths.BUILTIN_LENSES`)
+REPO_LENSES = BUILTIN_LENSES
 
 #: the data-file keys of a descriptor (paths relative to the shared data directory)
 _FILE_KEYS = ("lenstool", "deflection_x", "deflection_y", "realisations", "images", "readme")
@@ -108,15 +109,11 @@ class LensDescriptor:
 
     def data_path(self, key: str) -> Path | None:
         """Absolute path of data file ``key`` (None if the descriptor has none)."""
-        from ..sources import resolve_data_path
-
         rel = self.files.get(key)
         return None if rel is None else resolve_data_path(rel)
 
     def require(self, key: str) -> Path:
         """:meth:`data_path`, or a FileFormatError naming the key, the file and ``HILENS_SHARED_DATA``."""
-        from ..sources import shared_data_dir
-
         p = self.data_path(key)
         if p is None:
             raise FileFormatError(self.path, f"no {key!r} key")
