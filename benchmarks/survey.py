@@ -73,7 +73,7 @@ class RSSSampler:
 
 def run_survey_benchmark(n: int, workers: int, out: Path, max_targets: int | None) -> dict:
     from hilens_infer.lens.registry import expand_lens_specs
-    from hilens_infer.sources import shared_data_dir
+    from hilens_infer.paths import shared_data_dir
     from hilens_infer.survey import ClusterInput, SurveyConfig, pagul_files, run_survey
 
     data = shared_data_dir() / "hff_pagul21"
@@ -99,10 +99,10 @@ def run_unit_benchmark(n: int, k: int = 6) -> dict:
     os.environ["HILENS_GRID_CACHE"] = "0"
     import numpy as np
 
-    from hilens_infer.catalog import SelectionCriteria, select_candidates
+    from hilens_infer.sources import SelectionCriteria, select_candidates
     from hilens_infer.hi.scaling import relation_by_name
     from hilens_infer.simulate import SimulationConfig, load_lens_cached, simulate
-    from hilens_infer.sources import shared_data_dir
+    from hilens_infer.paths import shared_data_dir
     from hilens_infer.survey import pagul_candidates, pagul_files, predict_flux, proposal_for, read_pagul_photometry
     from hilens_infer.survey.predict import ModelDraws
 

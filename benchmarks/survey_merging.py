@@ -14,10 +14,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np, warnings
 warnings.simplefilter("ignore")
 from hilens_infer.survey.pagul import *
-from hilens_infer.catalog import SelectionCriteria, select_candidates
+from hilens_infer.sources import SelectionCriteria, select_candidates
 from hilens_infer.lens.registry import load_lens
 from hilens_infer.cosmology import default_cosmology
-from hilens_infer.sources import shared_data_dir
+from hilens_infer.paths import shared_data_dir
 cosmo = default_cosmology()
 for cl in PAGUL_FIELDS:
     P = read_pagul_photometry(pagul_files(cl, shared_data_dir() / "hff_pagul21")[0], cl)

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from hilens_infer.catalog import (SelectionCriteria, format_counts, read_hffds, read_table, select_sources,
+from hilens_infer.sources import (SelectionCriteria, format_counts, read_hffds, read_table, select_sources,
                                   write_selected)
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import FileFormatError

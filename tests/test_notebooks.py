@@ -43,7 +43,7 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
     client.execute()
     text = _output_text(nb)
     if name.startswith(("02", "04", "06")):
-        from hilens_infer.sources import shared_data_dir
+        from hilens_infer.paths import shared_data_dir
 
         need = {"02": "hff_lenstool/abell370/cats_v4/best.par",
                 "04": "hff_williams_v4/hlsp_frontier_model_abell2744_williams_v4_x-arcsec-deflect.fits",

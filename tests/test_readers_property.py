@@ -26,9 +26,10 @@ from hilens_infer.errors import FileFormatError, HilensError
 from hilens_infer.lens.deflection_map import read_hff_maps
 from hilens_infer.lens.lenstool import read_par
 from hilens_infer.lens.lenstool.model import _model_from_par
+from hilens_infer.paths import BUILTIN_SOURCES
 from hilens_infer.simset import CHECKSUM_ATTR, open_simsets, synthetic_simset
 from hilens_infer.simulate.files import write_chunk
-from hilens_infer.sources import REPO_SOURCES, read_source
+from hilens_infer.sources import read_source
 
 pytestmark = pytest.mark.data
 # no shrinking (a failure prints its draws; shrinking a 3700-line file costs minutes) and no example database
@@ -240,7 +241,7 @@ def test_map_swapped_or_sign_flipped_pair_is_refused(williams):
 # ---------------------------------------------------------------------------------------------
 # source TOML files
 # ---------------------------------------------------------------------------------------------
-_SOURCE_FILES = sorted(REPO_SOURCES.glob("*.toml"))
+_SOURCE_FILES = sorted(BUILTIN_SOURCES.glob("*.toml"))
 _FIELDS = ("name", "z", "cluster", "ra_deg", "dec_deg", "images", "log_mstar_image", "log_mstar_image_err",
            "mu_image", "mu_image_err", "inc_deg", "inc_sigma_deg", "pa_deg", "pa_sigma_deg", "notes")
 

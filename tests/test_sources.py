@@ -1,15 +1,31 @@
 """Sources: TOML round trip, lookup by stem, stellar masses, orientation conventions, and the three
 profiled targets' positions re-derived from the shared image catalogues and lens models."""
+import importlib.util
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from hilens_infer.errors import FileFormatError, FootprintError, InputError
 from hilens_infer.lens.parametric import ParametricLens, parse_lens_spec
-from hilens_infer.sources import (COMPARISON_TARGETS, PROFILED_TARGETS, REPO_SOURCES, Source, SourceImage, derive_source_position,
-                                  find_source_file, load_source, pa_from_source_paper, read_source,
-                                  source_from_json, write_source)
+from hilens_infer.paths import BUILTIN_SOURCES
+from hilens_infer.sources import (Source, SourceImage, derive_source_position, find_source_file, load_source,
+                                  read_source, source_from_json, write_source)
+
+
+def _profiled_targets_script():
+    """tools/profiled_targets.py (a maintenance script, not part of the package), loaded as a module."""
+    path = Path(__file__).resolve().parents[1] / "tools" / "profiled_targets.py"
+    spec = importlib.util.spec_from_file_location("profiled_targets", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+_TARGETS = _profiled_targets_script()
+PROFILED_TARGETS, COMPARISON_TARGETS = _TARGETS.PROFILED_TARGETS, _TARGETS.COMPARISON_TARGETS
+pa_from_source_paper = _TARGETS.pa_from_source_paper
 
 SIS_SPEC = "sis:theta_e=20,ra=39.97134,dec=-1.58226,z=0.375"
 
@@ -39,7 +55,7 @@ def test_round_trip_keeps_every_field(tmp_path):
 
 
 def test_lookup_by_stem_and_search_path(tmp_path, monkeypatch):
-    assert find_source_file("a370-great-arc") == REPO_SOURCES / "a370-great-arc.toml"
+    assert find_source_file("a370-great-arc") == BUILTIN_SOURCES / "a370-great-arc.toml"
     write_source(Source(name="mine", z=0.9, ra_deg=10.0, dec_deg=-5.0), tmp_path / "mine.toml")
     monkeypatch.setenv("HILENS_SOURCES", str(tmp_path))
     assert load_source("mine").name == "mine"
@@ -97,7 +113,7 @@ def test_unknown_keys_and_wrong_types_are_errors(tmp_path, text, pattern):
 
 
 def test_every_shipped_source_file_passes_the_strict_reader():
-    for path in sorted(REPO_SOURCES.glob("*.toml")):
+    for path in sorted(BUILTIN_SOURCES.glob("*.toml")):
         s = read_source(path)
         assert read_source(path) == s and s.path == str(path)
 

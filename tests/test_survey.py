@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hilens_infer.catalog import SelectionCriteria, select_candidates
+from hilens_infer.sources import SelectionCriteria, select_candidates
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.hi.scaling import MADDOX2015, TabulatedRelation, read_brown2017, read_calette2018, relation_by_name

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..catalog import model_magnification
+from ..sources import model_magnification
 from ..cosmology import default_cosmology
 from ..errors import InputError
 from ..simulate import lens_label, load_lens_cached

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..catalog import Candidates, SelectionCriteria
+from ..sources import Candidates, SelectionCriteria
 from ..errors import FileFormatError, InputError
 from ..schema import nearest_key_hint
 

@@ -10,7 +10,7 @@ mass") holds
   image-plane magnification mu_im with its uncertainty (intrinsic M* = M*_im / mu_im, METHOD.md);
 * optionally a fixed inclination and/or position angle (deg, PA East of North) with their scatter.
 
-File format (``models/sources/<name>.toml``)::
+File format (``models/sources/<name>.toml``, the built-in files: :data:`hilens_infer.paths.BUILTIN_SOURCES`)::
 
     name = "a370-great-arc"
     cluster = "abell370"
@@ -58,7 +58,7 @@ averaged (each lens model, and each MCMC realisation, has its own source positio
 the observed images); a source without images uses its stored RA/Dec.
 
 ``SOURCE`` arguments accept a path to such a file or its stem (searched in ``HILENS_SOURCES``,
-an ``os.pathsep``-separated list of folders, then the repository's ``models/sources/``).
+an ``os.pathsep``-separated list of folders, then the built-in sources; :func:`hilens_infer.paths.source_search_path`).
 """
 from __future__ import annotations
 
@@ -70,29 +70,23 @@ import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
-from .cosmology import Cosmology, default_cosmology
-from .errors import FileFormatError, FootprintError, InputError
-from .paths import BUILTIN_SOURCES as REPO_SOURCES, resolve_data_path, shared_data_dir, source_search_path  # noqa: F401
-from .schema import check_keys, check_type, find_key_line, nearest_key_hint
-from .validate import finite, in_range
+from ..cosmology import Cosmology
+from ..errors import FileFormatError, InputError
+from ..lens.base import check_source_behind
+from ..paths import source_search_path
+from ..schema import check_keys, check_type, find_key_line, nearest_key_hint
+from ..validate import finite, in_range
+from .positions import check_in_footprint, trace_to_source_plane
 
-__all__ = [
-    "SourceImage", "Source", "DerivedPosition", "read_source", "source_from_dict", "source_from_json", "write_source",
-    "load_source", "find_source_file",
-    "source_search_path", "shared_data_dir", "resolve_data_path", "derive_source_position", "trace_to_source_plane",
-    "check_in_footprint", "pa_from_source_paper", "PROFILED_TARGETS", "COMPARISON_TARGETS", "write_profiled_targets",
-]
+__all__ = ["SourceImage", "Source", "read_source", "source_from_dict", "source_from_json", "write_source",
+           "load_source", "find_source_file"]
 
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 
 
-# --------------------------------------------------------------------------------------------
-# paths
-# --------------------------------------------------------------------------------------------
 def find_source_file(spec: str | os.PathLike) -> Path:
     """The TOML file for ``spec``: an existing path, or a stem looked up in :func:`source_search_path`."""
     s = str(spec).strip()
@@ -228,8 +222,6 @@ class Source:
         ``cosmology`` (default Planck 2015) sets D_LS/D_S. Checks the redshift is behind the lens
         (:class:`InputError`) and the positions are in the lens model's footprint (:class:`FootprintError`).
         """
-        from .lens.base import check_source_behind
-
         if use not in ("auto", "images", "stored"):
             raise InputError(f"position mode must be 'auto', 'images' or 'stored', got {use!r}")
         check_source_behind(float(lens.z_lens), self.z)
@@ -296,7 +288,7 @@ class Source:
 #: the keys each table of a source file may hold (anything else is an error naming the nearest key)
 _TOP_KEYS = {"name", "z", "cluster", "notes", "position", "images", "stellar_mass", "orientation", "catalogue"}
 _POS_VALUE_KEYS = {"ra_deg", "dec_deg"}
-#: provenance of a derived position (written by write_profiled_targets and hilens catalog select)
+#: provenance of a derived position (written by tools/profiled_targets.py and hilens catalog select)
 _POS_META_KEYS = {"lens_model", "catalogue", "system", "z_traced", "cosmology", "method", "x_arcsec", "y_arcsec",
                   "rms_arcsec", "reference", "notes"}
 _IMAGE_KEYS = {"id", "ra_deg", "dec_deg"}
@@ -447,206 +439,3 @@ def write_source(source: Source, path: str | os.PathLike, header: str = "") -> P
     tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, p)
     return p
-
-
-# --------------------------------------------------------------------------------------------
-# source-plane positions
-# --------------------------------------------------------------------------------------------
-def check_in_footprint(lens, x_arcsec, y_arcsec, what: str = "position") -> None:
-    """Raise :class:`FootprintError` if any (x, y) [arcsec, lens frame] lies outside ``lens.footprint()``."""
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
-    if fp is None:
-        return
-    xmin, xmax, ymin, ymax = (float(v) for v in fp)
-    x = np.asarray(x_arcsec, dtype=float)
-    y = np.asarray(y_arcsec, dtype=float)
-    bad = ~((x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax))
-    if np.any(bad):
-        i = int(np.argmax(bad))
-        raise FootprintError(f"{what}: ({x[i]:.2f}, {y[i]:.2f}) arcsec lies outside the footprint of lens model "
-                             f"{getattr(lens, 'name', '?')} (x in [{xmin:.1f}, {xmax:.1f}], y in [{ymin:.1f}, "
-                             f"{ymax:.1f}] arcsec about its reference point)")
-
-
-def trace_to_source_plane(lens, ra_deg, dec_deg, z: float, cosmology: Cosmology | None = None,
-                          what: str = "images") -> np.ndarray:
-    """Source-plane positions (n, 2) [arcsec, lens frame] of image positions (RA, Dec deg) at redshift ``z``.
-
-    Lens equation beta = theta - (D_LS/D_S) alpha(theta) (METHOD.md; multi-plane models use their own
-    recursion) with ``cosmology`` (default Planck 2015, METHOD.md) passed explicitly to the model.
-    """
-    from .lens.base import check_source_behind
-
-    check_source_behind(float(lens.z_lens), float(z))
-    cosmo = cosmology or default_cosmology()
-    x, y = lens.frame.to_offsets(np.atleast_1d(np.asarray(ra_deg, float)), np.atleast_1d(np.asarray(dec_deg, float)))
-    check_in_footprint(lens, x, y, what)
-    bx, by = lens.source_positions(np.asarray(x), np.asarray(y), float(z), cosmo)
-    out = np.stack([np.asarray(bx, dtype=float), np.asarray(by, dtype=float)], axis=1)
-    if not np.all(np.isfinite(out)):
-        raise FootprintError(f"{what}: the lens model {getattr(lens, 'name', '?')} returned non-finite source "
-                             f"positions (outside its footprint?)")
-    return out
-
-
-@dataclass(frozen=True)
-class DerivedPosition:
-    """A source-plane position derived from multiple images (see :func:`derive_source_position`).
-
-    ``ra_deg``, ``dec_deg``: the mean source-plane position as RA/Dec [deg]; ``x_arcsec``, ``y_arcsec``:
-    the same in the lens frame [arcsec]; ``image_ids`` and ``image_radec`` (n, 2) [deg] the images used;
-    ``traced`` (n, 2) their source-plane positions [arcsec]; ``rms_arcsec`` their rms distance from
-    the mean; ``lens_name``, ``z``.
-    """
-
-    ra_deg: float
-    dec_deg: float
-    x_arcsec: float
-    y_arcsec: float
-    image_ids: tuple
-    image_radec: np.ndarray
-    traced: np.ndarray
-    rms_arcsec: float
-    lens_name: str
-    z: float
-
-    def images(self) -> tuple:
-        """The images used, as :class:`SourceImage` records."""
-        return tuple(SourceImage(i, float(r), float(d)) for i, (r, d) in zip(self.image_ids, self.image_radec))
-
-
-def derive_source_position(model, catalogue, system_id, z: float, image_ids: Sequence[str] | None = None,
-                           cosmology: Cosmology | None = None) -> DerivedPosition:
-    """Source position of a multiple-image system: the mean of its ray-traced image centroids.
-
-    ``model``: a LensModel or a spec for :func:`~hilens_infer.lens.registry.load_lens` (e.g. a
-    ``best.par`` path); ``catalogue``: a Lenstool image catalogue path (``mul_*.cat``) or an
-    :class:`~hilens_infer.lens.lenstool.ImageCatalogue`; ``system_id``: the system label (``"2"``);
-    ``z``: source redshift used for the tracing; ``image_ids``: which images (default all
-    non-excluded images of the system). Each image centroid theta_i maps to beta_i by the lens
-    equation (METHOD.md, ``cosmology`` default Planck 2015); the position is mean_i beta_i in the
-    lens frame, converted to RA/Dec with the model's frame.
-    """
-    from .images import ImageCatalogue, read_image_catalogue
-    from .lens.registry import load_lens
-
-    lens = load_lens(model) if isinstance(model, (str, os.PathLike)) else model
-    cat = catalogue if isinstance(catalogue, ImageCatalogue) else read_image_catalogue(catalogue)
-    systems = cat.systems()
-    sid = str(system_id).rstrip(".")
-    if sid not in systems:
-        raise InputError(f"system {system_id!r} is not in {cat.path} (systems: {', '.join(systems)})")
-    ims = systems[sid]
-    if image_ids is not None:
-        want = [str(i) for i in image_ids]
-        byid = {im.id: im for im in ims}
-        miss = [i for i in want if i not in byid]
-        if miss:
-            raise InputError(f"images {', '.join(miss)} are not (non-excluded) images of system {sid} in {cat.path} "
-                             f"(it has {', '.join(byid)})")
-        ims = [byid[i] for i in want]
-    radec = np.array([[im.ra_deg, im.dec_deg] for im in ims], dtype=float)
-    traced = trace_to_source_plane(lens, radec[:, 0], radec[:, 1], z, cosmology, what=f"system {sid} images")
-    x, y = traced.mean(axis=0)
-    ra, dec = lens.frame.to_radec(float(x), float(y))
-    rms = float(np.sqrt(np.mean(np.sum((traced - traced.mean(axis=0)) ** 2, axis=1))))
-    return DerivedPosition(ra_deg=float(ra), dec_deg=float(dec), x_arcsec=float(x), y_arcsec=float(y),
-                           image_ids=tuple(im.id for im in ims), image_radec=radec, traced=traced, rms_arcsec=rms,
-                           lens_name=str(getattr(lens, "name", "?")), z=float(z))
-
-
-# --------------------------------------------------------------------------------------------
-# the profiled targets
-# --------------------------------------------------------------------------------------------
-def pa_from_source_paper(pa_published_deg: float) -> float:
-    """PA East of North [deg, mod 180] from the source paper's simulation-code angle.
-
-    That code puts the disk major axis at (180 - P) deg counter-clockwise from West; North lies
-    90 deg and East 180 deg counter-clockwise from West, so PA_EoN = (180 - P) - 90 = 90 - P (mod 180).
-    """
-    return (90.0 - float(pa_published_deg)) % 180.0
-
-
-_PA_CONVENTION = ("the source paper's simulation code puts the disk major axis at 180 - PA deg counter-clockwise "
-                  "from West; East of North this is PA_EoN = 90 - PA_published (mod 180)")
-
-#: the three profiled targets: how their files are derived (paths relative to the shared data)
-PROFILED_TARGETS = (
-    {"name": "a370-great-arc", "cluster": "abell370", "z": 0.725, "system": "2",
-     "model": "hff_lenstool/abell370/cats_v4/best.par",
-     "catalogue": "hff_lenstool/abell370/cats_v4/mul_a370_specMosaic.cat",
-     "inc_deg": 75.0, "inc_sigma_deg": 5.0, "pa_published_deg": 130.0, "pa_sigma_deg": 5.0,
-     "notes": "The Great Arc of Abell 370 (system 2, z = 0.725, five images)."},
-    {"name": "a370-triple-z1.06", "cluster": "abell370", "z": 1.0633, "system": "6",
-     "model": "hff_lenstool/abell370/cats_v4/best.par",
-     "catalogue": "hff_lenstool/abell370/cats_v4/mul_a370_specMosaic.cat",
-     "inc_deg": 70.0, "inc_sigma_deg": 8.0, "pa_published_deg": 175.0, "pa_sigma_deg": 10.0,
-     "notes": "Abell 370 system 6, a triple image at z = 1.0633 (catalogue redshift)."},
-    {"name": "as1063-triple-z1.43", "cluster": "abells1063", "z": 1.428, "system": "6",
-     "model": "hff_lenstool/abells1063/cats_gold/best.par",
-     "catalogue": "hff_lenstool/abells1063/cats_gold/mul_gold.cat",
-     "notes": "Abell S1063 system 6 of the gold catalogue, a triple image at z = 1.428; free orientation."},
-)
-
-#: further derived sources (same derivation, written by :func:`write_profiled_targets` too): lens-model comparisons
-COMPARISON_TARGETS = (
-    {"name": "a2744-triple-z1.69", "cluster": "abell2744", "z": 1.688, "system": "1",
-     "model": "hff_lenstool/abell2744/cats/best.par",
-     "catalogue": "hff_lenstool/abell2744/cats/img_mul_constraints.cat",
-     "notes": "Abell 2744 system 1 of the CATS constraints, a triple image at z = 1.688; free orientation. "
-              "Used to compare the best model with its bayestot.dat MCMC realisations (hilens systematics)."},
-)
-
-
-def _target_source(t: dict, data: Path, cosmology: Cosmology | None = None) -> Source:
-    pos = derive_source_position(str(data / t["model"]), str(data / t["catalogue"]), t["system"], t["z"],
-                                 cosmology=cosmology)
-    meta = {"lens_model": t["model"], "catalogue": t["catalogue"], "system": t["system"],
-            "z_traced": float(t["z"]), "cosmology": (cosmology or default_cosmology()).name,
-            "method": "mean of the ray-traced image centroids (lens equation through lens_model)",
-            "x_arcsec": pos.x_arcsec, "y_arcsec": pos.y_arcsec, "rms_arcsec": pos.rms_arcsec}
-    extra: dict = {}
-    kw: dict = {}
-    if "inc_deg" in t:
-        kw.update(inc_deg=t["inc_deg"], inc_sigma_deg=t["inc_sigma_deg"])
-    if "pa_published_deg" in t:
-        kw.update(pa_deg=pa_from_source_paper(t["pa_published_deg"]), pa_sigma_deg=t["pa_sigma_deg"])
-        extra["orientation"] = {"pa_convention": "East of North",
-                                "pa_published_deg": float(t["pa_published_deg"]),
-                                "pa_published_convention": _PA_CONVENTION}
-    extra["stellar_mass"] = {"status": "unknown: no file we have gives M*_im or mu_im for this source; give "
-                                       "log_mstar_image (+ _err) and mu_image (+ _err) here or as inputs"}
-    return Source(name=t["name"], z=t["z"], cluster=t["cluster"], ra_deg=pos.ra_deg, dec_deg=pos.dec_deg,
-                  images=pos.images(), position_meta=meta, notes=t["notes"], extra=extra, **kw)
-
-
-def write_profiled_targets(out_dir: str | os.PathLike = REPO_SOURCES, data_dir: str | os.PathLike | None = None,
-                           cosmology: Cosmology | None = None) -> list[Path]:
-    """Derive and write the profiled targets' TOML files (:data:`PROFILED_TARGETS`, then
-    :data:`COMPARISON_TARGETS`) into ``out_dir``.
-
-    Positions come from :func:`derive_source_position` on the shared data (``data_dir``, default
-    :func:`shared_data_dir`); run ``python -m hilens_infer.sources [OUT_DIR]`` to regenerate them.
-    """
-    data = Path(data_dir) if data_dir else shared_data_dir()
-    out = []
-    for t in PROFILED_TARGETS + COMPARISON_TARGETS:
-        src = _target_source(t, data, cosmology)
-        header = (f"{src.name}: generated by hilens_infer.sources.write_profiled_targets from the shared data.\n"
-                  f"Source position = mean of the ray-traced centroids of images "
-                  f"{', '.join(im.id for im in src.images)}"
-                  f"\nof system {t['system']} ({t['catalogue']}) through {t['model']} at z = {t['z']} (Planck 2015 "
-                  f"distance ratios).")
-        if "pa_published_deg" in t:
-            header += (f"\nOrientation: published PA {t['pa_published_deg']:g} deg in the source paper's code "
-                       f"convention (major axis at 180 - PA deg\ncounter-clockwise from West) = "
-                       f"{src.pa_deg:g} deg East of North (PA_EoN = 90 - PA_published mod 180).")
-        out.append(write_source(src, Path(out_dir) / f"{src.name}.toml", header=header))
-    return out
-
-
-if __name__ == "__main__":  # pragma: no cover - maintenance entry point
-    import sys
-
-    for p in write_profiled_targets(sys.argv[1] if len(sys.argv) > 1 else REPO_SOURCES):
-        print(p)

@@ -40,10 +40,13 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from .cosmology import Cosmology, default_cosmology
-from .errors import FileFormatError, InputError, read_text_lines
-from .hi.scaling import MADDOX2015, MaddoxRelation, TabulatedRelation
-from .sources import Source, SourceImage, trace_to_source_plane, write_source
+from ..cosmology import Cosmology, default_cosmology
+from ..errors import FileFormatError, InputError, read_text_lines
+from ..hi.scaling import MADDOX2015, MaddoxRelation, TabulatedRelation
+from ..images import ImageCatalogue, read_image_catalogue
+from ..raytrace import point_magnification
+from .positions import trace_to_source_plane
+from .record import Source, SourceImage, write_source
 
 __all__ = ["CLUSTER_REDSHIFTS", "REQUIRED_COLUMNS", "read_table", "HFFCatalogue", "read_hffds",
            "SelectionCriteria", "SelectionResult", "Candidates", "hffds_candidates", "select_sources",
@@ -287,8 +290,6 @@ def _mu_column(cat: HFFCatalogue, crit: SelectionCriteria) -> str | None:
 def model_magnification(lens, x_arcsec, y_arcsec, z, cosmology: Cosmology | None = None) -> np.ndarray:
     """|point magnification| of ``lens`` at image positions (``x_arcsec``, ``y_arcsec``: lens frame) for
     per-object source redshifts ``z`` (one value or one per position); 1 / |det A| of the lens equation."""
-    from .raytrace import point_magnification
-
     cosmo = cosmology or default_cosmology()
     x = np.atleast_1d(np.asarray(x_arcsec, float))
     y = np.atleast_1d(np.asarray(y_arcsec, float))
@@ -374,8 +375,6 @@ def select_candidates(cand: Candidates, lens, criteria: SelectionCriteria, clust
     multiple-image catalogue, path or :class:`~hilens_infer.images.ImageCatalogue`, or a list of them);
     the detection with the largest intrinsic M* of each group; (vii) on it.
     """
-    from .images import ImageCatalogue, read_image_catalogue
-
     cosmo = cosmology or default_cosmology()
     n = len(cand)
     ids = cand.ids
