@@ -230,3 +230,12 @@ PLANCK15 = Cosmology.planck15()
 def default_cosmology() -> Cosmology:
     """The project cosmology (Planck 2015, METHOD.md)."""
     return PLANCK15
+
+
+def hff_cosmology() -> Cosmology:
+    """Flat LambdaCDM, Om = 0.3, H0 = 70: the 'standard cosmology' the HFF map teams state (Williams v4 readme).
+
+    Used for models that carry no cosmology of their own (HFF deflection maps) with ``cosmology="model"``
+    (:func:`hilens_infer.images.score_models`).
+    """
+    return Cosmology.from_params(70.0, 0.3)

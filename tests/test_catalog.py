@@ -5,14 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from hilens_infer.sources import (SelectionCriteria, format_counts, read_hffds, read_table, select_sources,
-                                  write_selected)
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import FileFormatError
 from hilens_infer.hi.scaling import MADDOX2015
 from hilens_infer.lens.parametric import parse_lens_spec
 from hilens_infer.raytrace import find_images
-from hilens_infer.sources import read_source
+from hilens_infer.sources import (SelectionCriteria, format_counts, read_hffds, read_source, read_table,
+                                  select_sources, write_selected)
 
 SIS_SPEC = "sis:theta_e=20,ra=39.97134,dec=-1.58226,z=0.375"
 RA0, DEC0 = 39.97134, -1.58226

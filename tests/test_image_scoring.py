@@ -7,7 +7,7 @@ import pytest
 from hilens_infer.cosmology import Cosmology
 from hilens_infer.errors import InputError
 from hilens_infer.images import ImageCatalogue, MultipleImage
-from hilens_infer.images.scoring import common_image_set, image_weights, score_models
+from hilens_infer.images import common_image_set, image_weights, score_models
 from hilens_infer.lens.deflection_map import read_hff_maps, write_hff_maps
 from hilens_infer.lens.parametric import parse_lens_spec
 
@@ -105,7 +105,7 @@ def test_image_weights_properties():
     assert np.allclose(image_weights(np.full(3, 0.8)), 1 / 3)
     assert np.all(np.diff(image_weights(np.sort(s), "tempered")) < 0)
     # the raw likelihood with 0.5" errors hands one model (nearly) everything; inverse variance does not
-    from hilens_infer.images.scoring import ModelScore
+    from hilens_infer.images import ModelScore
 
     rows = [ModelScore(f"m{k}", None, None, "-", 20, 55, 0, 0.5, v, v, 0, 55 * v ** 2 / 0.25, [])
             for k, v in enumerate((0.6, 0.8))]

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from hilens_infer.sources import SelectionCriteria, select_candidates
 from hilens_infer.cosmology import PLANCK15
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.hi.scaling import MADDOX2015, TabulatedRelation, read_brown2017, read_calette2018, relation_by_name
 from hilens_infer.lens.parametric import parse_lens_spec
 from hilens_infer.observe import observing_time_hours
 from hilens_infer.raytrace import find_images
+from hilens_infer.sources import SelectionCriteria, select_candidates
 from hilens_infer.survey import (PagulCriteria, best_hours, check_pair, pagul_candidates, pagul_files,
                                  read_pagul_magnifications, read_pagul_photometry)
 from hilens_infer.survey.pagul import PHOTOMETRY_COLUMNS, system_of_name

@@ -674,7 +674,7 @@ def run_info(args) -> int:
 
 
 def _default_image_sets() -> dict:
-    from ..images.scoring import DEFAULT_IMAGE_SETS
+    from ..images import DEFAULT_IMAGE_SETS
 
     return DEFAULT_IMAGE_SETS
 
@@ -730,8 +730,7 @@ def run_check_images(args) -> int:
 
 def run_score_images(args, models=None) -> int:
     """``hilens lens check-images @CLUSTER [--images CAT]``: every model on one common image set, one table."""
-    from ..images.scoring import (DEFAULT_MATCH_RADIUS_ARCSEC, DEFAULT_SIGMA_POS_ARCSEC, common_image_set,
-                                  score_models)
+    from ..images import DEFAULT_MATCH_RADIUS_ARCSEC, DEFAULT_SIGMA_POS_ARCSEC, common_image_set, score_models
     from ..lens.registry import expand_lens_specs, lens_descriptor_record, load_lens
 
     for flag, val in (("--z-from", args.z_from), ("--setup", args.setup)):

@@ -311,8 +311,8 @@ def _image_products(ds, out: Path, stem: str, title: str, n_image: int) -> None:
 
 def run_catalog_select(args) -> int:
     """Execute ``hilens catalog select``."""
-    from ..sources import SelectionCriteria, format_counts, read_hffds, select_sources, write_selected
     from ..lens.registry import load_lens
+    from ..sources import SelectionCriteria, format_counts, read_hffds, select_sources, write_selected
 
     kw = {"field_half_size_arcsec": args.field_half_size, "flux_min_jyhz": args.flux_min,
           "merge_kpc": args.merge_kpc, "mu_column": args.mu_column}

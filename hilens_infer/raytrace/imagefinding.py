@@ -113,7 +113,7 @@ def find_images(lens, beta_x: float, beta_y: float, z_source: float, cosmology: 
     gx = np.linspace(xmin, xmax, nx)
     gy = np.linspace(ymin, ymax, ny)
     X, Y = np.meshgrid(gx, gy, indexing="ij")
-    BX, BY = _trace(lens, X, Y, z_source, cosmology)
+    BX, BY = trace_points(lens, X, Y, z_source, cosmology)
     BX = BX.reshape(X.shape) - beta_x
     BY = BY.reshape(X.shape) - beta_y
 
@@ -153,7 +153,7 @@ def find_images(lens, beta_x: float, beta_y: float, z_source: float, cosmology: 
     return out
 
 
-def _trace(lens, x, y, z_source, cosmology, finite: bool = True):
+def trace_points(lens, x, y, z_source, cosmology, finite: bool = True):
     """beta (arcsec, flattened NumPy) of image-plane points: the compiled tracer, or ``source_positions`` in
     fixed-size chunks for lenses that compile it themselves (``source_positions_compiled``)."""
     if getattr(lens, "linear_efficiency", None) is None and getattr(lens, "source_positions_compiled", False):
@@ -165,7 +165,7 @@ def _trace(lens, x, y, z_source, cosmology, finite: bool = True):
 def _residual(lens, pts, bx, by, z_source, cosmology):
     """Source-plane miss (arcsec) of each point; through the compiled tracer, so a point that Newton moved
     outside a map's footprint gets a large (or non-finite) miss instead of raising."""
-    rx, ry = _trace(lens, pts[:, 0], pts[:, 1], z_source, cosmology, finite=False)
+    rx, ry = trace_points(lens, pts[:, 0], pts[:, 1], z_source, cosmology, finite=False)
     return np.hypot(np.asarray(rx) - bx, np.asarray(ry) - by)
 
 

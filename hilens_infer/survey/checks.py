@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sources import model_magnification
 from ..cosmology import default_cosmology
 from ..errors import InputError
 from ..simulate import lens_label, load_lens_cached
+from ..sources import model_magnification
 from .pagul import PagulMagnifications
 
 __all__ = ["MagnificationCheck", "compare_point_magnifications", "MODEL_COLUMNS"]

@@ -34,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..sources import Candidates, SelectionCriteria
 from ..errors import FileFormatError, InputError
 from ..schema import nearest_key_hint
+from ..sources import Candidates, SelectionCriteria
 
 __all__ = ["PAGUL_FIELDS", "PHOTOMETRY_COLUMNS", "PagulPhotometry", "PagulMagnifications", "PagulCriteria",
            "read_pagul_photometry", "read_pagul_magnifications", "pagul_candidates", "pagul_files",

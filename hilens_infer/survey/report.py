@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..hi.scaling import relation_by_name
 from ..outputs import write_text_atomic
 from ..simulate import lens_label, load_lens_cached
 
@@ -138,8 +139,6 @@ def _fmt(v, nd=3):
 
 def write_report(res, cfg, out_dir, figures: bool = True) -> Path:
     """Write ``report.md`` (and ``figures/*.png`` unless ``figures`` is False) for a :class:`~.run.SurveyResult`."""
-    from ..hi.scaling import relation_by_name
-
     out = Path(out_dir)
     figdir = out / "figures"
     lines = ["# HI lensing survey", ""]

@@ -28,10 +28,11 @@ import numpy as np
 
 from .. import __version__
 from ..campaign import CampaignTask, run_tasks
-from ..sources import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
 from ..cosmology import NU_HI_MHZ, default_cosmology
 from ..errors import FileFormatError, FootprintError, HilensError, InputError
+from ..emulator import fit_emulator, load_emulator
 from ..hi.scaling import relation_by_name
+from ..lens.registry import builtin_lenses, lens_catalogue
 from ..lens.tabulated import LensTabulation
 from ..outputs import check_output_dir, write_text_atomic
 from ..raytrace import GridSettings
@@ -39,10 +40,12 @@ from ..simset import parse_prior_attr
 from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
 from ..simulate.priors import MassPrior
 from ..simulate.support import FootprintWarning, mass_support
-from ..sources import Source, write_source
+from ..sources import (CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, Source, model_magnification,
+                       select_candidates, write_source)
 from .pagul import (PagulCriteria, cluster_key, PagulMagnifications, check_pair, pagul_candidates,
                     read_pagul_magnifications, read_pagul_photometry)
 from .predict import FluxPrediction, ModelDraws, best_hours, predict_flux, proposal_for
+from .report import write_report
 
 __all__ = ["SurveyConfig", "ClusterInput", "ClusterPlan", "SurveyResult", "plan_cluster", "run_survey",
            "team_spread", "TARGET_COLUMNS", "RELATIONS"]
@@ -220,8 +223,6 @@ def team_spread(mags: PagulMagnifications | None, ids) -> dict:
 def model_image_catalogues(lens_specs) -> list:
     """(spec, path) of the multiple-image catalogue of each built-in lens descriptor among ``lens_specs`` that
     names one (``images`` key) and whose file exists: the teams' own image systems link detections."""
-    from ..lens.registry import builtin_lenses, lens_catalogue
-
     names = set(builtin_lenses())
     out = []
     by_name = {Path(d.path).stem: d for d in lens_catalogue()}
@@ -352,8 +353,6 @@ def fit_survey_emulators(plans, out_dir, log=print, progress: bool = True) -> in
     """Fit the emulator of every (target, covering model) ensemble of ``plans`` into
     ``<out_dir>/emulators/<cluster>/<source>__<lens tag>.json``; a file already there whose provenance carries the
     ensemble's ``config_hash`` is kept (resume). Returns the number fitted now."""
-    from ..emulator import fit_emulator, load_emulator
-
     out = Path(out_dir)
     todo = []
     for plan in plans:
@@ -459,8 +458,6 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
     processes; "sync": in this process). A run into a folder with a matching ``survey.json`` resumes (finished
     ensembles are kept). ``log``: where progress lines go. Returns a :class:`SurveyResult`.
     """
-    from .report import write_report
-
     t0 = time.perf_counter()
     inputs = list(inputs)
     if not inputs:

@@ -44,7 +44,7 @@ def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, sour
     (default inverse-variance in each model's image-plane rms, images not reproduced counted at the match radius).
     The score table is printed through ``progress`` when given.
     """
-    from ..images.scoring import DEFAULT_IMAGE_SETS, image_weights, score_models
+    from ..images import DEFAULT_IMAGE_SETS, image_weights, score_models
     from ..lens.registry import lens_catalogue
     from ..sources import load_source
     from .compare import _label

@@ -44,7 +44,7 @@ from ...sky import SkyFrame
 from ..base import check_source_behind
 from ..multiplane import MultiPlaneLens
 from .frame import _internal_to_lt, _kpc_function, _lt_to_internal, _reference, lenstool_cosmology, radec_to_lenstool
-from .par import ParFile, _value, _z_m_limits, read_par
+from .par import ParFile, _value, read_par, z_m_limits
 from .plane import LenstoolPlane, _beta_all_jit, _jac_all_jit, _source_positions_internal
 from .potentials import _TOL_Z, LenstoolPotential, _build_potential, _potential_fingerprint
 from .potfile import _potfile_potentials
@@ -383,7 +383,7 @@ def _model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
         warn = [f"duplicate potential names {dup[:5]} (realisations address potentials by name)"]
     else:
         warn = []
-    zlim = _z_m_limits(par)
+    zlim = z_m_limits(par)
     sysz = {z["root"]: z["v1"] for z in zlim if z["block"] == 0}
     known = {"potentiel", "runmode", "cosmologie", "grille", "image", "limit", "potfile"}
     other = {}

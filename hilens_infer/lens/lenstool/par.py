@@ -2,7 +2,7 @@
 
 :func:`read_par` splits a Lenstool parameter file into blocks (:class:`ParFile`, :class:`ParBlock`,
 :class:`ParEntry`) without interpreting any value; ``_value`` converts one token to a number with an
-error naming the file, line and expectation; ``_z_m_limits`` reads the ``z_m_limit`` lines of the
+error naming the file, line and expectation; ``z_m_limits`` reads the ``z_m_limit`` lines of the
 image block. The lowest layer of the package: it imports only ``errors``.
 """
 from __future__ import annotations
@@ -197,7 +197,7 @@ def _is_float(t: str) -> bool:
         return False
 
 
-def _z_m_limits(par: ParFile) -> list:
+def z_m_limits(par: ParFile) -> list:
     """z_m_limit lines of the image block: dicts (id, name, root, block, v1, v2, line)."""
     out = []
     for b in par.blocks_of("image"):

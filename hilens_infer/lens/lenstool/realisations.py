@@ -26,7 +26,7 @@ import numpy as np
 
 from ...errors import FileFormatError, read_text_lines
 from .frame import _kpc_function
-from .par import ParFile, _fmt_loc, _is_float, _value, _z_m_limits, read_par
+from .par import ParFile, _fmt_loc, _is_float, _value, read_par, z_m_limits
 from .potentials import LenstoolPotential, _pow10
 from .potfile import _potfiles
 
@@ -170,7 +170,7 @@ def free_parameters(par: ParFile) -> list:
                                                     f"{', '.join(sorted(_LIMIT_KEYS))}", e.line)
                 if _value(par.path, b, e, 0, int, "an integer block flag") != 0:
                     out.append(("potential", b.label, canon, e.line))
-    for z in _z_m_limits(par):
+    for z in z_m_limits(par):
         if z["block"] != 0:
             out.append(("redshift", z["root"], "z", z["line"]))
     for j, b in enumerate(par.blocks_of("potfile")):
