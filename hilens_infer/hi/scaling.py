@@ -12,7 +12,8 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..errors import FileFormatError, InputError, read_text_lines
+from ..paths import shared_data_dir
 from ..validate import finite, in_range
 
 # ---- Wang et al. 2016 (MNRAS 460, 2143) HI size-mass relation ----------------------------------------
@@ -214,8 +215,6 @@ class TabulatedRelation:
 
 
 def _read_columns(path, ncol: int) -> list:
-    from ..errors import FileFormatError, read_text_lines
-
     rows = []
     for lineno, raw in enumerate(read_text_lines(path), start=1):
         s = raw.strip()
@@ -285,8 +284,6 @@ def relation_by_name(spec, data_dir=None):
     if low in ("maddox2015", "maddox", "default"):
         return MADDOX2015
     if data_dir is None:
-        from ..sources import shared_data_dir
-
         data_dir = shared_data_dir()
     if low in RELATION_FILES:
         path = Path(data_dir) / "hi_scaling" / RELATION_FILES[low]
