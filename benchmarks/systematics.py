@@ -5,7 +5,7 @@ Run:  .venv/bin/python benchmarks/systematics.py [--n 8000] [--out DIR] [--targe
 
 For each target (models/sources: a370-great-arc, a370-triple-z1.06 behind @abell370; as1063-triple-z1.43 behind
 @abells1063; a2744-triple-z1.69 behind @abell2744) this runs what ``hilens systematics SOURCE --lens @CLUSTER``
-runs (:func:`hilens_infer.systematics.compare_lens_models`, resumable chunk files under ``--out``): every model
+runs (:func:`hilens_infer.workflows.run_systematics`, resumable chunk files under ``--out``): every model
 places the source from the source's own images, simulates ``--n`` draws over the mass range its field supports,
 fits and validates its emulator, and the mock detection is reconstructed with each model alone and with the
 mixtures. It prints, per (target, model), the wall seconds split into simulation (grids + evaluation, from the
@@ -92,7 +92,7 @@ def main(argv=None) -> int:
 
     matplotlib.use("Agg")
     from hilens_infer.lens.registry import expand_lens_specs
-    from hilens_infer.systematics import compare_lens_models
+    from hilens_infer.workflows import run_systematics
 
     out = Path(args.out)
     results, rows, scored = {}, [], {}
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
             got = scored[cl]
             image_w, image_scores = got if got is not None else (None, None)
         t_img = time.perf_counter() - t0
-        res = compare_lens_models(src, specs, n=args.n, out_dir=out / src, image_weights=image_w,
+        res = run_systematics(src, specs, n=args.n, out_dir=out / src, image_weights=image_w,
                                   image_scores=image_scores, progress=print)
         d = res.to_dict()
         results[src] = d

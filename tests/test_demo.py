@@ -5,7 +5,8 @@ import pytest
 
 import hilens_infer  # noqa: F401
 from hilens_infer.cli import build_parser
-from hilens_infer.demo import DemoConfig, _Steps, run_demo
+from hilens_infer.workflows import DemoConfig, run_demo
+from hilens_infer.workflows.demo import Steps
 
 
 def test_demo_command_registered():
@@ -27,17 +28,17 @@ def test_steps_reuse_only_when_inputs_match(tmp_path):
         (tmp_path / "a.txt").write_text("x")
         return "computed"
 
-    st = _Steps(tmp_path, True, lambda m: None, 1)
+    st = Steps(tmp_path, True, lambda m: None, 1)
     assert st.run("a", "step a", {"k": 1}, ["a.txt"], compute, lambda: "loaded")[0] == "computed"
-    st = _Steps(tmp_path, True, lambda m: None, 1)
+    st = Steps(tmp_path, True, lambda m: None, 1)
     assert st.run("a", "step a", {"k": 1}, ["a.txt"], compute, lambda: "loaded")[0] == "loaded"
     assert st.log["a"]["reused"] and len(calls) == 1
-    st = _Steps(tmp_path, True, lambda m: None, 1)
+    st = Steps(tmp_path, True, lambda m: None, 1)
     assert st.run("a", "step a", {"k": 2}, ["a.txt"], compute, lambda: "loaded")[0] == "computed"  # inputs changed
     (tmp_path / "a.txt").unlink()
-    st = _Steps(tmp_path, True, lambda m: None, 1)
+    st = Steps(tmp_path, True, lambda m: None, 1)
     assert st.run("a", "step a", {"k": 2}, ["a.txt"], compute, lambda: "loaded")[0] == "computed"  # output missing
-    st = _Steps(tmp_path, False, lambda m: None, 1)
+    st = Steps(tmp_path, False, lambda m: None, 1)
     assert st.run("a", "step a", {"k": 2}, ["a.txt"], compute, lambda: "loaded")[0] == "computed"  # --fresh
     assert len(calls) == 4
 

@@ -42,3 +42,14 @@ def test_sie_tangential_critical_curve_is_kappa_one_half():
     kappa = np.asarray(P.sie_convergence(longest[:, 0], longest[:, 1], **kw))
     # linear interpolation of det A across a 0.2" cell: |d kappa/dr| * err ~ (0.5/10) * 0.005 << 1e-3
     assert np.allclose(kappa, 0.5, atol=2e-3)
+
+
+def test_mu_mhi_models_returns_its_figure_and_writes_nothing(tmp_path, monkeypatch):
+    from hilens_infer.plots import plot_mu_mhi_models
+
+    monkeypatch.chdir(tmp_path)
+    g = np.linspace(8, 11, 5)
+    band = {"log_mhi": g, "mu_median": 2 + g, "mu_lo68": 1 + g, "mu_hi68": 3 + g, "mu_lo95": g, "mu_hi95": 4 + g}
+    fig = plot_mu_mhi_models({"a": band, "b": band}, title="t", teams={"a": "team"})
+    assert len([a for a in fig.axes if a.get_visible()]) == 3 and not list(tmp_path.iterdir())
+    matplotlib.pyplot.close(fig)

@@ -273,7 +273,7 @@ def test_images_maps_and_pa_sensitivity(tmp_path):
     import matplotlib
 
     matplotlib.use("Agg")
-    from hilens_infer import plots_sim
+    from hilens_infer import plots as plots_sim
 
     lens = parse_lens_spec(SIS_SPEC)
     fine = GridSettings(pixel_arcsec=0.2, supersample=2, search_half_size_arcsec=50)
@@ -296,6 +296,9 @@ def test_images_maps_and_pa_sensitivity(tmp_path):
                 plots_sim.plot_source_plane_map(prod), plots_sim.plot_mu_vs_pa(pa, {"adopted": 175.0})):
         fig.savefig(tmp_path / "f.png")
         matplotlib.pyplot.close(fig)
+    _, ax = matplotlib.pyplot.subplots()  # the figure contract: drawn into the given axes, that figure returned
+    assert plots_sim.plot_mu_vs_pa(pa, ax=ax) is ax.figure
+    matplotlib.pyplot.close(ax.figure)
 
 
 # --------------------------------------------------------------------------------------------- CLI

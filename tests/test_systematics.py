@@ -36,10 +36,10 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
     mixture's median lies between them."""
     from hilens_infer.calibration import FAST_GRID_SETTINGS
     from hilens_infer.simulate import SimulationConfig
-    from hilens_infer.systematics import compare_lens_models
+    from hilens_infer.workflows import run_systematics
 
     cfg = SimulationConfig(n=600, prior="uniform:8,11", chunk=1000, seed=1, settings=FAST_GRID_SETTINGS)
-    res = compare_lens_models("demo-source", [DEMO, HEAVY], ["demo", "heavy"], config=cfg, out_dir=tmp_path,
+    res = run_systematics("demo-source", [DEMO, HEAVY], ["demo", "heavy"], config=cfg, out_dir=tmp_path,
                               nuts={"num_warmup": 300, "num_samples": 500}, seed=2, weights=[3, 1],
                               inferred="nuts")
     print(res.table())

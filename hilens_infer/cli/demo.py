@@ -2,7 +2,7 @@
 
 Simulate, fit and validate the emulator, reconstruct a mock detection, a small coverage study,
 MeerKAT observing time, and a report folder (figures, ``report.md``, ``summary.json``); see
-:mod:`hilens_infer.demo`.
+:mod:`hilens_infer.workflows.demo`.
 """
 from __future__ import annotations
 
@@ -27,8 +27,8 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    """Run :func:`hilens_infer.demo.run_demo` and print where the report is."""
-    from ..demo import DemoConfig, run_demo
+    """Run :func:`hilens_infer.workflows.run_demo` and print where the report is."""
+    from ..workflows import DemoConfig, run_demo
 
     cfg = DemoConfig.quick(seed=args.seed) if args.quick else DemoConfig(seed=args.seed)
     s = run_demo(args.out, quick=args.quick, config=cfg, reuse=not args.fresh,

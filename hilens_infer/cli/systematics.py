@@ -70,7 +70,7 @@ def run(args) -> int:
     matplotlib.use("Agg")
     from ..lens.registry import expand_lens_specs
     from ..simulate import SimulationConfig
-    from ..systematics import compare_lens_models
+    from ..workflows import run_systematics
 
     args.lens = expand_lens_specs(args.lens)
     cfg = None
@@ -89,7 +89,7 @@ def run(args) -> int:
         got = weights_from_images(args.lens, args.labels, args.source,
                                   None if args.image_weights == "auto" else args.image_weights, progress=print)
         image_w, image_scores = got if got is not None else (None, None)
-    res = compare_lens_models(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
+    res = run_systematics(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
                               weights=args.weights, image_weights=image_w, image_scores=image_scores,
                               inferred=args.inferred,
                               recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,

@@ -14,5 +14,10 @@ ensembles), :mod:`.systematics` (mu_HI(M_HI) of every lens model of a comparison
 from __future__ import annotations
 
 from .lens import critical_curves, inverse_magnification_grid, plot_critical_curves, plot_lensed_image
+from .simulate import (plot_flux_cdf, plot_mean_image_field, plot_mu_mhi, plot_mu_mhi_emulator, plot_mu_vs_pa,
+                       plot_source_plane_map)
+from .systematics import plot_mu_mhi_models
 
-__all__ = ["critical_curves", "inverse_magnification_grid", "plot_critical_curves", "plot_lensed_image"]
+__all__ = ["critical_curves", "inverse_magnification_grid", "plot_critical_curves", "plot_lensed_image",
+           "plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
+           "plot_mu_mhi_emulator", "plot_mu_mhi_models"]

@@ -3,11 +3,10 @@
 Independent lens models of one cluster (other teams' HFF maps, a team's gold and silver models, a Lenstool best
 model and its MCMC realisations) predict different p(mu_HI | M_HI) for the same source (``hilens systematics``).
 
-Submodules, lowest layer first:
+Submodules, lowest layer first (the figure is :func:`hilens_infer.plots.plot_mu_mhi_models`):
 
 * :mod:`.spread`: mu_HI at the table masses per model, the spread of the models and the outliers;
 * :mod:`.weights`: the mixture's lens-model weights (equal, user, inferred, from the image set);
-* :mod:`.figure`: :func:`plot_mu_mhi_models`;
 * :mod:`.compare`: :func:`compare_lens_models`, :class:`ModelComparison` (simulate, fit, validate, reconstruct).
 
 Any lens spec of :func:`hilens_infer.lens.registry.load_lens` works: a lens-catalogue name, ``best.par``,
@@ -16,9 +15,8 @@ Any lens spec of :func:`hilens_infer.lens.registry.load_lens` works: a lens-cata
 from __future__ import annotations
 
 from .compare import ModelComparison, compare_lens_models
-from .figure import plot_mu_mhi_models
 from .spread import TABLE_MASSES, cross_model_spread, mass_key, mixture_quantiles, mu_at_masses
 from .weights import normalise_weights
 
-__all__ = ["ModelComparison", "compare_lens_models", "plot_mu_mhi_models", "TABLE_MASSES", "cross_model_spread",
+__all__ = ["ModelComparison", "compare_lens_models", "TABLE_MASSES", "cross_model_spread",
            "mass_key", "mixture_quantiles", "mu_at_masses", "normalise_weights"]

@@ -29,7 +29,6 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from ..errors import InputError
-from .figure import plot_mu_mhi_models
 from .spread import TABLE_MASSES, cross_model_spread, mass_key, mu_at_masses
 
 __all__ = ["ModelComparison", "compare_lens_models"]
@@ -99,6 +98,13 @@ class ModelComparison:
             "timings": self.timings,
             "figure": str(self.figure) if self.figure else None,
         }
+
+    def save(self, out_dir) -> None:
+        """Write ``comparison.json`` (:meth:`to_dict`) and ``comparison.txt`` (:meth:`table`) into ``out_dir``."""
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "comparison.json").write_text(json.dumps(self.to_dict(), indent=1, default=float))
+        (out / "comparison.txt").write_text(self.table() + "\n")
 
 
 def _mixture_shift(posteriors: dict) -> dict:
@@ -171,8 +177,9 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     (:func:`hilens_infer.calibration.quadrature_posteriors`, exact up to its grid; model probabilities from the
     single-model evidences), and with Dirichlet(1)-inferred weights: ``inferred="exact"`` (default) uses that for one
     source this posterior of M_HI is the equal-weight one and E[w_k | S0] = (1 + P_k) / (K + 1); ``"nuts"`` samples it
-    (``nuts`` overrides :func:`infer.reconstruct`'s settings), as a check of the sampler. ``out_dir``: chunk files (resumable),
-    ``emulator_<label>.json``, ``mu_mhi_models.png``, ``comparison.json`` and ``comparison.txt``.
+    (``nuts`` overrides :func:`infer.reconstruct`'s settings), as a check of the sampler. ``out_dir``: chunk files (resumable)
+    and ``emulator_<label>.json`` (:meth:`ModelComparison.save` writes the tables;
+    :func:`hilens_infer.workflows.run_systematics` the figure as well).
     """
     import jax
 
@@ -338,10 +345,4 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     res = ModelComparison(src.name, labels, specs, models, emus, vals, bands, mock, posts, across,
                           {k: dict(zip(labels, v)) for k, v in weightings.items()}, recon_desc, timings,
                           image_scores=image_scores)
-    if out is not None:
-        teams = {m["name"]: m.get("team") for m in models}
-        res.figure = plot_mu_mhi_models(bands, out / "mu_mhi_models.png", teams=teams,
-                                        title=f"{src.name} (z = {src.z}): mu_HI(M_HI) per lens model")
-        (out / "comparison.json").write_text(json.dumps(res.to_dict(), indent=1, default=float))
-        (out / "comparison.txt").write_text(res.table() + "\n")
     return res

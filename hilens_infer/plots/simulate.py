@@ -1,16 +1,18 @@
-"""Figures of simulation ensembles: mu_HI(M_HI) bands, p(S_HI), mean lensed image, source-plane map, mu(PA).
+"""Figures of simulation ensembles: mu_HI(M_HI) bands, p(S_HI), mean lensed image, source-plane map, mu(PA), and
+the ray-traced draws beside an emulator's bands.
 
-Every function returns a matplotlib Figure and never calls ``show`` (Agg when there is no display;
-see :mod:`hilens_infer.plots`). Inputs are the dicts of :mod:`hilens_infer.simulate`'s summary functions.
+Every function follows the contract of :mod:`hilens_infer.plots` (``ax=None``, returns the Figure, writes
+nothing). Inputs are the dicts of :mod:`hilens_infer.simulate`'s summary functions.
 """
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
 import numpy as np
 
-from . import plots as _plots  # noqa: F401  (selects the headless backend)
-import matplotlib.pyplot as plt  # noqa: E402
+from .lens import inverse_magnification_grid
 
-__all__ = ["plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa"]
+__all__ = ["plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
+           "plot_mu_mhi_emulator"]
 
 
 def plot_mu_mhi(bands: dict, title: str = "", ax=None):
@@ -51,7 +53,7 @@ def plot_flux_cdf(fd: dict, title: str = "", ax=None):
 
 
 def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, field_half_size: float | None = None,
-                          cosmology=None, title: str = "", critical_pixel: float = 1.0, levels: int = 6):
+                          cosmology=None, title: str = "", critical_pixel: float = 1.0, levels: int = 6, ax=None):
     """Contours of the mean lensed HI image (``simulate.mean_lensed_image``) over the field.
 
     Background: log10 |mu| of a point source at ``z_source`` (from ``lens``) over a square field of
@@ -62,11 +64,9 @@ def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, 
     xl, xr, yb, yt = mean["extent"]
     cx, cy = 0.5 * (xl + xr), 0.5 * (yb + yt)
     h = field_half_size or 0.5 * max(abs(xl - xr), abs(yt - yb)) + 30.0
-    fig = plt.figure(figsize=(6.4, 5.6))
-    ax = fig.add_subplot()
+    fig = ax.figure if ax is not None else plt.figure(figsize=(6.4, 5.6))
+    ax = ax or fig.add_subplot()
     if lens is not None and z_source is not None:
-        from .plots import inverse_magnification_grid
-
         gx = np.arange(cx - h, cx + h + 0.5 * critical_pixel, critical_pixel)
         gy = np.arange(cy - h, cy + h + 0.5 * critical_pixel, critical_pixel)
         X, Y = np.meshgrid(gx, gy)
@@ -94,10 +94,11 @@ def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, 
     return fig
 
 
-def plot_source_plane_map(prod: dict, title: str = "", levels: int = 5):
-    """Source-plane magnification map around the source, mean disk contours (``simulate.source_plane_products``)."""
-    fig = plt.figure(figsize=(6.2, 5.4))
-    ax = fig.add_subplot()
+def plot_source_plane_map(prod: dict, title: str = "", levels: int = 5, ax=None):
+    """Source-plane magnification map around the source (axes arcsec East and North), mean disk contours
+    (``simulate.source_plane_products``)."""
+    fig = ax.figure if ax is not None else plt.figure(figsize=(6.2, 5.4))
+    ax = ax or fig.add_subplot()
     xe, ye, m = prod["x_edges"], prod["y_edges"], prod["mu_map"]
     with np.errstate(divide="ignore"):
         lm = np.where(m > 0, np.log10(np.maximum(m, 1e-12)), np.nan)
@@ -118,10 +119,10 @@ def plot_source_plane_map(prod: dict, title: str = "", levels: int = 5):
     return fig
 
 
-def plot_mu_vs_pa(res: dict, marks: dict | None = None, title: str = ""):
+def plot_mu_vs_pa(res: dict, marks: dict | None = None, title: str = "", ax=None):
     """mu_HI versus PA (deg East of North) at fixed M_HI (``simulate.mu_versus_pa``); ``marks``: {label: PA} lines."""
-    fig = plt.figure(figsize=(6, 4))
-    ax = fig.add_subplot()
+    fig = ax.figure if ax is not None else plt.figure(figsize=(6, 4))
+    ax = ax or fig.add_subplot()
     ax.plot(res["pa_deg"], res["mu"], "-o", ms=3, color="k")
     colors = ["tab:blue", "tab:red", "tab:green", "tab:orange"]
     for i, (lab, pa) in enumerate((marks or {}).items()):
@@ -133,5 +134,30 @@ def plot_mu_vs_pa(res: dict, marks: dict | None = None, title: str = ""):
         ax.legend(fontsize=8)
     ax.set_title(title or (f"log M_HI = {res['log_mhi']:g}, i = {res['inc_deg']:g} deg, R_c = {res['r_c']:.2f}"),
                  fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def plot_mu_mhi_emulator(bands: dict, emulator_bands: dict, log_mhi, mu, mock: dict | None = None, title: str = "",
+                         ax=None):
+    """mu_HI versus log10 M_HI [Msun]: the ray-traced draws (``log_mhi``, ``mu``), their median and 68 % per mass bin
+    (``bands``: ``simulate.mu_mhi_bands``), an emulator's median and 68/95 % bands (``emulator_bands``:
+    ``emulator.mu_of_mhi_bands`` on the grid ``emulator_bands["log_mhi"]``) and a mock ({"log_mhi_true", "mu_true"})."""
+    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(6.2, 4.3))
+    b, e = bands, emulator_bands
+    g = e["log_mhi"]
+    ok = b["n"] > 0
+    ax.plot(log_mhi, mu, ",", color="0.6", alpha=0.6, label="ray-traced draws")
+    ax.errorbar(b["centre"][ok], b["median"][ok], yerr=[b["median"][ok] - b["lo68"][ok], b["hi68"][ok] - b["median"][ok]],
+                fmt="o", ms=3, color="k", capsize=2, label="draws: median, 68 %")
+    ax.fill_between(g, e["mu_lo95"], e["mu_hi95"], color="tab:blue", alpha=0.18, lw=0, label="emulator 95 %")
+    ax.fill_between(g, e["mu_lo68"], e["mu_hi68"], color="tab:blue", alpha=0.35, lw=0, label="emulator 68 %")
+    ax.plot(g, e["mu_median"], color="tab:blue", lw=1.5, label="emulator median")
+    if mock is not None:
+        ax.plot([mock["log_mhi_true"]], [mock["mu_true"]], "*", ms=12, color="tab:red", label="mock (fresh disk)")
+    ax.set_xlabel(r"$\log_{10} M_{\rm HI}$ [M$_\odot$]")
+    ax.set_ylabel(r"$\mu_{\rm HI}$")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
     return fig

@@ -1,21 +1,23 @@
 """The figure of a lens-model comparison: :func:`plot_mu_mhi_models` (mu_HI versus M_HI for every model).
 
-Imports matplotlib (lazily) and errors only.
+It follows the contract of :mod:`hilens_infer.plots` (returns the Figure, writes nothing).
 """
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Mapping
 
 from ..errors import InputError
 
+__all__ = ["plot_mu_mhi_models"]
 
-def plot_mu_mhi_models(bands: dict, path=None, title: str = "", teams: Mapping[str, str | None] | None = None):
-    """mu_HI versus log10 M_HI for every lens model: one panel with all models' 16/50/84 % bands on shared axes,
-    then one panel per model (68/95 % bands) with the other models' medians thin and grey.
+
+def plot_mu_mhi_models(bands: dict, title: str = "", teams: Mapping[str, str | None] | None = None, fig=None):
+    """mu_HI versus log10 M_HI [Msun] for every lens model: one panel with all models' 16/50/84 % bands on shared
+    axes, then one panel per model (68/95 % bands) with the other models' medians thin and grey.
 
     ``bands``: {label: :func:`hilens_infer.emulator.mu_of_mhi_bands` dict over that model's supported mass range};
-    ``teams``: {label: team} for the panel titles. Returns the figure, or the path when ``path`` is given (PNG).
+    ``teams``: {label: team} for the panel titles; ``fig``: a Figure to draw the panels into (default a new one).
+    Returns the Figure (the comparison saves it at dpi 130).
     """
     import matplotlib.pyplot as plt
 
@@ -25,8 +27,9 @@ def plot_mu_mhi_models(bands: dict, path=None, title: str = "", teams: Mapping[s
     n = len(labels)
     ncol = min(n + 1, 4)
     nrow = -(-(n + 1) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.1 * ncol + 0.6, 3.0 * nrow + 0.6), sharex=True, sharey=True,
-                             squeeze=False)
+    if fig is None:
+        fig = plt.figure(figsize=(3.1 * ncol + 0.6, 3.0 * nrow + 0.6))
+    axes = fig.subplots(nrow, ncol, sharex=True, sharey=True, squeeze=False)
     flat = list(axes.ravel())
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     col = {lab: colours[i % len(colours)] for i, lab in enumerate(labels)}
@@ -56,10 +59,4 @@ def plot_mu_mhi_models(bands: dict, path=None, title: str = "", teams: Mapping[s
     if title:
         fig.suptitle(title, fontsize=10)
     fig.tight_layout()
-    if path is None:
-        return fig
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return path
+    return fig

@@ -37,13 +37,22 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+import jax
 import numpy as np
 
-from . import __version__
-from .calibration import FAST_GRID_SETTINGS, ForwardModel, bias_experiment, fresh_key, quadrature_posteriors, \
+from .. import __version__
+from ..calibration import FAST_GRID_SETTINGS, ForwardModel, bias_experiment, fresh_key, quadrature_posteriors, \
     run_sbc, plot_sbc, to_jsonable
+from ..emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, plot_pit, validate_emulator
+from ..infer import corner_plot, load_posterior, parse_prior, reconstruct, save_posterior, summarize
+from ..observe import galaxy_area_arcsec2, observing_time_hours
+from ..plots import plot_lensed_image, plot_mu_mhi_emulator
+from ..raytrace import magnify_hi_disk
+from ..simulate import (SimulationConfig, chunk_path, config_hash, flux_distribution, mu_mhi_bands, open_ensemble,
+                        simulate_to_dir)
+from ..sources import load_source
 
-__all__ = ["DemoConfig", "run_demo", "DEMO_LENS", "DEMO_SOURCE"]
+__all__ = ["DemoConfig", "run_demo", "DEMO_LENS", "DEMO_SOURCE", "Steps"]
 
 #: the built-in lens and source of the demo
 DEMO_LENS = "demo-cluster"
@@ -92,8 +101,12 @@ def _hash(obj) -> str:
     return hashlib.sha256(json.dumps(to_jsonable(obj), sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
-class _Steps:
-    """Bookkeeping of the demo's steps: input hashes in ``state.json``, reuse, timings, progress lines."""
+class Steps:
+    """Bookkeeping of the demo's steps: input hashes in ``state.json``, reuse, timings [s], progress lines.
+
+    ``out``: the report folder (``state.json`` in it); ``reuse``: reuse a step whose inputs are unchanged;
+    ``say``: callable(str) for progress lines; ``n_steps``: the number of steps (for "[demo k/n]").
+    """
 
     def __init__(self, out: Path, reuse: bool, say: Callable, n_steps: int):
         self.out = out
@@ -109,6 +122,9 @@ class _Steps:
         self.log: dict = {}
 
     def run(self, name: str, what: str, inputs: dict, outputs: list, compute: Callable, load: Callable):
+        """Step ``name`` (``what`` for the progress line): ``load()`` when the hash of ``inputs`` matches
+        ``state.json`` and every path of ``outputs`` (relative to ``out``) exists, else ``compute()``.
+        Returns (value, input hash)."""
         self.k += 1
         h = _hash({"inputs": inputs, "version": __version__})
         st = self.state.get(name)
@@ -150,20 +166,13 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     inputs are unchanged (module docstring); ``progress``: callable(str) for progress lines (None: silent).
     Returns the summary dict also written to ``out_dir/summary.json``.
     """
-    from .emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, plot_pit, validate_emulator
-    from .infer import corner_plot, load_posterior, parse_prior, reconstruct, save_posterior, summarize
-    from .observe import galaxy_area_arcsec2, observing_time_hours
-    from .simulate import (SimulationConfig, chunk_path, config_hash, flux_distribution, mu_mhi_bands,
-                           open_ensemble, simulate_to_dir)
-    from .sources import load_source
-
     t_all = time.perf_counter()
     cfg = config or (DemoConfig.quick() if quick else DemoConfig())
     say = progress or (lambda m: None)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "figures").mkdir(exist_ok=True)
-    steps = _Steps(out, reuse, say, 8)
+    steps = Steps(out, reuse, say, 8)
     src = load_source(DEMO_SOURCE)
     sim_cfg = SimulationConfig(n=int(cfg.n_sim), prior=cfg.sim_prior, chunk=int(cfg.n_sim), seed=int(cfg.seed),
                                settings=FAST_GRID_SETTINGS)
@@ -225,8 +234,6 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
 
     # ---- 4. mock -------------------------------------------------------------------------------------
     def do_mock():
-        import jax
-
         k_draw, k_noise = jax.random.split(fresh_key(cfg.seed, 101))
         d = forward().draw(k_draw, np.array([cfg.log_mhi_true]))
         s_true = float(d["flux_jyhz"][0])
@@ -290,19 +297,13 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
 
     # ---- 7. lensed image + observing time ------------------------------------------------------------
     def do_obs():
-        from .plots import plot_lensed_image
-        from .raytrace import magnify_hi_disk
-
         f = forward()
         r = magnify_hi_disk(f.lens, f.centre[0], f.centre[1], src.z, x0, mock["inc_deg"], mock["pa_deg"],
                             r_c=mock["r_c"], settings=FAST_GRID_SETTINGS)
         img, wcs = r.lensed_image()
         r.write_image(out / "lensed_hi.fits")
         fig = plot_lensed_image(img, wcs, title=f"{src.name}: lensed HI, log M_HI = {x0}, mu = {r.mu:.1f}")
-        fig.savefig(out / "figures" / "lensed_image.png", dpi=110)
-        import matplotlib.pyplot as plt
-
-        plt.close(fig)
+        _save(fig, out / "figures" / "lensed_image.png", dpi=110)
         pix = r.grid.pixel_arcsec ** 2
         a_gal = galaxy_area_arcsec2(img, pix)
         ot = observing_time_hours(mock["flux_true_jyhz"], src.z, band=cfg.band, galaxy_area_arcsec2=a_gal,
@@ -318,8 +319,9 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
 
     # ---- 8. figures + report -------------------------------------------------------------------------
     def do_report():
-        _mu_figure(ds, emu, out / "figures" / "mu_mhi.png", f"{src.name} / {DEMO_LENS}", mu_mhi_bands,
-                   mu_of_mhi_bands, mock)
+        fig = plot_mu_mhi_emulator(mu_mhi_bands(ds, bin_dex=0.25), mu_of_mhi_bands(emu, np.linspace(*emu.mhi_range, 61)),
+                                   ds["log_mhi"].values, ds["mu"].values, mock, title=f"{src.name} / {DEMO_LENS}")
+        _save(fig, out / "figures" / "mu_mhi.png", dpi=110)
         return True
 
     steps.run("figures", "mu_HI(M_HI) figure", {"sim": h_sim, "emu": h_emu, "mock": h_mock}, ["figures/mu_mhi.png"],
@@ -364,31 +366,12 @@ def _nanmin(v) -> float | None:
     return float(np.nanmin(a)) if np.any(np.isfinite(a)) else None
 
 
-def _mu_figure(ds, emu, path: Path, title: str, mu_mhi_bands, mu_of_mhi_bands, mock: dict) -> Path:
-    """mu_HI(M_HI): 68/95 % bands of the ray-traced draws and of the emulator, the draws, and the mock."""
-    from . import plots as _plots  # noqa: F401
+def _save(fig, path: Path, dpi: int) -> None:
+    """Save a figure as PNG at ``dpi`` and close it."""
     import matplotlib.pyplot as plt
 
-    b = mu_mhi_bands(ds, bin_dex=0.25)
-    g = np.linspace(*emu.mhi_range, 61)
-    e = mu_of_mhi_bands(emu, g)
-    fig, ax = plt.subplots(figsize=(6.2, 4.3))
-    ok = b["n"] > 0
-    ax.plot(ds["log_mhi"].values, ds["mu"].values, ",", color="0.6", alpha=0.6, label="ray-traced draws")
-    ax.errorbar(b["centre"][ok], b["median"][ok], yerr=[b["median"][ok] - b["lo68"][ok], b["hi68"][ok] - b["median"][ok]],
-                fmt="o", ms=3, color="k", capsize=2, label="draws: median, 68 %")
-    ax.fill_between(g, e["mu_lo95"], e["mu_hi95"], color="tab:blue", alpha=0.18, lw=0, label="emulator 95 %")
-    ax.fill_between(g, e["mu_lo68"], e["mu_hi68"], color="tab:blue", alpha=0.35, lw=0, label="emulator 68 %")
-    ax.plot(g, e["mu_median"], color="tab:blue", lw=1.5, label="emulator median")
-    ax.plot([mock["log_mhi_true"]], [mock["mu_true"]], "*", ms=12, color="tab:red", label="mock (fresh disk)")
-    ax.set_xlabel(r"$\log_{10} M_{\rm HI}$ [M$_\odot$]")
-    ax.set_ylabel(r"$\mu_{\rm HI}$")
-    ax.set_title(title, fontsize=10)
-    ax.legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
-    return path
 
 
 def _fmt(v, spec=".3f") -> str:
