@@ -199,7 +199,7 @@ def test_cli_lens_list_says_when_files_are_missing(tmp_path, monkeypatch, capsys
 
 def test_cli_commands_with_several_lenses_expand_at_cluster(monkeypatch, tmp_path):
     """``--lens @CLUSTER`` reaches campaign and systematics expanded (the runners are stubbed)."""
-    import hilens_infer.campaign as campaign
+    import hilens_infer.workflows.simulate as campaign
     import hilens_infer.workflows.systematics as systematics
     from hilens_infer.cli import main
 

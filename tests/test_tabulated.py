@@ -130,13 +130,19 @@ def test_simulation_set_records_the_table_and_direct_option(tmp_path, monkeypatc
 
 def test_cli_direct_and_table_pixel_reach_the_configuration(tmp_path):
     from hilens_infer.cli import build_parser
-    from hilens_infer.cli.simulate import _config
+    from hilens_infer.workflows.simulate import simulation_config
+
+    def _config(argv):
+        a = build_parser().parse_args(argv)
+        return simulation_config(a.n, a.prior, a.chunk, a.seed, a.realisations, a.position, pixel=a.pixel,
+                                 supersample=a.supersample, search_half_size=a.search_half_size, direct=a.direct,
+                                 table_pixel=a.table_pixel)
 
     base = ["simulate", "demo-source", "--lens", "abell370-cats-v4", "--out", str(tmp_path / "o")]
-    assert _config(build_parser().parse_args(base)).tabulation == LensTabulation()
-    cfg = _config(build_parser().parse_args(base + ["--direct"]))
+    assert _config(base).tabulation == LensTabulation()
+    cfg = _config(base + ["--direct"])
     assert cfg.tabulation.mode == "direct"
-    assert _config(build_parser().parse_args(base + ["--table-pixel", "0.05"])).tabulation.pixel_arcsec == 0.05
+    assert _config(base + ["--table-pixel", "0.05"]).tabulation.pixel_arcsec == 0.05
 
 
 # the four science targets (models/sources) behind their Lenstool models

@@ -7,42 +7,13 @@ Example::
 
 Three caches (README "Compilation cache and grid store"): JAX's compiled kernels (``jaxcache.py``), the traced
 level grids (``simulate/gridstore.py``) and the evaluated deflection fields of slow lens models
-(``lens/cache.py``). Each is safe to delete. Wiring: :func:`register` adds the sub-command; :func:`run` is its
-``func`` (exit 0).
+(``lens/cache.py``; :mod:`hilens_infer.workflows.cache`). Each is safe to delete. Wiring: :func:`register` adds the
+sub-command; :func:`run` is its ``func`` (exit 0).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
-from pathlib import Path
-
-
-def _folder_size(d: Path | None) -> tuple[int, int]:
-    if d is None or not d.exists():
-        return 0, 0
-    files = [p for p in d.rglob("*") if p.is_file()]
-    return len(files), int(sum(p.stat().st_size for p in files))
-
-
-def cache_folders() -> dict:
-    """``{name: {"dir", "enabled", "files", "bytes"}}`` of the compilation cache, the grid store and the deflection
-    cache (the deflection cache's folder holds the other two by default: its own files are its ``*.npz``)."""
-    from ..jaxcache import default_jax_cache_dir, persistent_cache_status
-    from ..lens.cache import default_cache_dir
-    from ..simulate.gridstore import grid_store_dir, store_info
-
-    jax_dir = persistent_cache_status()["dir"] or default_jax_cache_dir()
-    out = {"compiled_kernels": {"dir": str(jax_dir), "enabled": persistent_cache_status()["dir"] is not None}}
-    out["compiled_kernels"]["files"], out["compiled_kernels"]["bytes"] = _folder_size(Path(jax_dir))
-    g = store_info()
-    out["level_grids"] = {"dir": g["dir"] or str(grid_store_dir() or ""), "enabled": g["enabled"],
-                          "files": g["files"], "bytes": g["bytes"], "cap_bytes": g["cap_bytes"]}
-    d = default_cache_dir()
-    defl = list(d.glob("*.npz")) if d.exists() else []
-    out["deflection_fields"] = {"dir": str(d), "enabled": True, "files": len(defl),
-                                "bytes": int(sum(p.stat().st_size for p in defl))}
-    return out
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -61,21 +32,14 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run(args) -> int:
     """Print the caches, or clear the ones named (all three without a flag)."""
-    info = cache_folders()
+    from ..workflows.cache import cache_folders, clear_cache_folders
+
     if args.action == "clear":
         names = [n for n, flag in (("level_grids", args.grids), ("compiled_kernels", args.kernels),
-                                   ("deflection_fields", args.deflections)) if flag] or list(info)
-        for n in names:
-            d = Path(info[n]["dir"]) if info[n]["dir"] else None
-            if d is None or not d.exists():
-                continue
-            if n == "deflection_fields":  # its folder also holds the other two (by default): its own files only
-                for p in d.glob("*.npz"):
-                    p.unlink(missing_ok=True)
-            else:
-                shutil.rmtree(d, ignore_errors=True)
+                                   ("deflection_fields", args.deflections)) if flag] or None
+        for n, d in clear_cache_folders(names):
             print(f"cleared {n}: {d}")
-        info = cache_folders()
+    info = cache_folders()
     if args.json:
         print(json.dumps(info, indent=2, sort_keys=True))
         return 0

@@ -14,7 +14,8 @@ Fluxes: a plain number is Jy Hz; with a unit (quoted: ``--flux "40 mJy km/s"``) 
 (any astropy flux or flux-density x velocity unit), converted by :func:`hilens_infer.units.flux_to_jyhz` at the
 emulators' z_source (velocity-integrated fluxes in ``--velocity-convention``, default rest). Masses log10 Msun.
 With ``--upper-limit``, ``--flux`` is the flux limit (the observation is S0 < flux, e.g. 3 sigma).
-``--source`` with ``--lens`` builds the emulators itself (:func:`hilens_infer.calibration.prepare.emulators_for`:
+``--source`` with ``--lens`` builds the emulators itself (:func:`hilens_infer.workflows.reconstruct.reconstruct_to_file`,
+:func:`hilens_infer.calibration.prepare.emulators_for`:
 ``--sim-draws`` per model, log M_HI uniform over the prior's support within [6, 12], default ray-tracing
 settings), keeping them in ``--sim-dir`` so that the next call with the same inputs starts at the sampler. ``register(subparsers)`` adds both commands; each sets
 ``func(args) -> int`` (0 ok, 1 emulator validation failed, 2 bad input). Convergence problems of
@@ -122,19 +123,16 @@ def _cmd_emulate(args) -> int:
 
 
 def _fit(paths, args) -> int:
-    from ..emulator import EmulatorConfig, fit_emulator
+    from ..emulator import EmulatorConfig
+    from ..workflows.emulate import fit_emulator_file
 
     cfg = EmulatorConfig(n_components=args.n_components, n_knots=args.n_knots, smooth=args.smooth,
                          adam_steps=args.adam_steps, lbfgs_steps=args.lbfgs_steps, seed=args.seed)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        emu = fit_emulator(paths, cfg)
+        _, info = fit_emulator_file(paths, cfg, args.out)
     for w in caught:
         print(f"warning: {w.category.__name__}: {w.message}", file=sys.stderr)
-    out = emu.save(args.out)
-    info = {"emulator": str(out), "source": emu.source, "lens_model": emu.lens_model, "z_source": emu.z_source,
-            "mhi_range": list(emu.mhi_range), "n_draws": emu.provenance.get("n_draws"),
-            "nll_per_draw_nats": emu.fit_info.get("nll_per_draw_nats"), "loss": emu.fit_info.get("loss")}
     if args.json:
         print(json.dumps(info, indent=1))
     else:
@@ -144,10 +142,9 @@ def _fit(paths, args) -> int:
 
 
 def _validate(emu_path, sims, args) -> int:
-    from ..emulator import load_emulator, validate_emulator
+    from ..workflows.emulate import validate_emulator_file
 
-    emu = load_emulator(emu_path)
-    val = validate_emulator(emu, sims, n_bins=args.bins, figure=args.figure)
+    emu, val = validate_emulator_file(emu_path, sims, n_bins=args.bins, figure=args.figure)
     ok = val.passed(tol_dex=args.tolerance)
     if args.json:
         d = val.to_dict()
@@ -185,55 +182,23 @@ def _cmd_reconstruct(args) -> int:
 
 
 def _reconstruct(args) -> int:
-    from .. import infer
-    from ..emulator import load_emulator
+    from ..workflows.reconstruct import reconstruct_to_file
 
     _enable_compile_cache()
-    prior = infer.parse_prior(args.prior)
-    built = None
-    if args.emulators and (args.source or args.lens):
-        raise InputError("give either --emulators or --source with --lens, not both")
-    if args.emulators:
-        emus = [load_emulator(p) for p in args.emulators]
-    elif args.source and args.lens:
-        from ..calibration.prepare import emulators_for
-        from ..simulate.priors import LOG_MHI_LIMITS
-
-        lo, hi = prior.support()
-        lo, hi = max(lo, LOG_MHI_LIMITS[0]), min(hi, LOG_MHI_LIMITS[1])
-        sim_dir = args.sim_dir or (Path(args.out).parent / "reconstruct_emulators")
-        built = emulators_for(args.source, args.lens, sim_dir, n=args.sim_draws, prior=f"uniform:{lo:.4g},{hi:.4g}",
-                              seed=args.seed, progress=lambda m: print(m, file=sys.stderr))
-        emus = [e for _, e, _ in built]
-    else:
-        raise InputError("--emulators EMU... or --source SRC with --lens MODEL... (@CLUSTER for every model of a "
-                         "cluster) is required")
     weights = None
     if args.weights:
         try:
             weights = [float(v) for v in args.weights.split(",")]
         except ValueError:
             raise InputError(f"--weights must be comma-separated numbers, got {args.weights!r}") from None
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        idata = infer.reconstruct(emus, args.flux, args.sigma, prior, upper_limit=args.upper_limit, weights=weights,
-                                  velocity_convention=args.velocity_convention,
-                                  infer_weights=args.infer_weights, num_chains=args.chains, num_warmup=args.warmup,
-                                  num_samples=args.samples, seed=args.seed, target_accept_prob=args.target_accept)
+    out, caught = reconstruct_to_file(
+        args.flux, args.sigma, args.prior, args.out, emulators=args.emulators, source=args.source,
+        lens_specs=args.lens, sim_draws=args.sim_draws, sim_dir=args.sim_dir, weights=weights,
+        infer_weights=args.infer_weights, upper_limit=args.upper_limit, velocity_convention=args.velocity_convention,
+        num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples, seed=args.seed,
+        target_accept_prob=args.target_accept, corner=args.corner, progress=lambda m: print(m, file=sys.stderr))
     for w in caught:
         print(f"warning: {w.category.__name__}: {w.message}", file=sys.stderr)
-    infer.save_posterior(idata, args.out)
-    s = infer.summarize(idata)[0]
-    keys = ("log_mhi_median", "log_mhi_lo68", "log_mhi_hi68", "log_mhi_lo95", "log_mhi_hi95", "mu_median",
-            "model_probabilities")
-    out = {k: s[k] for k in keys}
-    out.update({"mu_lo68": s["mu_lo68"], "mu_hi68": s["mu_hi68"], "r_hat": s["r_hat"], "ess_bulk": s["ess_bulk"],
-                "n_divergent": s["n_divergent"], "posterior": str(args.out)})
-    if built is not None:
-        out["emulators"] = [str(p) for _, _, p in built]
-    if args.corner:
-        infer.corner_plot(idata, args.corner)
-        out["corner"] = str(args.corner)
     if args.json:
         print(json.dumps(out, indent=1))
     else:

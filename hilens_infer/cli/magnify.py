@@ -6,7 +6,6 @@ from ._paths import output_file
 import json
 import math
 
-from ..cosmology import default_cosmology
 from ..validate import in_range
 
 
@@ -35,10 +34,9 @@ def register(sub) -> None:
 
 def run(args) -> int:
     """Execute ``hilens magnify``."""
-    from ..lens.registry import load_lens
-    from ..raytrace import GridSettings, magnify_hi_disk
-
+    from ..raytrace import GridSettings
     from ..validate import LOG_MHI_RANGE, source_redshift
+    from ..workflows.magnify import magnify_at
 
     in_range("--source-ra", args.source_ra, -360, 360, unit="deg")
     in_range("--source-dec", args.source_dec, -90, 90, unit="deg")
@@ -50,8 +48,6 @@ def run(args) -> int:
                  "the image-search cell)")
     if args.search is not None:
         in_range("--search", args.search, 0.0, None, lo_open=True, unit="arcsec")
-    lens = load_lens(args.lens, args.z_lens)
-    x, y = lens.frame.to_offsets(args.source_ra, args.source_dec)
     kw = {}
     if args.pixel is not None:
         kw["pixel_arcsec"] = args.pixel
@@ -60,17 +56,12 @@ def run(args) -> int:
     if args.search is not None:
         kw["search_half_size_arcsec"] = args.search
     settings = GridSettings(**kw)
-    res = magnify_hi_disk(lens, float(x), float(y), args.z, args.log_mhi, args.inc, args.pa, args.rc,
-                          settings=settings, cosmology=default_cosmology())
-    if args.image:
-        res.write_image(args.image)
-    out = res.to_dict()
-    out.update({"inc_deg": args.inc, "pa_deg": args.pa, "r_c": args.rc, "source_ra": args.source_ra,
-                "source_dec": args.source_dec, "z_lens": lens.z_lens, "image": args.image})
+    out = magnify_at(args.lens, args.source_ra, args.source_dec, args.z, args.log_mhi, args.inc, args.pa, args.rc,
+                     z_lens=args.z_lens, settings=settings, image=args.image)
     if args.json:
         print(json.dumps(out))
     else:
-        print(f"lens            {out['lens']} (z_lens = {lens.z_lens})")
+        print(f"lens            {out['lens']} (z_lens = {out['z_lens']})")
         print(f"source          RA {args.source_ra:.6f}  Dec {args.source_dec:.6f}  z = {args.z}")
         print(f"HI disk         log M_HI = {args.log_mhi}  r_d = {out['r_d_kpc']:.2f} kpc  i = {args.inc} deg  "
               f"PA = {args.pa} deg E of N  R_c = {args.rc:.3f}")

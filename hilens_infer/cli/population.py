@@ -127,22 +127,11 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def run_fit(args) -> int:
     """``hilens population fit``."""
-    from ..infer.summary import save_posterior
-    from ..population import (corner_plot, fit_population, parse_hyperpriors, population_json, read_population_table,
-                              relation_plot)
+    from ..workflows.population import fit_population_file
 
-    sample = read_population_table(args.table)
-    hyper = parse_hyperpriors(args.hyperpriors)
-    idata = fit_population(sample, hyper, fit_gamma=args.fit_gamma, num_warmup=args.warmup,
-                           num_samples=args.samples, num_chains=args.chains, seed=args.seed,
-                           parametrisation=args.parametrisation)
-    save_posterior(idata, args.out)
-    if args.plots:
-        from pathlib import Path
-
-        corner_plot(idata, Path(args.plots) / "corner.png")
-        relation_plot(idata, Path(args.plots) / "relation.png")
-    j = population_json(idata)
+    j = fit_population_file(args.table, args.out, hyperpriors=args.hyperpriors, plots_dir=args.plots,
+                            fit_gamma=args.fit_gamma, num_warmup=args.warmup, num_samples=args.samples,
+                            num_chains=args.chains, seed=args.seed, parametrisation=args.parametrisation)
     if args.json:
         print(json.dumps(j, indent=1))
     else:
@@ -171,21 +160,10 @@ def run_simulate(args) -> int:
 
 def run_forecast(args) -> int:
     """``hilens population forecast``."""
-    from pathlib import Path
+    from ..workflows.population import forecast_to_dir
 
-    from ..calibration.util import to_jsonable
-    from ..outputs import write_text_atomic
-    from ..population import read_population_table
-    from ..population.forecast import forecast, plot_forecast
-
-    t = read_population_table(args.targets)
-    hours = args.hours
-    counts = args.targets_n
-    r = forecast(t, hours, target_counts=counts, relation=args.relation, band=args.band, n_repeats=args.repeats,
-                 limit_nsigma=args.limit_nsigma, seed=args.seed)
-    out = Path(args.out)
-    write_text_atomic(out / "forecast.json", json.dumps(to_jsonable(r), indent=1))
-    plot_forecast(r, out / "forecast.png")
+    r = forecast_to_dir(args.targets, args.hours, args.out, target_counts=args.targets_n, relation=args.relation,
+                        band=args.band, n_repeats=args.repeats, limit_nsigma=args.limit_nsigma, seed=args.seed)
     print("n_targets hours  h/target  det.frac  w68(alpha) w68(beta) w68(sigma)")
     for row in r["rows"]:
         print(f"{row['n_targets']:9d} {row['hours_total']:6.1f} {row['hours_per_target']:8.2f}  "

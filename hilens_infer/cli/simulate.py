@@ -13,7 +13,6 @@ from ._paths import output_dir
 
 import json
 import sys
-from pathlib import Path
 
 from ..errors import InputError
 
@@ -115,27 +114,16 @@ def register(sub) -> None:
 
 # ---------------------------------------------------------------------------------------------
 def _config(args):
-    from ..lens.tabulated import LensTabulation
-    from ..raytrace import GridSettings
-    from ..simulate import SimulationConfig
+    from ..workflows.simulate import simulation_config
 
-    tab = {"mode": "direct"} if args.direct else {}
-    if args.table_pixel is not None:
-        tab["pixel_arcsec"] = args.table_pixel
-    kw = {}
-    if args.pixel is not None:
-        kw["pixel_arcsec"] = args.pixel
-        kw["coarse_pixel_arcsec"] = max(1.0, args.pixel)
-    if args.supersample is not None:
-        kw["supersample"] = args.supersample
-    if args.search_half_size is not None:
-        kw["search_half_size_arcsec"] = args.search_half_size
-    return SimulationConfig(n=args.n, prior=args.prior, chunk=args.chunk, seed=args.seed,
-                            realisations=args.realisations, settings=GridSettings(**kw),
-                            position=args.position, tabulation=LensTabulation(**tab))
+    return simulation_config(args.n, args.prior, args.chunk, args.seed, args.realisations, args.position,
+                             pixel=args.pixel, supersample=args.supersample, search_half_size=args.search_half_size,
+                             direct=args.direct, table_pixel=args.table_pixel)
 
 
 def _pair(text, name):
+    if text is None:
+        return None
     try:
         vals = [float(v) for v in str(text).split(",")]
     except ValueError:
@@ -156,110 +144,36 @@ def _print_row(row: dict) -> None:
 
 def run_simulate(args) -> int:
     """Execute ``hilens simulate``."""
-    from ..simulate import open_ensemble, simulate_to_dir, summarize_simset
-    from ..sources import load_source
+    from ..workflows.simulate import simulate_source
 
-    from ..lens.registry import expand_lens_specs
-
-    args.lens = expand_lens_specs(args.lens)
-    if len(args.lens) != 1:
-        raise InputError(f"hilens simulate takes one --lens model, got {len(args.lens)} ({', '.join(args.lens)}); "
-                         f"use hilens campaign for several")
-    src = load_source(args.source)
-    if args.log_mstar is not None or args.mu_image is not None:
-        if args.log_mstar is None and src.log_mstar_image is None:
-            raise InputError("--mu-image needs --log-mstar (the source file has no stellar mass)")
-        m, me = _pair(args.log_mstar, "--log-mstar") if args.log_mstar is not None else (
-            src.log_mstar_image, src.log_mstar_image_err or 0.0)
-        mu, mue = _pair(args.mu_image, "--mu-image") if args.mu_image is not None else (
-            src.mu_image or 1.0, src.mu_image_err or 0.0)
-        src = src.with_stellar_mass(m, me, mu, mue)
-    cfg = _config(args)
-    bar = None
-    if not args.no_progress:
-        from tqdm import tqdm
-
-        from ..simulate import chunk_plan
-
-        bar = tqdm(total=len(chunk_plan(cfg.n, cfg.chunk, [0] * (cfg.realisations or 0) or None)), unit="chunk",
-                   desc=src.name)
-    try:
-        res = simulate_to_dir(src, args.lens[0], cfg, args.out, z_lens=args.z_lens, resume=args.resume,
-                              progress=(lambda k: bar.update(1)) if bar is not None else None)
-    finally:
-        if bar is not None:
-            bar.close()
+    res, row = simulate_source(args.source, args.lens, _config(args), args.out, z_lens=args.z_lens,
+                               resume=args.resume, stellar_mass=_pair(args.log_mstar, "--log-mstar"),
+                               mu_image=_pair(args.mu_image, "--mu-image"), progress=not args.no_progress)
     t = res.timings
     print(f"{len(res.computed)} chunk(s) computed, {len(res.skipped)} skipped (already done) in {args.out}")
     if t.get("n_draws"):
         print(f"  {t.get('n_grids', 0)} grid(s) in {t.get('grid_s', 0.0):.1f} s, {t['n_draws']} draws in "
               f"{t.get('mu_s', 0.0):.1f} s")
-    _print_row(summarize_simset(open_ensemble(res.paths)))
+    _print_row(row)
     return 0
-
-
-def _expand_sources(items) -> list:
-    out = []
-    for it in items:
-        p = Path(it)
-        if p.is_dir():
-            out.extend(sorted(p.glob("*.toml")))
-        else:
-            out.append(it)
-    return out
 
 
 def run_campaign_cmd(args) -> int:
     """Execute ``hilens campaign``."""
-    from ..campaign import run_campaign
-    from ..lens.registry import expand_lens_specs
+    from ..workflows.simulate import campaign_from_specs
 
-    args.lens = expand_lens_specs(args.lens)
-    cfg = _config(args)
-    rep = run_campaign(_expand_sources(args.sources), args.lens, cfg, args.out, z_lens=args.z_lens,
-                       scheduler=args.scheduler, n_workers=args.workers, resume=args.resume,
-                       progress=not args.no_progress)
+    rep = campaign_from_specs(args.sources, args.lens, _config(args), args.out, z_lens=args.z_lens,
+                              scheduler=args.scheduler, n_workers=args.workers, resume=args.resume,
+                              progress=not args.no_progress)
     print(rep.summary())
     return 1 if rep.n_failed else 0
 
 
 def run_summarize(args) -> int:
     """Execute ``hilens summarize``."""
-    import matplotlib.pyplot as plt
+    from ..workflows.simulate import summarize_dir
 
-    from .. import plots_sim
-    from ..simulate import (find_chunks, flux_distribution, mu_mhi_bands, open_ensemble, summarize_simset)
-
-    groups = find_chunks(args.dir)
-    if not groups:
-        raise InputError(f"no chunk files (<source>__<lens>__cNNNN.nc) in {args.dir}")
-    out = Path(args.out) if args.out else Path(args.dir) / "summary"
-    out.mkdir(parents=True, exist_ok=True)
-    rows = []
-    for (src_name, tag), paths in groups.items():
-        ds = open_ensemble(paths)
-        row = summarize_simset(ds)
-        row["files"] = len(paths)
-        rows.append(row)
-        stem = f"{src_name}__{tag}"
-        title = f"{src_name} x {ds.attrs['lens_model']}"
-        fig = plots_sim.plot_mu_mhi(mu_mhi_bands(ds), title=title)
-        fig.savefig(out / f"{stem}_mu_mhi.png", dpi=120)
-        plt.close(fig)
-        fig = plots_sim.plot_flux_cdf(flux_distribution(ds), title=title)
-        fig.savefig(out / f"{stem}_flux_cdf.png", dpi=120)
-        plt.close(fig)
-        if not args.no_images:
-            _image_products(ds, out, stem, title, args.n_image)
-    import csv
-
-    keys = [k for k in rows[0] if k != "mhi_relation"]
-    with open(out / "summary.csv", "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            w.writerow(r)
-    (out / "summary.json").write_text(json.dumps(rows, indent=1))
+    rows, out = summarize_dir(args.dir, args.out, images=not args.no_images, n_image=args.n_image)
     if args.json:
         print(json.dumps(rows, indent=1))
     else:
@@ -270,58 +184,17 @@ def run_summarize(args) -> int:
     return 0
 
 
-def _image_products(ds, out: Path, stem: str, title: str, n_image: int) -> None:
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from .. import plots_sim
-    from ..raytrace import GridSettings
-    from ..simulate import (load_lens_cached, mean_lensed_image, mu_versus_pa, source_plane_products,
-                            write_mean_image)
-    from ..sources import source_from_json
-
-    spec = str(ds.attrs["lens_spec"])
-    real = int(ds.attrs.get("realisation", -1))
-    z_lens = None if spec.split("#")[0].endswith(".par") else float(ds.attrs["z_lens"])
-    lens = load_lens_cached(spec, z_lens, real if real >= 0 else None)
-    settings = GridSettings(**{k: (tuple(v) if isinstance(v, list) else v)
-                               for k, v in json.loads(ds.attrs["grid_settings"]).items()})
-    mean = mean_lensed_image(ds, lens, n_max=n_image, settings=settings)
-    write_mean_image(out / f"{stem}_mean_image.fits", mean["image"], mean["wcs"], ds, mean["draws"].sizes["draw"])
-    z = float(ds.attrs["z_source"])
-    fig = plots_sim.plot_mean_image_field(mean, lens, z, title=f"{title}: mean lensed HI")
-    fig.savefig(out / f"{stem}_mean_image.png", dpi=120)
-    plt.close(fig)
-    prod = source_plane_products(ds, mean["grid"], n_max=n_image)
-    fig = plots_sim.plot_source_plane_map(prod, title=f"{title}: source plane")
-    fig.savefig(out / f"{stem}_source_map.png", dpi=120)
-    plt.close(fig)
-    src = source_from_json(ds.attrs["source_json"])
-    if src.pa_deg is not None:
-        log_m = float(np.median(ds["log_mhi"].values))
-        res = mu_versus_pa(src, lens, log_m, settings=settings)
-        marks = {"adopted PA (East of North)": src.pa_deg}
-        pub = src.extra.get("orientation", {}).get("pa_published_deg")
-        if pub is not None:
-            marks["published value read as East of North"] = float(pub)
-        fig = plots_sim.plot_mu_vs_pa(res, marks, title=f"{title}: mu_HI(PA) at log M_HI = {log_m:.2f}")
-        fig.savefig(out / f"{stem}_mu_pa.png", dpi=120)
-        plt.close(fig)
-
-
 def run_catalog_select(args) -> int:
     """Execute ``hilens catalog select``."""
-    from ..catalog import SelectionCriteria, format_counts, read_hffds, select_sources, write_selected
-    from ..lens.registry import load_lens
+    from ..catalog import SelectionCriteria, format_counts
+    from ..workflows.catalog import select_to_dir
 
     kw = {"field_half_size_arcsec": args.field_half_size, "flux_min_jyhz": args.flux_min,
           "merge_kpc": args.merge_kpc, "mu_column": args.mu_column}
     crit = (SelectionCriteria(z_cluster=args.z_cluster, **kw) if args.z_cluster is not None
             else SelectionCriteria.for_cluster(args.cluster, **kw))
-    cat = read_hffds(args.cat, args.zout, args.fout)
-    lens = load_lens(args.lens, args.z_lens)
-    res = select_sources(cat, lens, crit, cluster=args.cluster, lens_spec=args.lens, image_catalogue=args.images)
-    paths = write_selected(res, args.out)
+    res, paths = select_to_dir(args.cat, crit, args.lens, args.out, cluster=args.cluster, z_lens=args.z_lens,
+                               zout_path=args.zout, fout_path=args.fout, image_catalogue=args.images)
     print(res.report())
     print()
     print(format_counts([res]))

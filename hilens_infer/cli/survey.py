@@ -56,45 +56,20 @@ def register(sub) -> None:
     p.set_defaults(func=run_survey_cli)
 
 
-def _per_cluster(values, n: int, name: str, default):
-    from ..errors import InputError
-
-    if values is None:
-        return [default(i) for i in range(n)]
-    if len(values) != n:
-        raise InputError(f"{name} given {len(values)} time(s) for {n} --cluster: give it once per cluster, in order")
-    return list(values)
-
-
 def run_survey_cli(args) -> int:
-    """Parse, build the inputs, run :func:`hilens_infer.survey.run_survey`, print where the results are."""
-    from pathlib import Path
+    """Parse, run :func:`hilens_infer.workflows.survey.survey_from_files`, print the first targets."""
+    from ..survey import SurveyConfig
+    from ..workflows.survey import survey_from_files
 
-    from ..errors import InputError
-    from ..lens.registry import expand_lens_specs
-    from ..survey import ClusterInput, SurveyConfig, pagul_files, run_survey
-
-    n = len(args.cluster)
-    if args.data_dir is None and args.catalogue is None:
-        raise InputError("give --catalogue (one per --cluster) or --data-dir (the folder of the release's files)")
-    files = [pagul_files(c, args.data_dir) if args.data_dir else (None, None) for c in args.cluster]
-    cats = _per_cluster(args.catalogue, n, "--catalogue", lambda i: str(files[i][0]))
-    mags = _per_cluster(args.magnifications, n, "--magnifications",
-                        lambda i: str(files[i][1]) if files[i][1] is not None and Path(files[i][1]).is_file() else None)
-    lenses = _per_cluster(args.lens, n, "--lens", lambda i: f"@{args.cluster[i]}")
-    sel = _per_cluster(args.select_model, n, "--select-model", lambda i: None)
-    for path, what in [(c, "--catalogue") for c in cats] + [(m, "--magnifications") for m in mags if m]:
-        if not Path(path).is_file():
-            raise InputError(f"{what} {path}: no such file")
-    inputs = [ClusterInput(c, cats[i], tuple(expand_lens_specs([s for s in lenses[i].split(";") if s.strip()])),
-                           mags[i], sel[i]) for i, c in enumerate(args.cluster)]
     rels = tuple(r.strip() for r in args.compare.split(",") if r.strip())
     cfg = SurveyConfig(n=args.n, chunk=args.chunk, seed=args.seed, relation=args.relation, relations=rels,
                        merge_kpc=args.merge_kpc, flux_min_jyhz=args.flux_min, snr=args.snr, width_kms=args.width_kms,
                        sefd_jy=args.sefd_jy, max_targets=args.max_targets,
                        emulators=args.emulators)
-    res = run_survey(inputs, cfg, args.out, scheduler=args.scheduler, n_workers=args.workers,
-                     progress=not args.quiet, figures=not args.no_figures)
+    res = survey_from_files(args.cluster, cfg, args.out, data_dir=args.data_dir, catalogues=args.catalogue,
+                            magnifications=args.magnifications, lenses=args.lens, select_models=args.select_model,
+                            scheduler=args.scheduler, n_workers=args.workers, progress=not args.quiet,
+                            figures=not args.no_figures)
     for row in res.rows[:10]:
         print(f"{row['rank']:3d} {row['name']:<18s} z={row['z']:.3f} S={row['flux_jyhz_median']:.3g} Jy Hz "
               f"mu_HI={row['mu_hi_median']:.3g} t5={row['hours_5sigma']:.3g} h ({row['band']})")
