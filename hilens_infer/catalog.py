@@ -371,10 +371,11 @@ def select_candidates(cand: Candidates, lens, criteria: SelectionCriteria, clust
     and (vi) z > z_cluster + dz_min. Then mu_im (the catalogue's column, else ``lens``'s |point
     magnification| at the image), M* = M*_im / mu_im, the relation's mean log M_HI and the predicted flux;
     the merging of multiple images (source-plane friends of friends, named systems, ``image_catalogue``: one
-    multiple-image catalogue, path or :class:`~hilens_infer.images.ImageCatalogue`, or a list of them);
+    multiple-image catalogue, path or :class:`~hilens_infer.lens.ImageCatalogue`, or a list of them);
     the detection with the largest intrinsic M* of each group; (vii) on it.
     """
-    from .images import ImageCatalogue, read_image_catalogue
+    from .lens import ImageCatalogue
+    from .lens.lenstool import read_image_catalogue
 
     cosmo = cosmology or default_cosmology()
     n = len(cand)

@@ -545,13 +545,14 @@ def derive_source_position(model, catalogue, system_id, z: float, image_ids: Seq
 
     ``model``: a LensModel or a spec for :func:`~hilens_infer.lens.registry.load_lens` (e.g. a
     ``best.par`` path); ``catalogue``: a Lenstool image catalogue path (``mul_*.cat``) or an
-    :class:`~hilens_infer.lens.lenstool.ImageCatalogue`; ``system_id``: the system label (``"2"``);
+    :class:`~hilens_infer.lens.ImageCatalogue`; ``system_id``: the system label (``"2"``);
     ``z``: source redshift used for the tracing; ``image_ids``: which images (default all
     non-excluded images of the system). Each image centroid theta_i maps to beta_i by the lens
     equation (METHOD.md, ``cosmology`` default Planck 2015); the position is mean_i beta_i in the
     lens frame, converted to RA/Dec with the model's frame.
     """
-    from .images import ImageCatalogue, read_image_catalogue
+    from .lens import ImageCatalogue
+    from .lens.lenstool import read_image_catalogue
     from .lens.registry import load_lens
 
     lens = load_lens(model) if isinstance(model, (str, os.PathLike)) else model

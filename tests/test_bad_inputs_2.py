@@ -247,7 +247,7 @@ def _edited_catalogue(shared, tmp, edit):
 
 
 def case_images_two_z(tmp, shared, capsys):
-    from hilens_infer.images import read_image_catalogue
+    from hilens_infer.lens.lenstool import read_image_catalogue
 
     def second_z(lines):
         t = lines[1].split()
@@ -261,7 +261,7 @@ def case_images_two_z(tmp, shared, capsys):
 
 
 def case_images_ra_hours(tmp, shared, capsys):
-    from hilens_infer.images import read_image_catalogue
+    from hilens_infer.lens.lenstool import read_image_catalogue
 
     def hours(lines):
         t = lines[2].split()

@@ -6,7 +6,7 @@ import pytest
 
 from hilens_infer.cosmology import Cosmology
 from hilens_infer.errors import InputError
-from hilens_infer.images import ImageCatalogue, MultipleImage
+from hilens_infer.lens import ImageCatalogue, MultipleImage
 from hilens_infer.images.scoring import common_image_set, image_weights, score_models
 from hilens_infer.lens.deflection_map import read_hff_maps, write_hff_maps
 from hilens_infer.lens.parametric import parse_lens_spec

@@ -24,8 +24,8 @@ from hypothesis import strategies as st
 from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS, Cosmology
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.lens import lenstool as L
-from hilens_infer.lens.lenstool.frame import _internal_to_lt, _lt_to_internal
-from hilens_infer.lens.lenstool.model import _model_from_par
+from hilens_infer.lens.lenstool.frame import internal_to_lt, lt_to_internal
+from hilens_infer.lens.lenstool.model import model_from_par
 from hilens_infer.lens.base import LensModel, ray_shoot_single_plane
 from hilens_infer.lens.multiplane import MultiPlaneLens, plane_distance_ratios, trace_planes
 from hilens_infer.sky import SkyFrame
@@ -74,7 +74,7 @@ fini
 
 
 def _par(text, name="mini.par"):
-    return _model_from_par(L.read_par(name, text=text))
+    return model_from_par(L.read_par(name, text=text))
 
 
 def _write(tmp_path, name, text):
@@ -251,8 +251,8 @@ def test_frame_conversions_are_exact_and_lenstool_is_linear(ref):
     rng = np.random.default_rng(3)
     xl = rng.uniform(-150, 150, 200)
     yl = rng.uniform(-150, 150, 200)
-    xi, yi = _lt_to_internal(xl, yl, *ref)
-    xb, yb = _internal_to_lt(xi, yi, *ref)
+    xi, yi = lt_to_internal(xl, yl, *ref)
+    xb, yb = internal_to_lt(xi, yi, *ref)
     np.testing.assert_allclose(xb, xl, atol=1e-9)
     np.testing.assert_allclose(yb, yl, atol=1e-9)
     # through RA/Dec: the internal frame is the TAN SkyFrame, Lenstool's the linear offset
@@ -472,7 +472,7 @@ _LINES = st.one_of(
 def test_fuzz_par_reader_raises_only_file_format_errors(lines):
     text = "\n".join(lines)
     try:
-        m = _model_from_par(L.read_par("fuzz.par", text=text))
+        m = model_from_par(L.read_par("fuzz.par", text=text))
     except FileFormatError:
         return
     assert isinstance(m, L.LenstoolModel) and m.potentials
@@ -505,7 +505,7 @@ def test_fuzz_mutated_par_raises_only_file_format_errors(edits):
                 t[j % len(t)] = tok
             lines[i] = "\t" + " ".join(t)
     try:
-        m = _model_from_par(L.read_par("fuzz.par", text="\n".join(lines)))
+        m = model_from_par(L.read_par("fuzz.par", text="\n".join(lines)))
     except FileFormatError:
         return
     assert m.potentials and all(math.isfinite(p.b0_arcsec) and p.rcut_arcsec > p.rc_arcsec >= 0 for p in m.potentials)

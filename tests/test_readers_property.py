@@ -25,7 +25,7 @@ from hilens_infer.emulator import fit_emulator, load_emulator
 from hilens_infer.errors import FileFormatError, HilensError
 from hilens_infer.lens.deflection_map import read_hff_maps
 from hilens_infer.lens.lenstool import read_par
-from hilens_infer.lens.lenstool.model import _model_from_par
+from hilens_infer.lens.lenstool.model import model_from_par
 from hilens_infer.simset import CHECKSUM_ATTR, open_simsets, synthetic_simset
 from hilens_infer.simulate.files import write_chunk
 from hilens_infer.sources import REPO_SOURCES, read_source
@@ -52,7 +52,7 @@ _REQUIRED = {"profil", "v_disp", "z_lens", "gamma"}
 def s1063(shared_data):
     path = shared_data / S1063
     text = path.read_text()
-    model = _model_from_par(read_par(path, text=text))
+    model = model_from_par(read_par(path, text=text))
     return path, text, model.fingerprint()
 
 
@@ -76,7 +76,7 @@ def _blocks(lines) -> list:
 
 def _par_outcome(path, text):
     try:
-        return _model_from_par(read_par(path, text=text)).fingerprint()
+        return model_from_par(read_par(path, text=text)).fingerprint()
     except FileFormatError as exc:
         assert _names_file(exc, path), exc
         return None

@@ -51,8 +51,7 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import InputError
-from ..images import check_images, read_image_catalogue
-from ..lens.lenstool import load_lens_model, read_chires, redshifts_from_chires
+from ..lens.lenstool import check_images, load_lens_model, read_chires, read_image_catalogue, redshifts_from_chires
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -479,7 +478,7 @@ def lens_figure(model, z_source: float, *, catalogue=None, region=None, pixel_ar
                 title: str | None = None):
     """Critical curves / caustics at ``z_source`` with observed and predicted multiple images.
 
-    ``catalogue``: an :class:`~hilens_infer.lens.lenstool.ImageCatalogue` or a path; the systems
+    ``catalogue``: an :class:`~hilens_infer.lens.ImageCatalogue` or a path; the systems
     with |z_sys - z_source| < ``dz`` (all with ``all_systems``) are marked: observed images (model
     frame offsets of their RA/Dec) and the images predicted by the model for the |mu|-weighted
     barycentre of their sources (as Lenstool, ``check_images``), found with

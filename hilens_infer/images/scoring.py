@@ -43,7 +43,8 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import InputError
-from .catalogue import ImageCatalogue, read_image_catalogue
+from ..lens import ImageCatalogue
+from ..lens.lenstool import read_image_catalogue
 
 __all__ = ["DEFAULT_IMAGE_SETS", "DEFAULT_SIGMA_POS_ARCSEC", "DEFAULT_MATCH_RADIUS_ARCSEC", "WEIGHT_METHODS",
            "ImageSet", "SystemScore", "ModelScore", "ScoreTable", "common_image_set", "score_models",
@@ -110,7 +111,7 @@ class ImageSet:
 
 def _fitted_redshift_systems(desc) -> set:
     """System labels whose redshift a Lenstool descriptor's best.par / bestopt.par fits (``z_m_limit``)."""
-    from ..lens.lenstool.par import _z_m_limits, read_par
+    from ..lens.lenstool.par import read_par, z_m_limits
 
     if desc.kind != "lenstool":
         return set()
@@ -118,7 +119,7 @@ def _fitted_redshift_systems(desc) -> set:
     out = set()
     for p in (par, par.with_name("bestopt.par")):
         if p.is_file():
-            out |= {(z["root"].rstrip(".") or z["root"]) for z in _z_m_limits(read_par(str(p)))}
+            out |= {(z["root"].rstrip(".") or z["root"]) for z in z_m_limits(read_par(str(p)))}
     return out
 
 

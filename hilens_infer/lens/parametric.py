@@ -539,7 +539,7 @@ _COMMON_KEYS = {
     "z": "lens redshift",
 }
 
-_SPEC_KEYS: dict[str, dict[str, _Key]] = {
+SPEC_KEYS: dict[str, dict[str, _Key]] = {
     "point": {"theta_e": _Key("Einstein radius, arcsec (D_LS/D_S = 1)")},
     "sis": {"theta_e": _Key("Einstein radius, arcsec (D_LS/D_S = 1)")},
     "sie": {"theta_e": _Key("Einstein radius, arcsec (D_LS/D_S = 1)"), "q": _Key("axis ratio b/a in (0, 1]", 1.0),
@@ -576,10 +576,10 @@ def _parse_component(i: int, text: str):
     label = f"lens spec component {i} ({text.strip()!r})"
     if not prof:
         raise InputError(f"{label}: expected '<profile>:key=value,...' with profile one of "
-                         f"{', '.join(sorted(_SPEC_KEYS))}")
-    if prof not in _SPEC_KEYS:
-        raise InputError(f"{label}: unknown profile {head.strip()!r}; known profiles: {', '.join(sorted(_SPEC_KEYS))}")
-    keys = _SPEC_KEYS[prof]
+                         f"{', '.join(sorted(SPEC_KEYS))}")
+    if prof not in SPEC_KEYS:
+        raise InputError(f"{label}: unknown profile {head.strip()!r}; known profiles: {', '.join(sorted(SPEC_KEYS))}")
+    keys = SPEC_KEYS[prof]
     allowed = list(keys) + list(_COMMON_KEYS)
     label = f"lens spec component {i} ({prof})"
     values: dict[str, float] = {}

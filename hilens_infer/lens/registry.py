@@ -34,7 +34,7 @@ nearest key)::
     chi2_pos_header = 617.8
 
 Data paths are relative to the shared data directory (``HILENS_SHARED_DATA``, else ``../shared/data``
-beside the repository; :func:`hilens_infer.sources.shared_data_dir`) unless absolute; a missing file is
+beside the repository; :func:`hilens_infer.paths.shared_data_dir`) unless absolute; a missing file is
 a FileFormatError naming the key, the file and ``HILENS_SHARED_DATA``. ``z_lens`` of a Lenstool descriptor
 must agree with the ``.par`` file. The loaded model carries the descriptor's record
 (:meth:`LensDescriptor.record`: name, cluster, team, method, version, reference, files, validation):
@@ -51,14 +51,19 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import FileFormatError, InputError
+from ..paths import BUILTIN_LENSES, resolve_data_path, shared_data_dir
 from ..schema import check_keys, check_type, find_key_line
+from .deflection_map import read_hff_maps
+from .deflection_map.read import y_twin
+from .lenstool import load_lens_model, read_lenstool
+from .parametric import SPEC_KEYS, parse_lens_spec
 
 __all__ = ["REPO_LENSES", "VALIDATION_KEYS", "LensDescriptor", "builtin_lenses", "read_lens_descriptor",
            "load_lens_descriptor", "lens_catalogue", "lens_clusters", "expand_lens_specs", "lens_descriptor_record",
-           "load_lens"]
+           "load_lens", "catalogue_rows"]
 
-#: built-in lens descriptors
-REPO_LENSES = Path(__file__).resolve().parents[2] / "models" / "lenses"
+#: built-in lens descriptors (package data, :data:`hilens_infer.paths.BUILTIN_LENSES`)
+REPO_LENSES = BUILTIN_LENSES
 
 #: the data-file keys of a descriptor (paths relative to the shared data directory)
 _FILE_KEYS = ("lenstool", "deflection_x", "deflection_y", "realisations", "images", "readme")
@@ -108,15 +113,11 @@ class LensDescriptor:
 
     def data_path(self, key: str) -> Path | None:
         """Absolute path of data file ``key`` (None if the descriptor has none)."""
-        from ..sources import resolve_data_path
-
         rel = self.files.get(key)
         return None if rel is None else resolve_data_path(rel)
 
     def require(self, key: str) -> Path:
         """:meth:`data_path`, or a FileFormatError naming the key, the file and ``HILENS_SHARED_DATA``."""
-        from ..sources import shared_data_dir
-
         p = self.data_path(key)
         if p is None:
             raise FileFormatError(self.path, f"no {key!r} key")
@@ -226,6 +227,25 @@ def lens_catalogue(cluster: str | None = None) -> list[LensDescriptor]:
     return [d for d in out if cluster is None or d.cluster == cluster]
 
 
+def catalogue_rows(cluster: str | None = None) -> list[dict]:
+    """One record per lens descriptor of ``models/lenses`` (of ``cluster`` if given; ``hilens lens list``): the
+    descriptor's :meth:`LensDescriptor.record` plus ``files_present`` (bool), ``missing_files`` (keys), ``images``
+    (path as written or None) and ``n_realisations`` (sample rows of the realisations file, None without one).
+    A ``cluster`` with no descriptor is an InputError naming the known clusters."""
+    descs = lens_catalogue(cluster)
+    if cluster is not None and not descs:
+        raise InputError(f"--cluster {cluster!r}: no lens descriptor of that cluster; known clusters: "
+                         f"{', '.join(lens_clusters()) or 'none'}")
+    rows = []
+    for d in descs:
+        r = d.record()
+        missing = d.missing_files()
+        r.update({"files_present": not missing, "missing_files": missing, "images": d.files.get("images"),
+                  "n_realisations": d.n_realisations() if "realisations" not in missing else None})
+        rows.append(r)
+    return rows
+
+
 def lens_clusters() -> dict[str, list[str]]:
     """cluster -> the (sorted) names of its descriptors in ``models/lenses``."""
     out: dict = {}
@@ -282,8 +302,6 @@ def load_lens_descriptor(path, z_lens: float | None = None, realisation: int | N
     """
     desc = read_lens_descriptor(path)
     if desc.kind == "analytic":
-        from .parametric import parse_lens_spec
-
         if realisation is not None:
             raise InputError(f"lens {desc.name}#{realisation}: an analytic lens descriptor has no MCMC realisations")
         z = desc.z_lens if z_lens is None else float(z_lens)
@@ -293,8 +311,6 @@ def load_lens_descriptor(path, z_lens: float | None = None, realisation: int | N
     if z_lens is not None and abs(float(z_lens) - desc.z_lens) > 1e-6:
         raise InputError(f"--z-lens {z_lens} disagrees with z_lens = {desc.z_lens} of lens descriptor {desc.path}")
     if desc.kind == "lenstool":
-        from .lenstool import read_lenstool
-
         par = desc.require("lenstool")
         model = read_lenstool(par, name=desc.name)
         if abs(model.z_lens - desc.z_lens) > 1e-6:
@@ -310,8 +326,6 @@ def load_lens_descriptor(path, z_lens: float | None = None, realisation: int | N
                 model.attach_bayes(bayes, bestopt)
         _tag(model.metadata, desc)
         return model if realisation is None else model.realisation(int(realisation))
-    from .deflection_map import read_hff_maps
-
     if realisation is not None:
         raise InputError(f"lens {desc.name}#{realisation}: a deflection-map descriptor has no MCMC realisations "
                          f"(only Lenstool models do)")
@@ -326,12 +340,10 @@ def load_lens_descriptor(path, z_lens: float | None = None, realisation: int | N
 # --------------------------------------------------------------------------------------------
 def _single_map_error(spec: str, parts: list) -> InputError:
     """The error for a spec that names FITS files but not an x/y pair."""
-    from .deflection_map.read import _y_twin
-
     given = [p for p in parts if p]
     hint = ""
     if len(given) == 1:
-        twin = _y_twin(given[0])
+        twin = y_twin(given[0])
         if twin != given[0] and Path(twin).is_file():
             hint = f" (e.g. --lens {given[0]},{twin})"
     return InputError(f"lens {spec!r}: HFF deflection maps come as a pair, the x map then the y map, separated by "
@@ -362,8 +374,6 @@ def load_lens(spec: str, z_lens: float | None = None):
                          f"several (--lens of campaign, systematics, calibrate), or name one of "
                          f"{', '.join(expand_lens_specs([spec]))}")
     if head.endswith(".par"):
-        from .lenstool import load_lens_model
-
         model = load_lens_model(spec)
         if z_lens is not None and abs(float(z_lens) - model.z_lens) > 1e-6:
             raise InputError(f"--z-lens {z_lens} disagrees with the Lenstool model's z_lens = {model.z_lens}")
@@ -373,17 +383,13 @@ def load_lens(spec: str, z_lens: float | None = None):
     if any(is_fits) and not (len(parts) == 2 and all(is_fits)):
         raise _single_map_error(spec, parts)
     if len(parts) == 2 and all(is_fits):
-        from .deflection_map import read_hff_maps
-
         if z_lens is None:
             raise InputError("--z-lens is required with HFF deflection maps (the FITS files do not carry it)")
         for p in parts:
             if not Path(p).exists():
                 raise InputError(f"deflection map {p} does not exist")
         return read_hff_maps(parts[0], parts[1], z_lens=float(z_lens))
-    from .parametric import _SPEC_KEYS, parse_lens_spec
-
-    if not any(c in spec for c in ":=+,/") and head.lower() not in _SPEC_KEYS:
+    if not any(c in spec for c in ":=+,/") and head.lower() not in SPEC_KEYS:
         raise InputError(f"lens {spec!r}: not a lens descriptor name{_did_you_mean(head, names)}; the lens "
                          f"catalogue (models/lenses) has {', '.join(names)}; or give an analytic spec "
                          f"(e.g. sis:theta_e=30,ra=..,dec=..), a .par file or X.fits,Y.fits")

@@ -52,8 +52,8 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from .cache import cached_deflection_grid, cosmology_fingerprint, model_fingerprint, model_hash
-from .deflection_map.kernels import _interp
-from .deflection_map.read import _pad_keys
+from .deflection_map.kernels import interp
+from .deflection_map.read import pad_keys
 
 __all__ = ["LensTabulation", "TabulatedLens", "tabulate_lens", "image_region_box", "tabulated_for_source",
            "should_tabulate", "DEFAULT_PIXEL_ARCSEC", "AUTO_MIN_COMPONENTS"]
@@ -174,7 +174,7 @@ _DIRECT_CALL = 1 << 13
 
 @functools.partial(jax.jit, static_argnames=("method",))
 def _table_eval(ae, an, h, x, y, method):
-    a, b, _ = _interp(ae, an, h, x, y, method=method)
+    a, b, _ = interp(ae, an, h, x, y, method=method)
     return a, b
 
 
@@ -232,8 +232,8 @@ class TabulatedLens:
         pn = np.empty_like(pe)
         pe[1:-1, 1:-1] = ae
         pn[1:-1, 1:-1] = an
-        _pad_keys(pe)     # Keys' boundary condition on the ghost border (as the HFF maps)
-        _pad_keys(pn)
+        pad_keys(pe)     # Keys' boundary condition on the ghost border (as the HFF maps)
+        pad_keys(pn)
         self._ae = jnp.asarray(pe)
         self._an = jnp.asarray(pn)
         # frame (x East, y North) -> fractional node indices (column = x, row = y)

@@ -1,8 +1,8 @@
 """Geometry of a map's WCS in a lens frame: the frame -> pixel homography, central Jacobian, footprint.
 
 Holds the numpy/astropy side of the pixel grid: the exact TAN homography or its least-squares fit and
-its check (``_geometry`` -> ``_Geometry``), the pixel -> RA/Dec helper, the equatorial-WCS check, the
-default frames of a map (CRVAL or centre) and ``_tuple33``. It imports numpy, astropy's WCS,
+its check (``map_geometry`` -> ``_Geometry``), the pixel -> RA/Dec helper, the equatorial-WCS check, the
+default frames of a map (CRVAL or centre) and ``tuple33``. It imports numpy, astropy's WCS,
 ``cosmology`` (a constant), ``errors`` and ``sky``; nothing from this package.
 
 Positions -> fractional map pixels (the hot path, pure ``jnp``): a precomputed projective
@@ -35,7 +35,7 @@ from ...sky import SkyFrame
 _WCS_WARN_PIX = 1e-3
 
 
-def _apply_h_np(h: np.ndarray, x, y):
+def apply_h_np(h: np.ndarray, x, y):
     """Homography (3x3) applied with numpy: (x, y) -> (u, v)."""
     w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
     return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
@@ -103,7 +103,7 @@ def _tan_homography(w: WCS, frame: SkyFrame):
     return h / h[2, 2]
 
 
-def _check_equatorial(w: WCS, path) -> None:
+def check_equatorial(w: WCS, path) -> None:
     ct = [c.upper() for c in w.wcs.ctype]
     lng, lat = ct[w.wcs.lng], ct[w.wcs.lat]
     if not (lng.startswith("RA") and lat.startswith("DEC")):
@@ -112,19 +112,19 @@ def _check_equatorial(w: WCS, path) -> None:
         raise FileFormatError(path, "the celestial axes must be FITS axes 1 and 2")
 
 
-def _pix2world(w: WCS, px, py):
+def pix2world(w: WCS, px, py):
     """0-based pixel (axis 1, axis 2) -> (RA, Dec) deg for a 2-axis celestial WCS."""
     world = w.all_pix2world(np.column_stack([np.ravel(px), np.ravel(py)]), 0)
     return world[:, w.wcs.lng], world[:, w.wcs.lat]
 
 
-def _frame_at_reference(w: WCS) -> SkyFrame:
+def frame_at_reference(w: WCS) -> SkyFrame:
     return SkyFrame(float(w.wcs.crval[w.wcs.lng]), float(w.wcs.crval[w.wcs.lat]))
 
 
-def _frame_at_centre(w: WCS, shape) -> SkyFrame:
+def frame_at_centre(w: WCS, shape) -> SkyFrame:
     ny, nx = shape
-    ra, dec = _pix2world(w, [(nx - 1) / 2.0], [(ny - 1) / 2.0])
+    ra, dec = pix2world(w, [(nx - 1) / 2.0], [(ny - 1) / 2.0])
     return SkyFrame(float(ra[0]), float(dec[0]))
 
 
@@ -136,12 +136,12 @@ class _Geometry:
     footprint: tuple
 
 
-def _geometry(w: WCS, shape, frame: SkyFrame, path) -> _Geometry:
+def map_geometry(w: WCS, shape, frame: SkyFrame, path) -> _Geometry:
     """Fit the frame -> pixel homography and the central Jacobian (see module docstring)."""
     ny, nx = shape
 
     def pix2off(px, py):
-        ra, dec = _pix2world(w, px, py)
+        ra, dec = pix2world(w, px, py)
         try:
             return frame.to_offsets(ra, dec)
         except ValueError as exc:
@@ -157,7 +157,7 @@ def _geometry(w: WCS, shape, frame: SkyFrame, path) -> _Geometry:
     cx, cy = np.meshgrid(np.linspace(-0.5, nx - 0.5, 17)[1::2], np.linspace(-0.5, ny - 0.5, 17)[1::2])
     cx, cy = cx.ravel(), cy.ravel()
     qx, qy = pix2off(cx, cy)
-    hx, hy = _apply_h_np(h, qx, qy)
+    hx, hy = apply_h_np(h, qx, qy)
     err = float(np.max(np.hypot(hx - cx, hy - cy)))
     if err > _WCS_WARN_PIX:
         warnings.warn(f"{path}: the projective approximation of the map WCS errs by up to {err:.2g} pixel "
@@ -173,10 +173,10 @@ def _geometry(w: WCS, shape, frame: SkyFrame, path) -> _Geometry:
     t = np.linspace(0.0, 1.0, 65)
     bx = np.concatenate([t * (nx - 1), np.full_like(t, nx - 1), t * (nx - 1), np.zeros_like(t)])
     by = np.concatenate([np.zeros_like(t), t * (ny - 1), np.full_like(t, ny - 1), t * (ny - 1)])
-    ex, ey = _apply_h_np(hinv, bx, by)
+    ex, ey = apply_h_np(hinv, bx, by)
     fp = (float(ex.min()), float(ex.max()), float(ey.min()), float(ey.max()))
     return _Geometry(h, jac, err, fp)
 
 
-def _tuple33(h):
+def tuple33(h):
     return tuple(tuple(float(v) for v in row) for row in np.asarray(h))

@@ -1,8 +1,8 @@
 """JAX interpolation kernels of the deflection maps: pure functions, differentiable, jit-able.
 
-Holds the frame -> pixel homography applied in ``jnp`` (``_pixel_coords``), the bilinear / bicubic
-interpolation of the ghost-padded maps with its footprint mask (``_interp``), the footprint tolerance
-``_EDGE_TOL_PIX`` and the tracer test ``_is_tracer``. It imports JAX only (nothing from the package), so
+Holds the frame -> pixel homography applied in ``jnp`` (``pixel_coords``), the bilinear / bicubic
+interpolation of the ghost-padded maps with its footprint mask (``interp``), the footprint tolerance
+``EDGE_TOL_PIX`` and the tracer test ``is_tracer``. It imports JAX only (nothing from the package), so
 every other submodule may import it.
 
 Interpolation (JAX; differentiable, jit-able): ``"bilinear"`` (default) or ``"bicubic"`` (Keys
@@ -19,10 +19,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-_EDGE_TOL_PIX = 1e-6
+EDGE_TOL_PIX = 1e-6
 
 
-def _is_tracer(*arrays) -> bool:
+def is_tracer(*arrays) -> bool:
     return any(isinstance(a, jax.core.Tracer) for a in arrays)
 
 
@@ -34,7 +34,7 @@ def _keys_weights(t):
 
 
 @jax.jit
-def _pixel_coords(h, x, y):
+def pixel_coords(h, x, y):
     w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
     return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
 
@@ -42,9 +42,9 @@ def _pixel_coords(h, x, y):
 def _interp_impl(ae, an, h, x, y, method):
     nyp, nxp = ae.shape
     nx, ny = nxp - 2, nyp - 2
-    px, py = _pixel_coords(h, x, y)
-    inside = ((px >= -_EDGE_TOL_PIX) & (px <= nx - 1 + _EDGE_TOL_PIX)
-              & (py >= -_EDGE_TOL_PIX) & (py <= ny - 1 + _EDGE_TOL_PIX))
+    px, py = pixel_coords(h, x, y)
+    inside = ((px >= -EDGE_TOL_PIX) & (px <= nx - 1 + EDGE_TOL_PIX)
+              & (py >= -EDGE_TOL_PIX) & (py <= ny - 1 + EDGE_TOL_PIX))
     pxc = jnp.where(inside, jnp.clip(px, 0.0, nx - 1.0), 0.0)
     pyc = jnp.where(inside, jnp.clip(py, 0.0, ny - 1.0), 0.0)
     i0 = jnp.clip(jnp.floor(pxc), 0, nx - 2).astype(jnp.int32)
@@ -72,4 +72,4 @@ def _interp_impl(ae, an, h, x, y, method):
     return jnp.where(inside, ve, 0.0), jnp.where(inside, vn, 0.0), inside
 
 
-_interp = jax.jit(_interp_impl, static_argnames=("method",))
+interp = jax.jit(_interp_impl, static_argnames=("method",))

@@ -29,11 +29,11 @@ from ...errors import FileFormatError, FootprintError, InputError
 from ...sky import SkyFrame
 from ...validate import in_range
 from ..base import ray_shoot_single_plane, single_plane_efficiency
-from .geometry import _apply_h_np, _geometry, _tuple33
-from .kernels import _EDGE_TOL_PIX, _interp, _is_tracer, _pixel_coords
+from .geometry import apply_h_np, map_geometry, tuple33
+from .kernels import EDGE_TOL_PIX, interp, is_tracer, pixel_coords
 
-_INTERPOLATIONS = ("bilinear", "bicubic")
-_OUTSIDE = ("raise", "mask")
+INTERPOLATIONS = ("bilinear", "bicubic")
+OUTSIDE = ("raise", "mask")
 
 
 class MapInfo:
@@ -112,10 +112,10 @@ class DeflectionMapLens:
         if not isinstance(self.frame, SkyFrame):
             raise InputError(f"frame must be a SkyFrame, got {type(self.frame).__name__}")
         in_range("z_lens", self.z_lens, 0.0, None, lo_open=True)
-        if self.interpolation not in _INTERPOLATIONS:
-            raise InputError(f"interpolation must be one of {_INTERPOLATIONS}, got {self.interpolation!r}")
-        if self.outside not in _OUTSIDE:
-            raise InputError(f"outside must be one of {_OUTSIDE}, got {self.outside!r}")
+        if self.interpolation not in INTERPOLATIONS:
+            raise InputError(f"interpolation must be one of {INTERPOLATIONS}, got {self.interpolation!r}")
+        if self.outside not in OUTSIDE:
+            raise InputError(f"outside must be one of {OUTSIDE}, got {self.outside!r}")
         if self.alpha_east.shape != self.alpha_north.shape or self.alpha_east.ndim != 2:
             raise InputError("alpha_east and alpha_north must be 2-D arrays of the same shape")
         if min(self.alpha_east.shape) < 5:
@@ -191,25 +191,25 @@ class DeflectionMapLens:
         """Frame offsets (arcsec) -> 0-based fractional map pixels (axis 1, axis 2) via the homography."""
         x = jnp.asarray(x_arcsec, dtype=jnp.float64)
         y = jnp.asarray(y_arcsec, dtype=jnp.float64)
-        return _pixel_coords(jnp.asarray(self._h()), x, y)
+        return pixel_coords(jnp.asarray(self._h()), x, y)
 
     def inside(self, x_arcsec, y_arcsec):
         """Boolean array: True where the point lies in the interpolation domain."""
         px, py = self.pixel_coordinates(x_arcsec, y_arcsec)
         ny, nx = self.shape
-        return ((px >= -_EDGE_TOL_PIX) & (px <= nx - 1 + _EDGE_TOL_PIX)
-                & (py >= -_EDGE_TOL_PIX) & (py <= ny - 1 + _EDGE_TOL_PIX))
+        return ((px >= -EDGE_TOL_PIX) & (px <= nx - 1 + EDGE_TOL_PIX)
+                & (py >= -EDGE_TOL_PIX) & (py <= ny - 1 + EDGE_TOL_PIX))
 
     def check_footprint(self, x_arcsec, y_arcsec) -> None:
         """Raise :class:`FootprintError` if any (concrete) point falls outside the map; no-op on tracers."""
-        if _is_tracer(x_arcsec, y_arcsec):
+        if is_tracer(x_arcsec, y_arcsec):
             return
         x, y = np.broadcast_arrays(np.asarray(x_arcsec, dtype=float), np.asarray(y_arcsec, dtype=float))
-        px, py = _apply_h_np(self._h(), x, y)
+        px, py = apply_h_np(self._h(), x, y)
         ny, nx = self.shape
         with np.errstate(invalid="ignore"):
-            ok = ((px >= -_EDGE_TOL_PIX) & (px <= nx - 1 + _EDGE_TOL_PIX)
-                  & (py >= -_EDGE_TOL_PIX) & (py <= ny - 1 + _EDGE_TOL_PIX))
+            ok = ((px >= -EDGE_TOL_PIX) & (px <= nx - 1 + EDGE_TOL_PIX)
+                  & (py >= -EDGE_TOL_PIX) & (py <= ny - 1 + EDGE_TOL_PIX))
         nbad = int(ok.size - np.count_nonzero(ok))
         if nbad:
             bad = np.flatnonzero(~ok.ravel())[:3]
@@ -231,7 +231,7 @@ class DeflectionMapLens:
         x = jnp.asarray(x_arcsec, dtype=jnp.float64)
         y = jnp.asarray(y_arcsec, dtype=jnp.float64)
         x, y = jnp.broadcast_arrays(x, y)
-        return _interp(self.alpha_east, self.alpha_north, jnp.asarray(self._h()), x, y,
+        return interp(self.alpha_east, self.alpha_north, jnp.asarray(self._h()), x, y,
                        method=self.interpolation)
 
     def deflection_arcsec(self, x_arcsec, y_arcsec):
@@ -265,7 +265,7 @@ class DeflectionMapLens:
         """The same map expressed in another frame (positions and deflection vectors converted)."""
         m = self.meta
         ny, nx = self.shape
-        geo = _geometry(m.wcs, (ny, nx), frame, m.x_path)
+        geo = map_geometry(m.wcs, (ny, nx), frame, m.x_path)
         # alpha_new = J_new J_old^-1 alpha_old (both Jacobians at the map centre)
         r = geo.jacobian @ np.linalg.inv(m.jacobian)
         ae = r[0, 0] * self.alpha_east + r[0, 1] * self.alpha_north
@@ -274,4 +274,4 @@ class DeflectionMapLens:
         info = MapInfo(m.wcs, m.x_path, m.y_path, m.unit, m.dtype, geo.jacobian, vm, geo.fit_error_pix,
                        geo.footprint, m.header_z_lens, m.lens_descriptor)
         return dataclasses.replace(self, frame=frame, alpha_east=ae, alpha_north=an,
-                                   pix_from_frame=_tuple33(geo.pix_from_frame), meta=info)
+                                   pix_from_frame=tuple33(geo.pix_from_frame), meta=info)

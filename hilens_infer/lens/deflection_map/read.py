@@ -25,8 +25,8 @@ from astropy.wcs import WCS
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame, celestial_wcs
 from ...validate import in_range
-from .geometry import _check_equatorial, _frame_at_centre, _frame_at_reference, _geometry, _pix2world, _tuple33
-from .model import _INTERPOLATIONS, _OUTSIDE, DeflectionMapLens, MapInfo
+from .geometry import check_equatorial, frame_at_centre, frame_at_reference, map_geometry, pix2world, tuple33
+from .model import INTERPOLATIONS, OUTSIDE, DeflectionMapLens, MapInfo
 
 _CHUNK_ROWS_READ = 512
 
@@ -168,8 +168,8 @@ def _compare_wcs(wx: WCS, wy: WCS, shape, px_path, py_path):
     ny, nx = shape
     pi = np.array([0, nx - 1, 0, nx - 1, (nx - 1) / 2.0])
     pj = np.array([0, 0, ny - 1, ny - 1, (ny - 1) / 2.0])
-    rx, dx = _pix2world(wx, pi, pj)
-    ry, dy = _pix2world(wy, pi, pj)
+    rx, dx = pix2world(wx, pi, pj)
+    ry, dy = pix2world(wy, pi, pj)
     dra = (np.mod(rx - ry + 180.0, 360.0) - 180.0) * np.cos(np.deg2rad(dx))
     sep_arcsec = np.hypot(dra, dx - dy) * 3600.0
     scale = np.abs(np.linalg.det(wx.pixel_scale_matrix)) ** 0.5 * 3600.0
@@ -213,21 +213,21 @@ def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, out
     if data_x.shape != data_y.shape:
         raise FileFormatError(py_path, f"shape (ny, nx) = {data_y.shape} differs from {data_x.shape} of {px_path}")
     shape = data_x.shape
-    _check_equatorial(wx, px_path)
-    _check_equatorial(wy, py_path)
+    check_equatorial(wx, px_path)
+    check_equatorial(wy, py_path)
     _compare_wcs(wx, wy, shape, px_path, py_path)
     z_lens = in_range("z_lens", z_lens, 0.0, None, lo_open=True)
-    if interpolation not in _INTERPOLATIONS:
-        raise InputError(f"interpolation must be one of {_INTERPOLATIONS}, got {interpolation!r}")
-    if outside not in _OUTSIDE:
-        raise InputError(f"outside must be one of {_OUTSIDE}, got {outside!r}")
+    if interpolation not in INTERPOLATIONS:
+        raise InputError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    if outside not in OUTSIDE:
+        raise InputError(f"outside must be one of {OUTSIDE}, got {outside!r}")
     if frame is None or (isinstance(frame, str) and frame == "reference"):
-        frame = _frame_at_reference(wx)
+        frame = frame_at_reference(wx)
     elif isinstance(frame, str) and frame == "centre":
-        frame = _frame_at_centre(wx, shape)
+        frame = frame_at_centre(wx, shape)
     elif not isinstance(frame, SkyFrame):
         raise InputError(f"frame must be a SkyFrame, 'reference' or 'centre', got {frame!r}")
-    geo = _geometry(wx, shape, frame, px_path)
+    geo = map_geometry(wx, shape, frame, px_path)
     jac = geo.jacobian
     scales = np.hypot(jac[0], jac[1])
     vm = jac if unit == "pixels" else jac / scales[None, :]
@@ -251,15 +251,15 @@ def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, out
     if check_gradient:
         _check_gradient(ae[1:-1, 1:-1], an[1:-1, 1:-1], jac, vm, px_path, py_path)
     for a in (ae, an):
-        _pad_keys(a)
+        pad_keys(a)
     info = MapInfo(wx, px_path, py_path, unit, data_x.dtype, jac, vm, geo.fit_error_pix, geo.footprint,
                    header_z_lens)
     return DeflectionMapLens(name=str(name), z_lens=z_lens, frame=frame, alpha_east=jnp.asarray(ae),
-                             alpha_north=jnp.asarray(an), pix_from_frame=_tuple33(geo.pix_from_frame),
+                             alpha_north=jnp.asarray(an), pix_from_frame=tuple33(geo.pix_from_frame),
                              interpolation=interpolation, outside=outside, meta=info)
 
 
-def _pad_keys(a: np.ndarray) -> None:
+def pad_keys(a: np.ndarray) -> None:
     """Fill the one-pixel ghost border of ``a`` in place (Keys 1981 boundary: f_-1 = 3 f_0 - 3 f_1 + f_2)."""
     a[0, 1:-1] = 3 * a[1, 1:-1] - 3 * a[2, 1:-1] + a[3, 1:-1]
     a[-1, 1:-1] = 3 * a[-2, 1:-1] - 3 * a[-3, 1:-1] + a[-4, 1:-1]
@@ -378,13 +378,13 @@ def find_hff_pair(spec, prefix: str | None = None):
                                          f"{[Path(h).name for h in hits]}; give a longer prefix")
             if hits:
                 xp = hits[0]
-                yp = _y_twin(xp)
+                yp = y_twin(xp)
                 if not Path(yp).is_file():
                     raise FileFormatError(yp, f"y map missing for {xp}")
                 return xp, yp, unit
         raise FileFormatError(p, f"no '*x-arcsec-deflect.fits' or '*x-pixels-deflect.fits' with prefix {prefix!r}")
     if p.is_file():
-        yp = _y_twin(str(p))
+        yp = y_twin(str(p))
         if yp == str(p):
             raise FileFormatError(p, "cannot derive the y map from this name (expected '...x-arcsec-deflect.fits' "
                                      "or '...x-pixels-deflect.fits'); give 'X.fits,Y.fits'")
@@ -432,7 +432,7 @@ def _axis_from_name(path) -> str | None:
     return m.group(1) if m else None
 
 
-def _y_twin(x_path: str) -> str:
+def y_twin(x_path: str) -> str:
     d, n = os.path.split(x_path)
     n2 = re.sub(r"x-(arcsec|pixels)-deflect", r"y-\1-deflect", n)
     return os.path.join(d, n2)

@@ -8,8 +8,9 @@ What is here
 * :func:`read_bayes` reads ``bayes.dat`` / ``bayestot.dat`` MCMC samples;
   :meth:`LenstoolModel.realisation` and :meth:`LenstoolModel.random_realisations` turn them into
   lens models (checked against the free parameters of ``bestopt.par``).
-* :func:`read_image_catalogue` reads multiple-image catalogues (``mul_*.cat``), :func:`read_chires`
-  Lenstool's own residuals (``chires.dat``), and :func:`check_images` recomputes them.
+* :func:`read_image_catalogue` reads multiple-image catalogues (``mul_*.cat``) into the format-neutral
+  :class:`~hilens_infer.lens.catalogue.ImageCatalogue`, :func:`read_chires` Lenstool's own residuals
+  (``chires.dat``), and :func:`check_images` recomputes them (:class:`ImageCheck`).
 * ``potfile`` blocks of a model file (``bestopt.par``) are expanded into their clumps with the
   scaling relations of ``potfile``, so ``bestopt.par`` rebuilds ``best.par`` (to 1e-6" for Abell 370).
 
@@ -29,11 +30,10 @@ Layout (one concept per module; lower layers never import higher ones)
 * ``potfile``: potfile catalogues expanded into clumps; their scaling relations.
 * ``realisations``: ``bayes.dat`` samples and MCMC realisations.
 * ``model``: :class:`LenstoolModel`, :func:`read_lenstool`, :func:`load_lens_model`.
+* ``catalogue``: the ``mul_*.cat`` reader (the types are :mod:`hilens_infer.lens.catalogue`'s).
+* ``residuals``: :func:`check_images`, Lenstool's ``chires.dat`` recomputed for a model with the
+  Lenstool-coordinate evaluation of :class:`~hilens_infer.lens.lenstool.residuals.ImageCheckModel`.
 * ``chires``: ``chires.dat`` and :func:`redshifts_from_chires`.
-
-Image catalogues and the image-system residuals work on any lens model and live in
-:mod:`hilens_infer.images` (``catalogue``, ``residuals``); they are re-exported here, so
-``from hilens_infer.lens.lenstool import check_images`` keeps working.
 
 Conventions (established from the classic Lenstool C source, files named in each submodule, as
 stored in the public Lenstool repositories; every one is checked against Lenstool's own
@@ -41,9 +41,9 @@ stored in the public Lenstool repositories; every one is checked against Lenstoo
 internal frame and the cosmology in ``frame``; ellipticity, orientation, radii, strength and
 external shear in ``potentials``; which cosmology traces rays and several lens planes in ``model``;
 the evaluation in ``plane``; potfile scaling in ``potfile``; bayes.dat columns in ``realisations``;
-image-system residuals in :mod:`hilens_infer.images.residuals`.
+image-system residuals in ``residuals``.
 """
-from ...images import ImageCatalogue, ImageCheck, MultipleImage, SystemCheck, check_images, read_image_catalogue
+from .catalogue import read_image_catalogue
 from .chires import ChiresImage, ChiresSystem, ChiresTable, read_chires, redshifts_from_chires
 from .frame import LENSTOOL_DEFAULT_COSMOLOGY, lenstool_cosmology, lenstool_to_radec, radec_to_lenstool
 from .model import LenstoolModel, load_lens_model, read_lenstool
@@ -51,14 +51,15 @@ from .par import ParBlock, ParEntry, ParFile, read_par
 from .plane import LenstoolPlane
 from .potentials import SUPPORTED_PROFILES, LenstoolPotential
 from .realisations import BayesColumn, BayesSamples, free_parameters, read_bayes
+from .residuals import ImageCheck, ImageCheckModel, SystemCheck, check_images
 
 __all__ = [
     "ParEntry", "ParBlock", "ParFile", "read_par",
     "LenstoolPotential", "LenstoolPlane", "LenstoolModel", "read_lenstool", "load_lens_model",
     "lenstool_cosmology", "radec_to_lenstool", "lenstool_to_radec",
     "BayesColumn", "BayesSamples", "read_bayes", "free_parameters",
-    "MultipleImage", "ImageCatalogue", "read_image_catalogue",
+    "read_image_catalogue",
     "ChiresImage", "ChiresSystem", "ChiresTable", "read_chires", "redshifts_from_chires",
-    "SystemCheck", "ImageCheck", "check_images",
+    "SystemCheck", "ImageCheck", "ImageCheckModel", "check_images",
     "SUPPORTED_PROFILES", "LENSTOOL_DEFAULT_COSMOLOGY",
 ]

@@ -2,20 +2,15 @@
 
 :func:`read_chires` reads the 'chi multiples' table of ``chires.dat`` (:class:`ChiresTable`,
 :class:`ChiresSystem`, :class:`ChiresImage`); :func:`redshifts_from_chires` turns it into
-per-system redshifts for :func:`~hilens_infer.images.check_images`. Imports ``errors`` and
-``images.catalogue`` (system labels; the catalogue and model types only for annotations).
+per-system redshifts for :func:`~hilens_infer.lens.lenstool.check_images`.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 from ...errors import FileFormatError, read_text_lines
-from ...images.catalogue import _system_label
-
-if TYPE_CHECKING:
-    from ...images.catalogue import ImageCatalogue
-    from .model import LenstoolModel
+from ..catalogue import ImageCatalogue, system_label
+from .model import LenstoolModel
 
 # =============================================================================================
 # chires.dat
@@ -117,7 +112,7 @@ def read_chires(path) -> ChiresTable:
                                      "nwarn'", lineno) from None
         if dx is None:
             root = t[1][:-1] if len(t[1]) > 1 else t[1]
-            label = _system_label(root)
+            label = system_label(root)
             systems[label] = ChiresSystem(label, z, narcs, chip, rmss, rmsi, nwarn, lineno, images=pending)
             pending = []
         else:

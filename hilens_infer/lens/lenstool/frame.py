@@ -1,9 +1,9 @@
 """Lenstool coordinates and cosmology: the frame conversions and the model's cosmology.
 
 Lenstool's relative coordinates <-> RA/Dec (NumPy) and <-> the internal TAN frame (JAX, exact);
-the reference point of a ``.par`` file (``runmode/reference``, ``_reference``); its cosmology
+the reference point of a ``.par`` file (``runmode/reference``, ``par_reference``); its cosmology
 (:func:`lenstool_cosmology`, Lenstool's defaults without a ``cosmologie`` block) and the memoised
-kpc-per-arcsec of that cosmology (``_kpc_function``). Imports ``par`` (blocks and values),
+kpc-per-arcsec of that cosmology (``kpc_function``). Imports ``par`` (blocks and values),
 ``cosmology`` and ``errors``.
 
 Conventions
@@ -38,7 +38,7 @@ import numpy as np
 
 from ...cosmology import ARCSEC_PER_RAD, Cosmology
 from ...errors import FileFormatError
-from .par import ParFile, _fmt_loc, _value
+from .par import ParFile, fmt_loc, entry_value
 
 #: Lenstool's defaults without a cosmologie block (set_default.c)
 LENSTOOL_DEFAULT_COSMOLOGY = {"H0": 50.0, "omegaM": 1.0, "omegaX": 0.0, "wX": -1.0, "wa": 0.0}
@@ -62,7 +62,7 @@ def lenstool_to_radec(x_arcsec, y_arcsec, ra0_deg: float, dec0_deg: float):
     return np.mod(ra, 360.0), dec
 
 
-def _internal_to_lt(x, y, ra0: float, dec0: float):
+def internal_to_lt(x, y, ra0: float, dec0: float):
     """Internal TAN offsets (x East, y North, arcsec) -> Lenstool coordinates (JAX, exact)."""
     d0 = math.radians(dec0)
     s0, c0 = math.sin(d0), math.cos(d0)
@@ -74,8 +74,8 @@ def _internal_to_lt(x, y, ra0: float, dec0: float):
     return -dra * ARCSEC_PER_RAD * c0, (dec - d0) * ARCSEC_PER_RAD
 
 
-def _lt_to_internal(xl, yl, ra0: float, dec0: float):
-    """Lenstool coordinates -> internal TAN offsets (JAX, exact inverse of :func:`_internal_to_lt`)."""
+def lt_to_internal(xl, yl, ra0: float, dec0: float):
+    """Lenstool coordinates -> internal TAN offsets (JAX, exact inverse of :func:`internal_to_lt`)."""
     d0 = math.radians(dec0)
     s0, c0 = math.sin(d0), math.cos(d0)
     dra = -jnp.asarray(xl, dtype=jnp.float64) / (ARCSEC_PER_RAD * c0)
@@ -99,14 +99,14 @@ def _parse_sexagesimal(tok: str, hours: bool) -> float:
     return sign * v * (15.0 if hours else 1.0)
 
 
-def _reference(par: ParFile):
+def par_reference(par: ParFile):
     b = par.first("runmode")
     if b is None:
         return None, None
     e = b.find("reference")
     if e is None:
         return None, None
-    mode = _value(par.path, b, e, 0, int, "a reference mode (1 or 3)")
+    mode = entry_value(par.path, b, e, 0, int, "a reference mode (1 or 3)")
     if mode not in (1, 3):
         raise FileFormatError(par.path, f"runmode/reference mode {mode} is not supported (expected 1 or 3: "
                                         f"'reference 3 RA_deg Dec_deg')", e.line)
@@ -138,26 +138,26 @@ def lenstool_cosmology(par: ParFile) -> tuple:
         source = f"cosmologie block (line {b.line})"
         for e in b.entries:
             if e.key == "model":
-                model_id = _value(par.path, b, e, 0, int)
+                model_id = entry_value(par.path, b, e, 0, int)
             elif e.key == "H0":
-                vals["H0"] = _value(par.path, b, e)
+                vals["H0"] = entry_value(par.path, b, e)
             elif e.key in ("omegaM", "omega"):
-                vals["omegaM"] = _value(par.path, b, e)
+                vals["omegaM"] = entry_value(par.path, b, e)
             elif e.key in ("omegaX", "lambda"):
-                vals["omegaX"] = _value(par.path, b, e)
+                vals["omegaX"] = entry_value(par.path, b, e)
             elif e.key in ("wX", "q", "w0"):
-                vals["wX"] = _value(par.path, b, e)
+                vals["wX"] = entry_value(par.path, b, e)
             elif e.key in ("wa", "n", "delta", "w1"):
-                vals["wa"] = _value(par.path, b, e)
+                vals["wa"] = entry_value(par.path, b, e)
             elif e.key == "omegaK":
-                omega_k = _value(par.path, b, e)
+                omega_k = entry_value(par.path, b, e)
             # other keys: kept visible in metadata (ParBlock), not used by Lenstool either
         if model_id != 1 and (vals["wX"] != -1.0 or vals["wa"] != 0.0):
             e = b.find("model")
             raise FileFormatError(par.path, f"cosmologie model {model_id} with wX/wa is not supported "
                                             f"(expected model 1: w0-wa dark energy)", e.line if e else b.line)
         if vals["H0"] <= 0 or vals["omegaM"] < 0:
-            raise FileFormatError(par.path, f"cosmologie in {_fmt_loc(b)}: expected H0 > 0 and omegaM >= 0, "
+            raise FileFormatError(par.path, f"cosmologie in {fmt_loc(b)}: expected H0 > 0 and omegaM >= 0, "
                                             f"got H0={vals['H0']}, omegaM={vals['omegaM']}", b.line)
     if omega_k == 0.0:
         vals["omegaX"] = 1.0 - vals["omegaM"]    # r_cosmologie.c: omegaK 0 means flat
@@ -170,7 +170,7 @@ def lenstool_cosmology(par: ParFile) -> tuple:
     return cosmo, desc
 
 
-def _kpc_function(cosmo: Cosmology, path: str | None = None):
+def kpc_function(cosmo: Cosmology, path: str | None = None):
     """A memoised z -> kpc per arcsec of ``cosmo`` (astropy calls are slow); a non-finite or
     non-positive distance is a FileFormatError naming ``path`` (the cosmology is unusable there)."""
     cache: dict = {}

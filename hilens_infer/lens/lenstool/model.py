@@ -43,12 +43,12 @@ from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
 from ..base import check_source_behind
 from ..multiplane import MultiPlaneLens
-from .frame import _internal_to_lt, _kpc_function, _lt_to_internal, _reference, lenstool_cosmology, radec_to_lenstool
-from .par import ParFile, _value, _z_m_limits, read_par
-from .plane import LenstoolPlane, _beta_all_jit, _jac_all_jit, _source_positions_internal
-from .potentials import _TOL_Z, LenstoolPotential, _build_potential, _potential_fingerprint
-from .potfile import _potfile_potentials
-from .realisations import _RealisationSource
+from .frame import internal_to_lt, kpc_function, lt_to_internal, par_reference, lenstool_cosmology, radec_to_lenstool
+from .par import ParFile, entry_value, z_m_limits, read_par
+from .plane import LenstoolPlane, beta_all_jit, jac_all_jit, source_positions_internal
+from .potentials import TOL_Z, LenstoolPotential, build_potential, potential_fingerprint
+from .potfile import potfile_potentials
+from .realisations import RealisationSource
 
 def _cosmo_key(cosmo: Cosmology) -> str:
     return repr(cosmo.astropy_cosmology)      # astropy's repr lists every parameter
@@ -88,7 +88,7 @@ class LenstoolModel:
         self.z_lens = float(self.potentials[0].z_lens)
         groups: dict = {}
         for p in self.potentials:
-            key = next((k for k in groups if abs(k - p.z_lens) <= _TOL_Z), p.z_lens)
+            key = next((k for k in groups if abs(k - p.z_lens) <= TOL_Z), p.z_lens)
             groups.setdefault(key, []).append(p)
         self.planes = [LenstoolPlane(groups[k], frame, name=f"{name} z={k:g}", cosmology=cosmology)
                        for k in sorted(groups)]
@@ -105,11 +105,11 @@ class LenstoolModel:
 
     def to_lenstool(self, x_arcsec, y_arcsec):
         """Internal offsets (x East, y North) -> Lenstool coordinates (x West, y North), exact."""
-        return _internal_to_lt(x_arcsec, y_arcsec, *self.reference)
+        return internal_to_lt(x_arcsec, y_arcsec, *self.reference)
 
     def from_lenstool(self, x_lt, y_lt):
         """Lenstool coordinates -> internal offsets, exact."""
-        return _lt_to_internal(x_lt, y_lt, *self.reference)
+        return lt_to_internal(x_lt, y_lt, *self.reference)
 
     def radec_to_lenstool(self, ra_deg, dec_deg):
         """RA/Dec (deg) -> Lenstool coordinates of this model (NumPy)."""
@@ -165,7 +165,7 @@ class LenstoolModel:
             shape = jnp.broadcast_shapes(x.shape, y.shape, np.shape(z_source))
             x, y = jnp.broadcast_to(x, shape), jnp.broadcast_to(y, shape)
             r = jnp.asarray(self._ratio_matrices(np.broadcast_to(z_source, shape), cosmology))
-        return _beta_all_jit(self._consts, x, y, r)
+        return beta_all_jit(self._consts, x, y, r)
 
     def jacobian_lenstool(self, x_lt, y_lt, z_source, cosmology: Cosmology | None = None):
         """d beta / d theta (shape (..., 2, 2)) in Lenstool coordinates at image positions (autodiff).
@@ -178,7 +178,7 @@ class LenstoolModel:
         zs = np.broadcast_to(np.asarray(z_source, dtype=float), shape).ravel()
         r = self._ratio_matrices(zs, cosmology)
         pts = np.stack([np.broadcast_to(x, shape).ravel(), np.broadcast_to(y, shape).ravel()], axis=1)
-        J = _jac_all_jit(jnp.asarray(pts), jnp.asarray(r), self._consts)
+        J = jac_all_jit(jnp.asarray(pts), jnp.asarray(r), self._consts)
         return J.reshape(shape + (2, 2))
 
     def magnification_lenstool(self, x_lt, y_lt, z_source, cosmology: Cosmology | None = None):
@@ -219,7 +219,7 @@ class LenstoolModel:
         lens equation. jit/vmap/grad-able in the positions.
         """
         r = jnp.asarray(self._ratio_matrix(float(z_source), cosmology))
-        return _source_positions_internal(self._consts, x_arcsec, y_arcsec, r, *self.reference)
+        return source_positions_internal(self._consts, x_arcsec, y_arcsec, r, *self.reference)
 
     def footprint(self):
         """None: the model is defined everywhere (its ``champ`` is kept in ``metadata``)."""
@@ -238,12 +238,12 @@ class LenstoolModel:
         return {"type": "LenstoolModel", "frame": [float(self.frame.ra0_deg), float(self.frame.dec0_deg)],
                 "cosmology": cosmology_fingerprint(self.cosmology), "z_lens": self.z_lens,
                 "z_planes": [float(z) for z in self.z_planes], "main_plane": self.multiplane.main_plane,
-                "planes": [[_potential_fingerprint(p) for p in pl.potentials] for pl in self.planes]}
+                "planes": [[potential_fingerprint(p) for p in pl.potentials] for pl in self.planes]}
 
     # ---- realisations ----------------------------------------------------------------------
     def _bayes_samples(self):
         if self._bayes is None:
-            self._bayes = _RealisationSource.discover(self)
+            self._bayes = RealisationSource.discover(self)
             self._note_realisations()
         return self._bayes
 
@@ -267,7 +267,7 @@ class LenstoolModel:
 
     def attach_bayes(self, bayes_path, bestopt_path=None) -> "LenstoolModel":
         """Use these bayes.dat and bestopt.par files for realisations (checked against each other)."""
-        self._bayes = _RealisationSource.load(self, Path(bayes_path),
+        self._bayes = RealisationSource.load(self, Path(bayes_path),
                                               Path(bestopt_path) if bestopt_path else None)
         self._note_realisations()
         return self
@@ -362,19 +362,19 @@ class LenstoolModel:
 def read_lenstool(path, name: str | None = None) -> LenstoolModel:
     """Read a Lenstool .par file (``best.par``) into a :class:`LenstoolModel` (module docstring)."""
     par = read_par(path)
-    return _model_from_par(par, name=name)
+    return model_from_par(par, name=name)
 
 
-def _model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
-    ref, _ = _reference(par)
+def model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
+    ref, _ = par_reference(par)
     if ref is None:
         raise FileFormatError(par.path, "no 'reference' line in a runmode block: expected "
                                         "'reference 3 RA_deg Dec_deg' (the origin of the relative coordinates)")
     cosmo, cdesc = lenstool_cosmology(par)
-    kpc_of = _kpc_function(cosmo, par.path)
-    pots = [_build_potential(par, b, kpc_of, ref) for b in par.blocks_of("potentiel")]
+    kpc_of = kpc_function(cosmo, par.path)
+    pots = [build_potential(par, b, kpc_of, ref) for b in par.blocks_of("potentiel")]
     for b in par.blocks_of("potfile"):
-        pots.extend(_potfile_potentials(par, b, kpc_of, ref))
+        pots.extend(potfile_potentials(par, b, kpc_of, ref))
     if not pots:
         raise FileFormatError(par.path, "no 'potentiel' block: expected at least one potential")
     names = [p.name for p in pots]
@@ -383,7 +383,7 @@ def _model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
         warn = [f"duplicate potential names {dup[:5]} (realisations address potentials by name)"]
     else:
         warn = []
-    zlim = _z_m_limits(par)
+    zlim = z_m_limits(par)
     sysz = {z["root"]: z["v1"] for z in zlim if z["block"] == 0}
     known = {"potentiel", "runmode", "cosmologie", "grille", "image", "limit", "potfile"}
     other = {}
@@ -409,7 +409,7 @@ def _model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
     if g is not None:
         e = g.find("nlentille", "nlens")
         if e is not None:
-            n = _value(par.path, g, e, 0, int)
+            n = entry_value(par.path, g, e, 0, int)
             if n != len(pots):
                 meta["warnings"].append(f"grille/nlentille = {n} but {len(pots)} potentiel blocks")
     parent = Path(par.path).resolve().parent

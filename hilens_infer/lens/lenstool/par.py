@@ -1,8 +1,8 @@
 """The ``.par`` tokenizer and value conversion (Lenstool's ``fmot``/``flire``).
 
 :func:`read_par` splits a Lenstool parameter file into blocks (:class:`ParFile`, :class:`ParBlock`,
-:class:`ParEntry`) without interpreting any value; ``_value`` converts one token to a number with an
-error naming the file, line and expectation; ``_z_m_limits`` reads the ``z_m_limit`` lines of the
+:class:`ParEntry`) without interpreting any value; ``entry_value`` converts one token to a number with an
+error naming the file, line and expectation; ``z_m_limits`` reads the ``z_m_limit`` lines of the
 image block. The lowest layer of the package: it imports only ``errors``.
 """
 from __future__ import annotations
@@ -25,7 +25,7 @@ _KEYS_NAMED_LIKE_SECTIONS = {"runmode": {"image", "source", "time", "arclet", "g
                              "cleanlens": {"image", "source"}}
 
 
-def _fmt_loc(block: "ParBlock") -> str:
+def fmt_loc(block: "ParBlock") -> str:
     return f"'{block.keyword}{' ' + block.label if block.label else ''}' (line {block.line})"
 
 
@@ -153,10 +153,10 @@ def read_par(path, text: str | None = None) -> ParFile:
         sec = _section_name(head)
         if head == "fini" or (sec is not None and head not in _KEYS_NAMED_LIKE_SECTIONS.get(
                 _section_name(cur.keyword) or cur.keyword, set())):
-            raise FileFormatError(p, f"{head!r} inside block {_fmt_loc(cur)}: missing 'end' of that block", lineno)
+            raise FileFormatError(p, f"{head!r} inside block {fmt_loc(cur)}: missing 'end' of that block", lineno)
         cur.entries.append(ParEntry(head, tuple(tokens[1:]), lineno))
     if cur is not None:
-        raise FileFormatError(p, f"the file ends inside block {_fmt_loc(cur)}: missing 'end' (truncated file?)",
+        raise FileFormatError(p, f"the file ends inside block {fmt_loc(cur)}: missing 'end' (truncated file?)",
                               cur.line)
     if not finished:
         # every Lenstool file ends with 'fini'; without it whole blocks may be missing (a truncated file)
@@ -166,11 +166,11 @@ def read_par(path, text: str | None = None) -> ParFile:
 
 
 # ---- value conversion ---------------------------------------------------------------------
-def _value(path: str, block: ParBlock, entry: ParEntry, index: int = 0, kind: type = float, what: str = ""):
+def entry_value(path: str, block: ParBlock, entry: ParEntry, index: int = 0, kind: type = float, what: str = ""):
     """Token ``index`` of ``entry`` as ``kind`` (float/int), or a FileFormatError naming file, line and expectation."""
     desc = what or ("an integer" if kind is int else "a number")
     if index >= len(entry.values):
-        raise FileFormatError(path, f"{entry.key} in {_fmt_loc(block)} expects {desc} as value {index + 1}, "
+        raise FileFormatError(path, f"{entry.key} in {fmt_loc(block)} expects {desc} as value {index + 1}, "
                                     f"got {len(entry.values)} value(s)", entry.line)
     tok = entry.values[index]
     try:
@@ -181,15 +181,15 @@ def _value(path: str, block: ParBlock, entry: ParEntry, index: int = 0, kind: ty
             return int(v)
         v = float(tok)
     except ValueError:
-        raise FileFormatError(path, f"{entry.key} in {_fmt_loc(block)} expects {desc}, got {tok!r}",
+        raise FileFormatError(path, f"{entry.key} in {fmt_loc(block)} expects {desc}, got {tok!r}",
                               entry.line) from None
     if not math.isfinite(v):
-        raise FileFormatError(path, f"{entry.key} in {_fmt_loc(block)} expects a finite {desc}, got {tok!r}",
+        raise FileFormatError(path, f"{entry.key} in {fmt_loc(block)} expects a finite {desc}, got {tok!r}",
                               entry.line)
     return v
 
 
-def _is_float(t: str) -> bool:
+def is_float(t: str) -> bool:
     try:
         float(t)
         return True
@@ -197,7 +197,7 @@ def _is_float(t: str) -> bool:
         return False
 
 
-def _z_m_limits(par: ParFile) -> list:
+def z_m_limits(par: ParFile) -> list:
     """z_m_limit lines of the image block: dicts (id, name, root, block, v1, v2, line)."""
     out = []
     for b in par.blocks_of("image"):
@@ -209,9 +209,9 @@ def _z_m_limits(par: ParFile) -> list:
                                       e.line)
             name = e.values[1]
             out.append({"id": e.values[0], "name": name, "root": name[:-1] if len(name) > 1 else name,
-                        "block": _value(par.path, b, e, 2, int, "an integer block flag"),
-                        "v1": _value(par.path, b, e, 3),
-                        "v2": _value(par.path, b, e, 4) if len(e.values) > 4 else None, "line": e.line})
+                        "block": entry_value(par.path, b, e, 2, int, "an integer block flag"),
+                        "v1": entry_value(par.path, b, e, 3),
+                        "v2": entry_value(par.path, b, e, 4) if len(e.values) > 4 else None, "line": e.line})
     return out
 
 
@@ -226,10 +226,10 @@ def image_position_errors(par: ParFile):
     for b in par.blocks_of("image"):
         e = b.find("forme")
         if e is not None:
-            forme = _value(par.path, b, e, 0, int, "an integer forme")
+            forme = entry_value(par.path, b, e, 0, int, "an integer forme")
         e = b.find("sigposArcsec", "sigposarcsec")
         if e is not None:
-            sig = _value(par.path, b, e, 0)
+            sig = entry_value(par.path, b, e, 0)
     if forme == -11:
         raise FileFormatError(par.path, "image/forme -11 (sigma_x = a, sigma_y = b) is not supported; "
                                         "give the positional error explicitly")

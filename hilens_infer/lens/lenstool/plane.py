@@ -30,8 +30,8 @@ from ...sky import SkyFrame
 from .. import profiles as _prof
 from ..base import check_source_behind
 from ..multiplane import trace_with_ratios
-from .frame import _internal_to_lt, _lt_to_internal
-from .potentials import LenstoolPotential, _potential_fingerprint
+from .frame import internal_to_lt, lt_to_internal
+from .potentials import LenstoolPotential, potential_fingerprint
 
 # =============================================================================================
 # one lens plane: stacked, jitted evaluation in Lenstool coordinates
@@ -139,7 +139,7 @@ def _beta_all(consts_list, x, y, ratios):
     return trace_with_ratios(x, y, fns, ratios)
 
 
-_beta_all_jit = jax.jit(_beta_all)
+beta_all_jit = jax.jit(_beta_all)
 
 
 def _beta_point(v, r, consts_list):
@@ -147,24 +147,24 @@ def _beta_point(v, r, consts_list):
     return jnp.stack([bx, by])
 
 
-_jac_all_jit = jax.jit(jax.vmap(jax.jacfwd(_beta_point), in_axes=(0, 0, None)))
+jac_all_jit = jax.jit(jax.vmap(jax.jacfwd(_beta_point), in_axes=(0, 0, None)))
 
 
 @partial(jax.jit, static_argnums=(4, 5))
-def _source_positions_internal(consts_list, x, y, ratios, ra0: float, dec0: float):
+def source_positions_internal(consts_list, x, y, ratios, ra0: float, dec0: float):
     """Internal offsets -> Lenstool coordinates -> lens equation -> internal offsets, one compiled function."""
-    xl, yl = _internal_to_lt(x, y, ra0, dec0)
+    xl, yl = internal_to_lt(x, y, ra0, dec0)
     bx, by = _beta_all(consts_list, xl, yl, ratios)
-    return _lt_to_internal(bx, by, ra0, dec0)
+    return lt_to_internal(bx, by, ra0, dec0)
 
 
 @partial(jax.jit, static_argnums=(3, 4))
 def _deflection_internal(consts, x, y, ra0: float, dec0: float):
     """Lenstool-frame deflection at internal offsets, transformed with the map's exact local Jacobian."""
-    xl, yl = _internal_to_lt(x, y, ra0, dec0)
+    xl, yl = internal_to_lt(x, y, ra0, dec0)
     ax, ay = _plane_deflection(consts, xl, yl)
     # J = d(internal)/d(lt) at (xl, yl), applied to (ax, ay) as a forward-mode tangent
-    _, (ex, ey) = jax.jvp(lambda a, b: _lt_to_internal(a, b, ra0, dec0), (xl, yl), (ax, ay))
+    _, (ex, ey) = jax.jvp(lambda a, b: lt_to_internal(a, b, ra0, dec0), (xl, yl), (ax, ay))
     return ex, ey
 
 
@@ -226,7 +226,7 @@ class LenstoolPlane:
         if cosmo is None:
             raise InputError(f"{self.name}: pass a cosmology (the plane has none of its own)")
         eff = float(cosmo.lens_efficiency(self.z_lens, z_source))
-        return _source_positions_internal([self._consts], x_arcsec, y_arcsec, jnp.asarray([[0.0], [eff]]),
+        return source_positions_internal([self._consts], x_arcsec, y_arcsec, jnp.asarray([[0.0], [eff]]),
                                           self.frame.ra0_deg, self.frame.dec0_deg)
 
     def footprint(self):
@@ -241,7 +241,7 @@ class LenstoolPlane:
         """
         return {"type": "LenstoolPlane", "z_lens": self.z_lens,
                 "frame": [float(self.frame.ra0_deg), float(self.frame.dec0_deg)],
-                "potentials": [_potential_fingerprint(p) for p in self.potentials]}
+                "potentials": [potential_fingerprint(p) for p in self.potentials]}
 
     def __repr__(self):
         return (f"LenstoolPlane(z={self.z_lens}, {len(self.potentials)} potentials: {self.n_elliptical} elliptical "

@@ -1,9 +1,9 @@
 """Potential records and their Lenstool parameter conversions.
 
-:class:`LenstoolPotential` (one potential in Lenstool's units and frame), ``_build_potential``
+:class:`LenstoolPotential` (one potential in Lenstool's units and frame), ``build_potential``
 (one ``potentiel`` block -> a potential, with the checks and unit conversions below), the
-supported and known profile numbers, the accepted keys, ``_potential_fingerprint`` (cache keys)
-and the shared helpers ``_pow10`` (scaling relations) and ``_TOL_Z`` (plane grouping). Imports
+supported and known profile numbers, the accepted keys, ``potential_fingerprint`` (cache keys)
+and the shared helpers ``pow10`` (scaling relations) and ``TOL_Z`` (plane grouping). Imports
 ``par``, ``frame``, ``lens/profiles`` and ``errors``.
 
 Conventions
@@ -45,7 +45,7 @@ import numpy as np
 from ...errors import FileFormatError
 from .. import profiles as _prof
 from .frame import radec_to_lenstool
-from .par import ParBlock, ParFile, _fmt_loc, _value
+from .par import ParBlock, ParFile, fmt_loc, entry_value
 
 #: profil numbers this reader evaluates, with what they are
 SUPPORTED_PROFILES = {81: "dPIE (truncated PIEMD, Kassiola & Kovner I0.5(a) - I0.5(s))", 14: "external shear"}
@@ -81,10 +81,10 @@ _USED_KEYS = {81: {"profil", "nid", "x", "y", "x_wcs", "y_wcs", "emass", "epot",
                    "rcut_kpc", "sigma", "z", "mag"},
               14: {"profil", "nid", "x", "y", "x_wcs", "y_wcs", "emass", "theta", "z", "kappa", "mag"}}
 
-_TOL_Z = 1e-4   # two potentials are in one plane if their z_lens agree to this
+TOL_Z = 1e-4   # two potentials are in one plane if their z_lens agree to this
 
 
-def _pow10(x: float) -> float:
+def pow10(x: float) -> float:
     """10**x as a float, inf on overflow (instead of Python's OverflowError)."""
     with np.errstate(over="ignore"):
         return float(np.power(10.0, x))
@@ -142,13 +142,13 @@ class LenstoolPotential:
         return d
 
 
-def _potential_fingerprint(p: LenstoolPotential) -> list:
+def potential_fingerprint(p: LenstoolPotential) -> list:
     """The numbers of one potential that enter its deflection (floats exact through JSON's repr)."""
     return [int(p.profil), float(p.z_lens), float(p.x_arcsec), float(p.y_arcsec), float(p.emass),
             float(p.theta_deg), float(p.rc_arcsec), float(p.rcut_arcsec), float(p.v_disp_kms)]
 
 
-def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPotential:
+def build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPotential:
     """Interpret one ``potentiel`` block (module docstring conventions); ``kpc_of(z)``: kpc per arcsec."""
     path = par.path
     vals: dict = {}
@@ -159,38 +159,38 @@ def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPote
         else:
             canon = _POTENTIAL_KEYS.get(e.key)
         if canon is None:
-            raise FileFormatError(path, f"unknown key {e.key!r} in {_fmt_loc(block)}: expected one of "
+            raise FileFormatError(path, f"unknown key {e.key!r} in {fmt_loc(block)}: expected one of "
                                         f"{', '.join(sorted(set(_POTENTIAL_KEYS) | {'mag'}))}", e.line)
         if canon == "nid":
             vals[canon] = " ".join(e.values)
         elif canon == "profil":
-            vals[canon] = _value(path, block, e, 0, int, "an integer profile number")
+            vals[canon] = entry_value(path, block, e, 0, int, "an integer profile number")
         else:
-            vals[canon] = _value(path, block, e)
+            vals[canon] = entry_value(path, block, e)
         lines[canon] = e.line
     name = str(vals.get("nid") or block.label or f"#{block.line}")
     if "profil" not in vals:
-        raise FileFormatError(path, f"{_fmt_loc(block)} has no 'profil' line (expected e.g. 'profil 81')", block.line)
+        raise FileFormatError(path, f"{fmt_loc(block)} has no 'profil' line (expected e.g. 'profil 81')", block.line)
     prof = vals["profil"]
     if prof not in SUPPORTED_PROFILES:
         what = _KNOWN_PROFILES.get(prof, "unknown profile")
-        raise FileFormatError(path, f"{_fmt_loc(block)}: profil {prof} ({what}) is not supported; supported: "
+        raise FileFormatError(path, f"{fmt_loc(block)}: profil {prof} ({what}) is not supported; supported: "
                                     + ", ".join(f"{k} ({v})" for k, v in SUPPORTED_PROFILES.items()),
                               lines["profil"])
     for canon, v in vals.items():
         if canon not in _USED_KEYS[prof] and v not in (0, 0.0):
             key = next(e.key for e in block.entries if _POTENTIAL_KEYS.get(e.key) == canon)
-            raise FileFormatError(path, f"{key} = {v:g} in {_fmt_loc(block)} is not used by profil {prof} "
+            raise FileFormatError(path, f"{key} = {v:g} in {fmt_loc(block)} is not used by profil {prof} "
                                         f"({SUPPORTED_PROFILES[prof]}): expected it absent or 0", lines[canon])
     z = vals.get("z", 0.0)
     if not 0 < z <= 20:
-        raise FileFormatError(path, f"{_fmt_loc(block)}: expected 0 < z_lens <= 20 (Lenstool: 'No redshift "
+        raise FileFormatError(path, f"{fmt_loc(block)}: expected 0 < z_lens <= 20 (Lenstool: 'No redshift "
                                     f"defined' for 0), got {z:g}", lines.get("z", block.line))
     x = vals.get("x", 0.0)
     y = vals.get("y", 0.0)
     if "x_wcs" in vals or "y_wcs" in vals:
         if ref is None:
-            raise FileFormatError(path, f"{_fmt_loc(block)} uses x/y_centre_wcs but the file has no "
+            raise FileFormatError(path, f"{fmt_loc(block)} uses x/y_centre_wcs but the file has no "
                                         f"runmode/reference", block.line)
         ra = vals.get("x_wcs", ref[0])
         dec = vals.get("y_wcs", ref[1])
@@ -204,17 +204,17 @@ def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPote
     theta = vals.get("theta", 0.0)
     if prof == 14:
         if "emass" not in vals:
-            raise FileFormatError(path, f"{_fmt_loc(block)}: profil 14 (external shear) has no 'gamma' line: the "
+            raise FileFormatError(path, f"{fmt_loc(block)}: profil 14 (external shear) has no 'gamma' line: the "
                                         f"shear strength has no default (expected e.g. 'gamma 0.1')", block.line)
         if vals.get("kappa", 0.0) != 0.0:
-            raise FileFormatError(path, f"kappa = {vals['kappa']:g} in {_fmt_loc(block)}: Lenstool's profil 14 "
+            raise FileFormatError(path, f"kappa = {vals['kappa']:g} in {fmt_loc(block)}: Lenstool's profil 14 "
                                         f"has no convergence (r_potentiel.c does not read 'kappa'); expected 0",
                                   lines["kappa"])
         return LenstoolPotential(name=name, profil=14, z_lens=z, x_arcsec=x, y_arcsec=y, emass=emass,
                                  theta_deg=theta, mag=vals.get("mag", 0.0), line=block.line)
     # profil 81
     if not (0.0 <= emass < 1.0):
-        raise FileFormatError(path, f"ellipticite = {emass:g} in {_fmt_loc(block)}: expected 0 <= e < 1 "
+        raise FileFormatError(path, f"ellipticite = {emass:g} in {fmt_loc(block)}: expected 0 <= e < 1 "
                                     f"(the mass ellipticity (a^2-b^2)/(a^2+b^2))", lines.get("emass", block.line))
     kpc = kpc_of(z)
     rc = vals.get("rc", 0.0)
@@ -226,18 +226,18 @@ def _build_potential(par: ParFile, block: ParBlock, kpc_of, ref) -> LenstoolPote
     if rcut_kpc is not None:
         rcut = rcut_kpc / kpc
     if not math.isfinite(rcut):
-        raise FileFormatError(path, f"{_fmt_loc(block)}: profil 81 needs cut_radius or cut_radius_kpc "
+        raise FileFormatError(path, f"{fmt_loc(block)}: profil 81 needs cut_radius or cut_radius_kpc "
                                     f"(expected a finite truncation radius)", block.line)
     if not (rc >= 0.0 and rcut > rc):
-        raise FileFormatError(path, f"{_fmt_loc(block)}: expected 0 <= core radius < cut radius, got "
+        raise FileFormatError(path, f"{fmt_loc(block)}: expected 0 <= core radius < cut radius, got "
                                     f"{rc:g} and {rcut:g} arcsec", lines.get("rcut", lines.get("rcut_kpc", block.line)))
     if "sigma" not in vals:
         # Lenstool's set_dynamics derives b0 from v_disp only; without it the potential would have no mass
-        raise FileFormatError(path, f"{_fmt_loc(block)}: profil 81 (dPIE) has no 'v_disp' line: its mass "
+        raise FileFormatError(path, f"{fmt_loc(block)}: profil 81 (dPIE) has no 'v_disp' line: its mass "
                                     f"normalisation has no default (expected e.g. 'v_disp 1000.' in km/s)", block.line)
     sigma = vals["sigma"]
     if sigma < 0:
-        raise FileFormatError(path, f"v_disp = {sigma:g} in {_fmt_loc(block)}: expected >= 0 km/s", lines["sigma"])
+        raise FileFormatError(path, f"v_disp = {sigma:g} in {fmt_loc(block)}: expected >= 0 km/s", lines["sigma"])
     return LenstoolPotential(name=name, profil=81, z_lens=z, x_arcsec=x, y_arcsec=y, emass=emass,
                              theta_deg=theta, rc_arcsec=rc, rcut_arcsec=rcut, v_disp_kms=sigma,
                              mag=vals.get("mag", 0.0), line=block.line,

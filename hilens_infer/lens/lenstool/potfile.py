@@ -1,7 +1,7 @@
 """Potfiles: catalogues of galaxy-scale clumps scaled from their magnitudes (``set_potfile.c``).
 
-``_potfile_potentials`` expands a ``potfile`` block of a model file into its clumps, so
-``bestopt.par`` rebuilds ``best.par`` (to 1e-6" for Abell 370); ``_Potfile`` / ``_potfiles`` are the
+``potfile_potentials`` expands a ``potfile`` block of a model file into its clumps, so
+``bestopt.par`` rebuilds ``best.par`` (to 1e-6" for Abell 370); ``_Potfile`` / ``potfile_definitions`` are the
 potfile definitions of ``bestopt.par`` with their members among a model's potentials, which MCMC
 realisations rescale (``realisations``). A potfile member (a potential of ``best.par`` named after a
 catalogue id of that potfile, at its ``zlens``) scales as sigma = sigma* 10^(0.4 (mag0 - mag) / vdslope),
@@ -19,13 +19,13 @@ import numpy as np
 
 from ...errors import FileFormatError
 from .frame import lenstool_to_radec, radec_to_lenstool
-from .par import ParBlock, ParFile, _fmt_loc, _value
-from .potentials import _TOL_Z, LenstoolPotential, _pow10
+from .par import ParBlock, ParFile, fmt_loc, entry_value
+from .potentials import TOL_Z, LenstoolPotential, pow10
 
 if TYPE_CHECKING:
     from .model import LenstoolModel
 
-def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
+def potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
     """The clumps of a ``potfile`` block of the model file (set_potfile.c, ftype 1/3, profil 81).
 
     Catalogue ``id x y a b theta mag lum`` (``#REFERENCE 3 RA Dec``: relative arcsec, x West; no
@@ -36,21 +36,21 @@ def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
     (bestopt.par writes the best-fit value there).
     """
     path = par.path
-    where = _fmt_loc(block)
+    where = fmt_loc(block)
     e = block.find("filein")
     if e is None or len(e.values) < 2:
         raise FileFormatError(path, f"{where}: expected 'filein TYPE FILE'", block.line)
-    ftype = _value(path, block, e, 0, int, "an integer file type")
+    ftype = entry_value(path, block, e, 0, int, "an integer file type")
     if ftype not in (1, 3):
         raise FileFormatError(path, f"{where}: potfile file type {ftype} is not supported (expected 1 or 3: "
                                     f"'id x y a b theta mag lum')", e.line)
     cat = Path(path).parent / e.values[1]
     et = block.find("type")
-    ptype = _value(path, block, et, 0, int, "a profile number") if et else 81
+    ptype = entry_value(path, block, et, 0, int, "a profile number") if et else 81
     if ptype != 81:
         raise FileFormatError(path, f"{where}: potfile profil {ptype} is not supported (expected 81)", et.line)
     ez = block.find("zlens", "z_lens")
-    zl = _value(path, block, ez) if ez else 0.0
+    zl = entry_value(path, block, ez) if ez else 0.0
     if not 0 < zl <= 20:
         raise FileFormatError(path, f"{where}: expected 0 < zlens <= 20, got {zl:g}", ez.line if ez else block.line)
 
@@ -59,7 +59,7 @@ def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
         if ent is None:
             return None, None
         idx = 1 if len(ent.values) >= 3 else 0
-        v = _value(path, block, ent, idx)
+        v = entry_value(path, block, ent, idx)
         if ent.key == kpc_key:
             v = v / kpc_of(zl)
         return v, ent
@@ -76,16 +76,16 @@ def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
         raise FileFormatError(path, f"{where}: potfile core length not defined (expected core or corekpc)",
                               block.line)
     em = block.find("mag0", "r200")
-    mag0 = _value(path, block, em) if em else 0.0
+    mag0 = entry_value(path, block, em) if em else 0.0
     esl = block.find("slope")
-    slope = _value(path, block, esl, 1 if len(esl.values) >= 2 else 0) if esl else 4.0
+    slope = entry_value(path, block, esl, 1 if len(esl.values) >= 2 else 0) if esl else 4.0
     evd = block.find("vdslope")
-    vdslope = _value(path, block, evd, 1 if len(evd.values) >= 2 else 0) if evd else 4.0
+    vdslope = entry_value(path, block, evd, 1 if len(evd.values) >= 2 else 0) if evd else 4.0
     if slope == 0 or vdslope == 0:
         raise FileFormatError(path, f"{where}: slope and vdslope must be non-zero", block.line)
     for key in ("vdscatter", "rcutscatter"):
         ent = block.find(key)
-        if ent is not None and _value(path, block, ent, 0, int, "an integer block flag") != 0:
+        if ent is not None and entry_value(path, block, ent, 0, int, "an integer block flag") != 0:
             raise FileFormatError(path, f"{where}: {key} draws random scatter; not supported (expected block 0)",
                                   ent.line)
     if not cat.is_file():
@@ -131,9 +131,9 @@ def _potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
                 raise FileFormatError(str(cat), f"potfile clump {t[0]} has ellipticity {emass:g} (expected a >= b, "
                                                 f"b > 0)", lineno)
             f = 0.4 * (mag0 - mag) if mag != 0 else 0.0
-            rc = core * _pow10(f / 2.0)
-            rcut = cut * _pow10(f * 2.0 / slope)
-            sig = sigma * _pow10(f / vdslope)
+            rc = core * pow10(f / 2.0)
+            rcut = cut * pow10(f * 2.0 / slope)
+            sig = sigma * pow10(f / vdslope)
             if not (0 <= rc < rcut and math.isfinite(rcut) and math.isfinite(sig) and sig >= 0):
                 raise FileFormatError(str(cat), f"potfile clump {t[0]}: core {rc:g} and cut {rcut:g} arcsec "
                                                 f"(expected core < cut)", lineno)
@@ -155,29 +155,29 @@ class _Potfile:
     members: list          # indices into model.potentials
 
 
-def _potfiles(opt: ParFile, model: LenstoolModel) -> list:
+def potfile_definitions(opt: ParFile, model: LenstoolModel) -> list:
     """Potfile definitions of bestopt.par with their members among the model's potentials."""
     out = []
     base = Path(opt.path).parent
     for j, b in enumerate(opt.blocks_of("potfile")):
         e = b.find("filein")
         if e is None or len(e.values) < 2:
-            raise FileFormatError(opt.path, f"{_fmt_loc(b)}: expected 'filein TYPE FILE'", b.line)
-        ftype = _value(opt.path, b, e, 0, int)
+            raise FileFormatError(opt.path, f"{fmt_loc(b)}: expected 'filein TYPE FILE'", b.line)
+        ftype = entry_value(opt.path, b, e, 0, int)
         cat = base / e.values[1]
         ez = b.find("zlens", "z_lens")
-        zl = _value(opt.path, b, ez) if ez else 0.0
+        zl = entry_value(opt.path, b, ez) if ez else 0.0
         em = b.find("mag0", "r200")
-        mag0 = _value(opt.path, b, em) if em else 0.0
+        mag0 = entry_value(opt.path, b, em) if em else 0.0
         es = b.find("slope")
-        slope = _value(opt.path, b, es, 1) if es else 4.0
+        slope = entry_value(opt.path, b, es, 1) if es else 4.0
         ev = b.find("vdslope")
-        vdslope = _value(opt.path, b, ev, 1) if ev else 4.0
+        vdslope = entry_value(opt.path, b, ev, 1) if ev else 4.0
         if ftype not in (1, 3):
-            raise FileFormatError(opt.path, f"{_fmt_loc(b)}: potfile type {ftype} realisations are not supported "
+            raise FileFormatError(opt.path, f"{fmt_loc(b)}: potfile type {ftype} realisations are not supported "
                                             f"(expected filein 1 or 3: id x y a b theta mag lum)", e.line)
         if not cat.is_file():
-            raise FileFormatError(opt.path, f"{_fmt_loc(b)}: potfile catalogue {cat} not found", e.line)
+            raise FileFormatError(opt.path, f"{fmt_loc(b)}: potfile catalogue {cat} not found", e.line)
         ids = set()
         with open(cat, "r", encoding="utf-8", errors="replace") as fh:
             for line in fh:
@@ -185,13 +185,13 @@ def _potfiles(opt: ParFile, model: LenstoolModel) -> list:
                 if t and not t[0].startswith("#"):
                     ids.add(t[0])
         members = [i for i, p in enumerate(model.potentials)
-                   if p.name in ids and abs(p.z_lens - zl) <= _TOL_Z and p.mag != 0]
+                   if p.name in ids and abs(p.z_lens - zl) <= TOL_Z and p.mag != 0]
         # consistency: the best model's members follow one scaling relation
         if members:
-            s = np.array([model.potentials[i].v_disp_kms / _pow10(0.4 * (mag0 - model.potentials[i].mag) / vdslope)
+            s = np.array([model.potentials[i].v_disp_kms / pow10(0.4 * (mag0 - model.potentials[i].mag) / vdslope)
                           for i in members])
             if s.max() - s.min() > 1e-3 * max(abs(s.mean()), 1e-30):
-                raise FileFormatError(opt.path, f"{_fmt_loc(b)}: the potentials of {model.path} named after "
+                raise FileFormatError(opt.path, f"{fmt_loc(b)}: the potentials of {model.path} named after "
                                                 f"{cat.name} do not follow one sigma scaling relation "
                                                 f"(sigma* from {s.min():.4g} to {s.max():.4g} km/s)", b.line)
         out.append(_Potfile(index=j, path=str(cat), zlens=zl, mag0=mag0, slope=slope, vdslope=vdslope,

@@ -2,7 +2,7 @@
 
 :func:`read_bayes` (``bayes.dat`` / ``bayestot.dat``: :class:`BayesSamples`, :class:`BayesColumn`),
 :func:`free_parameters` of an optimisation file (``bestopt.par``), the check that both agree, and
-``_RealisationSource``, which :meth:`~hilens_infer.lens.lenstool.LenstoolModel.realisation` uses to
+``RealisationSource``, which :meth:`~hilens_infer.lens.lenstool.LenstoolModel.realisation` uses to
 build the k-th sample (potentials by name, system redshifts, potfile scaling relations). Imports
 ``par``, ``frame``, ``potentials`` and ``potfile`` (the model only for annotations; it calls
 methods of the model it is given).
@@ -25,10 +25,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ...errors import FileFormatError, read_text_lines
-from .frame import _kpc_function
-from .par import ParFile, _fmt_loc, _is_float, _value, _z_m_limits, read_par
-from .potentials import LenstoolPotential, _pow10
-from .potfile import _potfiles
+from .frame import kpc_function
+from .par import ParFile, fmt_loc, is_float, entry_value, z_m_limits, read_par
+from .potentials import LenstoolPotential, pow10
+from .potfile import potfile_definitions
 
 if TYPE_CHECKING:
     from .model import LenstoolModel
@@ -136,7 +136,7 @@ def read_bayes(path) -> BayesSamples:
         try:
             vals = [float(t) for t in toks]
         except ValueError:
-            bad = next(t for t in toks if not _is_float(t))
+            bad = next(t for t in toks if not is_float(t))
             raise FileFormatError(p, f"non-numeric value {bad!r}: expected {len(cols)} numbers", lineno) from None
         if not all(math.isfinite(v) for v in vals):
             raise FileFormatError(p, "non-finite value in a sample row", lineno)
@@ -166,30 +166,30 @@ def free_parameters(par: ParFile) -> list:
             for e in b.entries:
                 canon = _LIMIT_KEYS.get(e.key)
                 if canon is None:
-                    raise FileFormatError(par.path, f"unknown key {e.key!r} in {_fmt_loc(b)}: expected one of "
+                    raise FileFormatError(par.path, f"unknown key {e.key!r} in {fmt_loc(b)}: expected one of "
                                                     f"{', '.join(sorted(_LIMIT_KEYS))}", e.line)
-                if _value(par.path, b, e, 0, int, "an integer block flag") != 0:
+                if entry_value(par.path, b, e, 0, int, "an integer block flag") != 0:
                     out.append(("potential", b.label, canon, e.line))
-    for z in _z_m_limits(par):
+    for z in z_m_limits(par):
         if z["block"] != 0:
             out.append(("redshift", z["root"], "z", z["line"]))
     for j, b in enumerate(par.blocks_of("potfile")):
         for e in b.entries:
             if e.key in ("sigma", "cutkpc", "cut", "corekpc", "core") and len(e.values) >= 3:
-                if _value(par.path, b, e, 0, int, "an integer block flag") != 0:
+                if entry_value(par.path, b, e, 0, int, "an integer block flag") != 0:
                     param = {"sigma": "sigma", "cutkpc": "rcut", "cut": "rcut"}.get(e.key, "rc")
                     out.append(("potfile", j, param, e.line))
             elif e.key in ("slope", "vdslope", "vdscatter", "rcutscatter") and len(e.values) >= 2:
-                if _value(par.path, b, e, 0, int, "an integer block flag") != 0:
+                if entry_value(par.path, b, e, 0, int, "an integer block flag") != 0:
                     out.append(("potfile", j, e.key, e.line))
     for b in par.blocks_of("cosmolimit"):
         for e in b.entries:
-            if e.values and _value(par.path, b, e, 0, int, "an integer block flag") != 0:
+            if e.values and entry_value(par.path, b, e, 0, int, "an integer block flag") != 0:
                 out.append(("cosmology", None, e.key, e.line))
     return out
 
 
-class _RealisationSource:
+class RealisationSource:
     """bayes.dat + bestopt.par of a model, checked against each other, producing realisations."""
 
     def __init__(self, model: LenstoolModel, samples: BayesSamples, bestopt_path: str | None,
@@ -217,7 +217,7 @@ class _RealisationSource:
         if bestopt is not None:
             opt = read_par(bestopt)
             _check_columns(samples, opt)
-            potfiles = _potfiles(opt, model)
+            potfiles = potfile_definitions(opt, model)
         elif any(c.kind == "potfile" for c in samples.columns):
             raise FileFormatError(str(bayes), "has potfile columns but there is no bestopt.par next to it "
                                               "(needed for the potfile scaling relations)")
@@ -230,7 +230,7 @@ class _RealisationSource:
         by_name = {p.name: i for i, p in enumerate(pots)}
         sysz = dict(m.system_redshifts)
         cosmo = m.cosmology
-        kpc_of = _kpc_function(cosmo, self.samples.path)
+        kpc_of = kpc_function(cosmo, self.samples.path)
         info = {"index": k, "file": self.samples.path}
         for c in self.samples.columns:
             v = float(row[c.index])
@@ -255,9 +255,9 @@ class _RealisationSource:
                     p = pots[i]
                     f = 0.4 * (pf.mag0 - p.mag)
                     if c.param == "sigma":
-                        pots[i] = replace(p, v_disp_kms=v * _pow10(f / pf.vdslope))
+                        pots[i] = replace(p, v_disp_kms=v * pow10(f / pf.vdslope))
                     elif c.param == "rcut":
-                        r = v * _pow10(f * 2.0 / pf.slope)
+                        r = v * pow10(f * 2.0 / pf.slope)
                         pots[i] = replace(p, rcut_arcsec=r, rcut_kpc=r * kpc_of(p.z_lens))
                     else:
                         raise FileFormatError(self.samples.path, f"column {c.header!r}: potfile {c.param} "

@@ -1,11 +1,11 @@
-"""Image-system residuals: source- and image-plane rms of a lens model on a multiple-image catalogue.
+"""Image-system residuals: source- and image-plane rms of a Lenstool model on a multiple-image catalogue.
 
 :func:`check_images` recomputes what Lenstool writes to ``chires.dat`` (:class:`ImageCheck`, one
-:class:`SystemCheck` per system), for any lens model with the Lenstool-coordinate evaluation
-methods of :class:`ImageCheckModel` (``LenstoolModel`` has them); ``_solve_images`` is its Newton
-image search. Imports ``catalogue``, ``cosmology`` and ``errors`` at module level; the Lenstool
-frame's ``lenstool_to_radec`` only inside :func:`check_images` (``lens.lenstool`` re-exports this
-module, so no import cycle).
+:class:`SystemCheck` per system). Its protocol, :class:`ImageCheckModel`, is Lenstool's: evaluation in
+Lenstool coordinates (x West, y North) with one source redshift per point, the reference point of
+those coordinates and the model file's optimised system redshifts; :class:`LenstoolModel` implements
+it (other lens models are scored by :mod:`hilens_infer.images.scoring`). ``_solve_images`` is its
+Newton image search.
 
 Conventions
 -----------
@@ -34,25 +34,26 @@ from typing import Mapping, Protocol
 
 import numpy as np
 
-from ..cosmology import Cosmology
-from ..errors import InputError
-from .catalogue import ImageCatalogue
+from ...cosmology import Cosmology
+from ...errors import InputError
+from ..catalogue import ImageCatalogue
+from .frame import lenstool_to_radec
 
 
 class ImageCheckModel(Protocol):
-    """What :func:`check_images` uses of a lens model (:class:`~hilens_infer.lens.lenstool.LenstoolModel`
-    has it): its name, lens-plane redshifts, optimised system redshifts ({system root: z}), the
-    reference (RA, Dec) of its Lenstool coordinates, its default cosmology, and evaluation in
-    Lenstool coordinates (x West, y North, arcsec) with one source redshift per point."""
+    """What :func:`check_images` uses of a lens model: Lenstool's (:class:`~hilens_infer.lens.lenstool.LenstoolModel`
+    implements it): its name, lens-plane redshifts, optimised system redshifts ({system root: z}), the
+    reference (RA, Dec, deg) of its Lenstool coordinates, the model file's cosmology (used when
+    :func:`check_images` is given none), and evaluation in Lenstool coordinates (x West, y North, arcsec)
+    with one source redshift per point."""
 
     name: str
     z_planes: list
     system_redshifts: dict
+    cosmology: Cosmology
 
     @property
     def reference(self) -> tuple: ...
-
-    def _cosmo(self, cosmology): ...
 
     def radec_to_lenstool(self, ra_deg, dec_deg): ...
 
@@ -309,9 +310,6 @@ def check_images(model: ImageCheckModel, catalogue: ImageCatalogue, redshifts: M
     (the Lenstool source that has that barycentre: Bergamini 2019, Caminha 2016 v2) and ``"newton"``
     with ``"magnification"`` (the 2017 CATS builds, whose search found every image).
     """
-    # the Lenstool frame, imported here: lens.lenstool re-exports this module (no import cycle)
-    from ..lens.lenstool.frame import lenstool_to_radec
-
     if barycentre not in ("magnification", "mean"):
         raise InputError(f"barycentre must be 'magnification' or 'mean', got {barycentre!r}")
     sigma = _sigma_pos_spec(sigma_pos)
@@ -319,7 +317,7 @@ def check_images(model: ImageCheckModel, catalogue: ImageCatalogue, redshifts: M
         search = "lenstool" if barycentre == "mean" else "newton"
     if search not in ("lenstool", "newton"):
         raise InputError(f"search must be 'lenstool' or 'newton', got {search!r}")
-    cosmo = model._cosmo(cosmology)
+    cosmo = cosmology if cosmology is not None else model.cosmology
     redshifts = dict(redshifts or {})
     todo = []
     skipped = []
