@@ -290,7 +290,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
 
     # ---- 7. lensed image + observing time ------------------------------------------------------------
     def do_obs():
-        from .plots import plot_lensed_image
+        from .plots.lens import plot_lensed_image
         from .raytrace import magnify_hi_disk
 
         f = forward()

@@ -65,7 +65,7 @@ def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, 
     fig = plt.figure(figsize=(6.4, 5.6))
     ax = fig.add_subplot()
     if lens is not None and z_source is not None:
-        from .plots import inverse_magnification_grid
+        from .plots.lens import inverse_magnification_grid
 
         gx = np.arange(cx - h, cx + h + 0.5 * critical_pixel, critical_pixel)
         gy = np.arange(cy - h, cy + h + 0.5 * critical_pixel, critical_pixel)

@@ -59,7 +59,7 @@ def write_analytic_hff(d: Path, kind: str, n: int, pix: float, dec: float = -30.
 
 def _ratios(fn):
     """Run ``fn`` recording every curl_ratio the map reader computes; returns (result or exception, ratios)."""
-    from hilens_infer.lens.deflection_map import read as R
+    from hilens_infer.lens.deflection_map import model as R
     seen, orig = [], R.curl_ratio
 
     def rec(*a, **k):
@@ -86,7 +86,7 @@ ANALYTIC = [("sis", 500, 0.2, -30.0, np.float32, 0.0), ("sis", 1500, 0.06, -30.0
 
 def _analytic_margin(tmp, cases):
     from hilens_infer.lens.deflection_map import read_hff_maps
-    from hilens_infer.lens.deflection_map.read import GRADIENT_TOLERANCE as TOL
+    from hilens_infer.lens.deflection_map.model import GRADIENT_TOLERANCE as TOL
     good, bad = [], []
     for k, (kind, n, pix, dec, dt, core) in enumerate(cases):
         pa = write_analytic_hff(tmp, kind, n, pix, dec, dt, core, tag=str(k))
@@ -111,7 +111,7 @@ def case_hff_real_swapped_margin(tmp, shared, capsys):
     import shutil
 
     from hilens_infer.lens.deflection_map import read_hff_maps
-    from hilens_infer.lens.deflection_map.read import GRADIENT_TOLERANCE as TOL
+    from hilens_infer.lens.deflection_map.model import GRADIENT_TOLERANCE as TOL
     good, bad = [], []
     for cl in ("abell370", "abells1063", "abell2744"):
         x, y = (shared / _WX.format(cl, a) for a in "xy")

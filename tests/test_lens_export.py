@@ -20,7 +20,8 @@ from astropy.io import fits
 
 import jax.numpy as jnp
 
-from hilens_infer.cli.lens import default_region, export_lens_maps, lens_figure, select_systems
+from hilens_infer.lens.deflection_map import export_lens_maps
+from hilens_infer.plots.lens import default_region, lens_figure, select_systems
 from hilens_infer.cli.lens import main as lens_main
 from hilens_infer.errors import InputError
 from hilens_infer.lens.deflection_map import read_hff_maps

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hilens_infer.lens import profiles as P
-from hilens_infer.plots import critical_curves, plot_critical_curves
+from hilens_infer.plots.lens import critical_curves, plot_critical_curves
 
 from test_raytrace import KernelLens
 

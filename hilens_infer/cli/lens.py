@@ -15,10 +15,11 @@ Examples::
     hilens lens plot abell370/cats_v4/best.par --z 0.725 --catalogue mul_a370_specMosaic.cat --out a370.png
 
 ``export`` writes any model (Lenstool ``best.par`` or ``best.par#K``, an analytic spec, an HFF
-map pair) as HFF-convention FITS maps (:func:`export_lens_maps`); ``plot`` draws critical curves
-and caustics with observed and predicted multiple images (:func:`lens_figure`).
+map pair) as HFF-convention FITS maps (:func:`hilens_infer.lens.deflection_map.export_lens_maps`); ``plot``
+draws critical curves and caustics with observed and predicted multiple images
+(:func:`hilens_infer.plots.lens.lens_figure`).
 
-``list`` prints the lens catalogue (:func:`lens_list_rows`): one descriptor per model in
+``list`` prints the lens catalogue (:func:`hilens_infer.lens.registry.catalogue_rows`): one descriptor per model in
 ``models/lenses`` (:mod:`hilens_infer.lens.registry`) with its cluster, team, method, version, z_lens,
 whether its data files are present under the shared data directory, its image catalogue, its MCMC
 realisations and its validation figures. Every ``MODEL`` argument also takes such a name
@@ -43,14 +44,13 @@ from ._paths import output_dir, output_file
 import argparse
 import json
 import math
-import re
 import sys
+import warnings
 from pathlib import Path
-
-import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import InputError
+from ..lens.base import model_cosmology
 from ..lens.lenstool import check_images, load_lens_model, read_chires, read_image_catalogue, redshifts_from_chires
 
 
@@ -214,138 +214,22 @@ def _floats(text: str, what: str, n: int | None = None) -> list:
     return vals
 
 
-def resolve_cosmology(model, choice: str = "model") -> Cosmology:
-    """``"model"``: the model's own cosmology (Lenstool's ``cosmologie`` block), else Planck 2015;
+def _cosmology(choice: str, model) -> Cosmology:
+    """``--cosmology``: ``"model"``: the model's own (Lenstool's ``cosmologie`` block), else Planck 2015;
     ``"planck15"``: Planck 2015 (METHOD.md)."""
     if choice == "planck15":
         return Cosmology.planck15()
     if choice != "model":
         raise InputError(f"cosmology must be 'model' or 'planck15', got {choice!r}")
-    return getattr(model, "cosmology", None) or Cosmology.planck15()
-
-
-def _n_planes(model) -> int:
-    return len(getattr(model, "planes", ()) or ()) or 1
-
-
-def _multiplane_error(model) -> InputError:
-    zs = ", ".join(f"{z:g}" for z in getattr(model, "z_planes", []))
-    return InputError(
-        f"{model.name} has {_n_planes(model)} lens planes (z = {zs}): a multi-plane model has no single "
-        f"D_LS/D_S = 1 deflection map; give --z-source Z to export the effective deflection for sources at "
-        f"Z, (theta - beta(Z)) / (D_LS/D_S)(z_main, Z), rescaled to D_LS/D_S = 1 of the main plane "
-        f"(z = {model.z_lens:g}); it is exact for sources at Z only")
-
-
-def _safe_prefix(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("_") or "model"
+    return model_cosmology(model, fallback=Cosmology.planck15())
 
 
 # =============================================================================================
 # export
 # =============================================================================================
-def export_lens_maps(model, out_dir, pixel_arcsec: float, size_arcsec, *, centre=None, z_magnif=(1, 2, 4, 9),
-                     z_source: float | None = None, cosmology: Cosmology | None = None, prefix: str | None = None,
-                     cluster: str | None = None, team: str | None = None, version: str | None = None,
-                     dtype: str = "float32", pixels_deflect: bool = False, overwrite: bool = False,
-                     source: str | None = None) -> dict:
-    """Write a lens model as HFF-convention FITS maps (``hlsp_frontier_model_...`` or ``<prefix>_...``).
-
-    Products: ``x-/y-arcsec-deflect`` (arcsec along the pixel axes, +x West, +y North,
-    D_LS/D_S = 1; with ``pixels_deflect`` also ``x-/y-pixels-deflect``), ``kappa``, ``gamma``,
-    ``gamma1``, ``gamma2`` (D_LS/D_S = 1, from second-order finite differences of the written
-    deflection, see :func:`~hilens_infer.lens.deflection_map.write_hff_maps`) and one ``zNN-magnif``
-    per redshift of ``z_magnif``: mu = 1/((1 - e kappa)^2 - e^2 gamma^2), e = D_LS/D_S in
-    ``cosmology`` (Bartelmann & Schneider 2001, Sect. 3.1). Grid: ``pixel_arcsec``, ``size_arcsec``
-    (scalar or (x, y)), North-up TAN centred on ``centre`` (RA, Dec deg; default the model frame).
-
-    Multi-plane models (``len(model.planes) > 1``) need ``z_source``: the deflection written is
-    the effective deflection (theta - beta(z_source)) / (D_LS/D_S)(z_main, z_source)
-    (:class:`~hilens_infer.lens.deflection_map.EffectiveDeflectionLens`), scaled to D_LS/D_S = 1 of
-    the main plane, exact for sources at ``z_source`` only; each ``zNN-magnif`` is computed from
-    the effective deflection *at that redshift* with the full Jacobian determinant (the
-    multi-plane Jacobian is not symmetric), so the magnification maps are exact multi-plane
-    magnifications. The headers record it (``MULTIPL``, ``ZSEFF``, ``ZMAIN``, ``EFFMAIN``,
-    ``ZPLANES``, ``COSMO`` and COMMENT lines). ``cosmology`` defaults to the model's own, else Planck 2015.
-
-    Returns a dict: ``files`` {product: Path}, ``nx``, ``ny``, ``pixel_arcsec``, ``multiplane``,
-    ``z_source``, ``cosmology``.
-    """
-    from .. import __version__
-    from ..lens.deflection_map import EffectiveDeflectionLens, write_hff_maps
-
-    cosmo = cosmology or resolve_cosmology(model, "model")
-    zm = [] if z_magnif is None else [float(z) for z in z_magnif]
-    for z in zm:
-        if not z > model.z_lens:
-            raise InputError(f"--z-magnif {z:g}: magnification maps need sources behind the lens "
-                             f"(z > z_lens = {model.z_lens:g})")
-    if not (cluster and team and version) and not prefix:
-        prefix = _safe_prefix(getattr(model, "name", "model"))
-    if centre is not None and not hasattr(centre, "ra0_deg"):
-        ra_c, dec_c = (float(v) for v in centre)
-        if not (0.0 <= ra_c < 360.0 and -90.0 <= dec_c <= 90.0):
-            raise InputError(f"--centre must be RA in [0, 360) and Dec in [-90, 90] deg, got {ra_c}, {dec_c}")
-        centre = (ra_c, dec_c)
-    products = ["x-arcsec-deflect", "y-arcsec-deflect"]
-    if pixels_deflect:
-        products += ["x-pixels-deflect", "y-pixels-deflect"]
-    products += ["kappa", "gamma", "gamma1", "gamma2"]
-    common = dict(prefix=prefix, pixel_arcsec=pixel_arcsec, size_arcsec=size_arcsec, centre=centre,
-                  cluster=cluster, team=team, version=version, dtype=dtype, overwrite=overwrite, cosmology=cosmo)
-    base_cards = [("HLSOURCE", str(source or getattr(model, "name", ""))[:68]),   # the model exported
-                  ("COSMO", cosmo.name[:68])]                                      # cosmology of D_LS/D_S
-    multi = _n_planes(model) > 1
-    files = {}
-    if not multi:
-        if z_source is not None:
-            print(f"note: {model.name} is a single-plane model: its D_LS/D_S = 1 map does not depend on the source "
-                  f"redshift; --z-source {z_source:g} is not used", file=sys.stderr)
-        files.update(write_hff_maps(model, out_dir, products=products, z_magnif=zm, header_cards=base_cards,
-                                    **common))
-        zs_used = None
-    else:
-        if z_source is None:
-            raise _multiplane_error(model)
-        zp = ",".join(f"{z:g}" for z in model.z_planes)
-
-        def cards(z):
-            eff = float(cosmo.lens_efficiency(model.z_lens, z))
-            return base_cards + [
-                ("MULTIPL", True, "multi-plane model: effective deflection"),
-                ("ZSEFF", float(z), "source z of the effective deflection"),
-                ("ZMAIN", float(model.z_lens), "main plane z: D_LS/D_S = 1 refers to it"),
-                ("EFFMAIN", eff, "(D_LS/D_S)(ZMAIN, ZSEFF) used to rescale"),
-                ("ZPLANES", zp[:68], "lens-plane redshifts"),
-                ("COMMENT", f"Multi-plane model, planes at z = {zp}: no single D_LS/D_S=1 map."[:72]),
-                ("COMMENT", "Effective deflection (theta - beta(z_s)) / (D_LS/D_S)(z_main, z_s),"),
-                ("COMMENT", f"z_s = ZSEFF = {z:g}, rescaled to D_LS/D_S = 1 of the main plane ZMAIN."[:72]),
-                ("COMMENT", "Exact for sources at ZSEFF only; approximate at other redshifts."),
-                ("COMMENT", "zNN-magnif: full multi-plane Jacobian determinant at ZSOURCE = ZSEFF."),
-            ]
-
-        # the magnification at z_source comes with the same evaluation; each other z needs its own
-        same = [z for z in zm if z == float(z_source)]
-        eff_lens = EffectiveDeflectionLens(model, z_source, cosmo)
-        files.update(write_hff_maps(eff_lens, out_dir, products=products, z_magnif=same or None,
-                                    magnification="determinant", header_cards=cards(float(z_source)), **common))
-        for z in zm:
-            if z in same:
-                continue
-            files.update(write_hff_maps(EffectiveDeflectionLens(model, z, cosmo), out_dir, products=(),
-                                        z_magnif=[z], magnification="determinant", header_cards=cards(z), **common))
-        zs_used = float(z_source)
-    any_file = next(iter(files.values()))
-    from astropy.io import fits
-
-    with fits.open(any_file) as h:
-        ny, nx = h[0].data.shape
-    return {"files": files, "nx": int(nx), "ny": int(ny), "pixel_arcsec": float(pixel_arcsec), "multiplane": multi,
-            "z_source": zs_used, "cosmology": cosmo.name, "version": __version__}
-
-
 def run_export(args) -> int:
     """``hilens lens export MODEL --pixel P --size S --out DIR``."""
+    from ..lens.deflection_map import export_lens_maps
     from ..lens.registry import load_lens
 
     model = load_lens(args.model, args.z_lens)
@@ -354,11 +238,15 @@ def run_export(args) -> int:
         raise InputError(f"--size: expected one or two numbers (arcsec), got {args.size!r}")
     centre = _floats(args.centre, "--centre", 2) if args.centre else None
     zm = [] if str(args.z_magnif).strip().lower() in ("", "none") else _floats(args.z_magnif, "--z-magnif")
-    cosmo = resolve_cosmology(model, args.cosmology)
-    res = export_lens_maps(model, args.out, args.pixel, size[0] if len(size) == 1 else tuple(size), centre=centre,
-                           z_magnif=zm, z_source=args.z_source, cosmology=cosmo, prefix=args.prefix,
-                           cluster=args.cluster, team=args.team, version=args.model_version, dtype=args.dtype,
-                           pixels_deflect=args.pixels_deflect, overwrite=args.overwrite, source=args.model)
+    cosmo = _cosmology(args.cosmology, model)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        res = export_lens_maps(model, args.out, args.pixel, size[0] if len(size) == 1 else tuple(size), centre=centre,
+                               z_magnif=zm, z_source=args.z_source, cosmology=cosmo, prefix=args.prefix,
+                               cluster=args.cluster, team=args.team, version=args.model_version, dtype=args.dtype,
+                               pixels_deflect=args.pixels_deflect, overwrite=args.overwrite, source=args.model)
+    for w in caught:
+        print(f"note: {w.message}", file=sys.stderr)
     if args.json:
         json.dump({k: ({p: str(f) for p, f in v.items()} if k == "files" else v) for k, v in res.items()},
                   sys.stdout, indent=2)
@@ -376,168 +264,6 @@ def run_export(args) -> int:
 # =============================================================================================
 # figures
 # =============================================================================================
-def default_region(model, half_width_arcsec: float = 80.0) -> tuple:
-    """(xmin, xmax, ymin, ymax) arcsec (x East, y North) of the model's ``champ`` block, else +-80".
-
-    Lenstool's ``champ`` gives ``xmin xmax ymin ymax`` in its own coordinates (+x West), or
-    ``dmax`` (half width); the East axis is x_internal = -x_lenstool (to < 0.01" over an HST field).
-    """
-    meta = getattr(model, "metadata", None) or {}
-    ch = (meta.get("other_blocks") or {}).get("champ")
-    if ch:
-        d = ch[0]
-        try:
-            if all(k in d for k in ("xmin", "xmax", "ymin", "ymax")):
-                xmin, xmax, ymin, ymax = (float(str(d[k]).split()[0]) for k in ("xmin", "xmax", "ymin", "ymax"))
-                if xmin < xmax and ymin < ymax:
-                    return (-xmax, -xmin, ymin, ymax)
-            if "dmax" in d:
-                r = float(str(d["dmax"]).split()[0])
-                if r > 0:
-                    return (-r, r, -r, r)
-        except ValueError:
-            pass
-    h = float(half_width_arcsec)
-    return (-h, h, -h, h)
-
-
-class _BucketedLens:
-    """A view of a lens model whose concrete ``source_positions`` calls are padded to power-of-two sizes.
-
-    The model's jitted kernels compile once per input shape; callers that trace many arrays of
-    different lengths (one per critical-curve polyline in ``plots.critical_curves``) would pay one
-    compilation each. Padding 1-D concrete inputs to 2^k points (>= 256) caps that at a few
-    compilations; traced inputs (inside jit/vmap) pass through unchanged. Results are identical.
-    """
-
-    def __init__(self, model):
-        self._model = model
-        self.name = model.name
-        self.z_lens = model.z_lens
-        self.frame = model.frame
-
-    def __getattr__(self, item):
-        return getattr(self._model, item)
-
-    def deflection_arcsec(self, x_arcsec, y_arcsec):
-        return self._model.deflection_arcsec(x_arcsec, y_arcsec)
-
-    def footprint(self):
-        return self._model.footprint()
-
-    def source_positions(self, x_arcsec, y_arcsec, z_source: float, cosmology: Cosmology | None = None):
-        import jax
-        import jax.numpy as jnp
-
-        if isinstance(x_arcsec, jax.core.Tracer) or isinstance(y_arcsec, jax.core.Tracer):
-            return self._model.source_positions(x_arcsec, y_arcsec, z_source, cosmology)
-        x = np.asarray(x_arcsec, dtype=float)
-        y = np.asarray(y_arcsec, dtype=float)
-        if x.ndim != 1 or x.shape != y.shape or x.size == 0:
-            return self._model.source_positions(x_arcsec, y_arcsec, z_source, cosmology)
-        n = x.size
-        m = max(256, 1 << (n - 1).bit_length())
-        xp = np.concatenate([x, np.full(m - n, x[-1])])
-        yp = np.concatenate([y, np.full(m - n, y[-1])])
-        bx, by = self._model.source_positions(jnp.asarray(xp), jnp.asarray(yp), z_source, cosmology)
-        return bx[:n], by[:n]
-
-
-def _system_redshift(model, label: str, images) -> float:
-    root = images[0].system_root
-    sysz = getattr(model, "system_redshifts", {}) or {}
-    if root in sysz:
-        return float(sysz[root])
-    if label in sysz:
-        return float(sysz[label])
-    return float(images[0].z)
-
-
-def select_systems(model, catalogue, z_source: float, dz: float = 0.05, all_systems: bool = False):
-    """The catalogue's systems to mark at ``z_source``: ([(label, z_sys, images)], [(label, reason)]).
-
-    z_sys is the model's optimised redshift of the system (``z_m_limit``), else the catalogue's;
-    kept when |z_sys - z_source| < ``dz`` (all with ``all_systems``); systems not behind the lens
-    are returned as skipped.
-    """
-    cat = catalogue if hasattr(catalogue, "systems") else read_image_catalogue(catalogue)
-    keep, skipped = [], []
-    for label, ims in cat.systems().items():
-        zs = _system_redshift(model, label, ims)
-        if not all_systems and not abs(zs - float(z_source)) < dz:
-            continue
-        if not zs > model.z_lens:
-            skipped.append((label, f"z = {zs:g} is not behind the lens"))
-            continue
-        keep.append((label, zs, ims))
-    return keep, skipped
-
-
-def lens_figure(model, z_source: float, *, catalogue=None, region=None, pixel_arcsec: float = 0.5,
-                all_systems: bool = False, dz: float = 0.05, cosmology: Cosmology | None = None,
-                title: str | None = None):
-    """Critical curves / caustics at ``z_source`` with observed and predicted multiple images.
-
-    ``catalogue``: an :class:`~hilens_infer.lens.ImageCatalogue` or a path; the systems
-    with |z_sys - z_source| < ``dz`` (all with ``all_systems``) are marked: observed images (model
-    frame offsets of their RA/Dec) and the images predicted by the model for the |mu|-weighted
-    barycentre of their sources (as Lenstool, ``check_images``), found with
-    :func:`hilens_infer.raytrace.find_images` over ``region`` at the system's own redshift
-    (z_sys: the model's optimised value, else the catalogue's). ``region``: (xmin, xmax, ymin,
-    ymax) arcsec, default :func:`default_region`. The critical curves come from
-    :func:`hilens_infer.plots.plot_critical_curves` (autodiff of ``source_positions``, so
-    multi-plane models work). ``cosmology``: of the ray tracing (default the model's own, else Planck 2015).
-
-    Returns ``(fig, info)``; ``info`` has ``region``, ``critical_curves`` (list of (n, 2) arrays,
-    arcsec), ``systems`` (per marked system: ``id``, ``z``, ``observed`` (n, 2), ``magnification``
-    (signed, at the observed images), ``predicted`` (m, 2)) and ``skipped`` [(id, reason)].
-    """
-    import jax.numpy as jnp
-
-    from ..plots import plot_critical_curves
-    from ..raytrace import find_images, point_magnification
-
-    cosmo = cosmology or resolve_cosmology(model, "model")
-    z_source = float(z_source)
-    if not z_source > model.z_lens:
-        raise InputError(f"--z {z_source:g} must be larger than the lens redshift {model.z_lens:g}")
-    region = tuple(float(v) for v in (region if region is not None else default_region(model)))
-    if len(region) != 4 or not (region[0] < region[1] and region[2] < region[3]):
-        raise InputError(f"region must be xmin,xmax,ymin,ymax with xmin < xmax and ymin < ymax, got {region}")
-    if not (pixel_arcsec > 0):
-        raise InputError(f"--pixel must be > 0 arcsec, got {pixel_arcsec}")
-    systems = []
-    skipped = []
-    if catalogue is not None:
-        chosen, skipped = select_systems(model, catalogue, z_source, dz, all_systems)
-        for label, zs, ims in chosen:
-            ox, oy = model.frame.to_offsets(np.array([im.ra_deg for im in ims]), np.array([im.dec_deg for im in ims]))
-            obs = np.stack([np.asarray(ox, dtype=float), np.asarray(oy, dtype=float)], axis=1)
-            bx, by = (np.asarray(v) for v in model.source_positions(jnp.asarray(obs[:, 0]), jnp.asarray(obs[:, 1]),
-                                                                   zs, cosmo))
-            mu = np.asarray(point_magnification(model, obs[:, 0], obs[:, 1], zs, cosmo))
-            w = np.abs(mu)
-            if not (np.all(np.isfinite(w)) and w.sum() > 0):
-                w = np.ones_like(w)
-            bcx, bcy = float(np.sum(w * bx) / w.sum()), float(np.sum(w * by) / w.sum())
-            pred = find_images(model, bcx, bcy, zs, cosmo, region=region, pixel_arcsec=pixel_arcsec)
-            systems.append({"id": label, "z": zs, "observed": obs, "magnification": mu, "predicted": pred,
-                            "barycentre": (bcx, bcy)})
-    observed = np.concatenate([s["observed"] for s in systems]) if systems else None
-    predicted = (np.concatenate([s["predicted"] for s in systems if len(s["predicted"])] or [np.zeros((0, 2))])
-                 if systems else None)
-    fig = plot_critical_curves(_BucketedLens(model), z_source, region, pixel_arcsec, observed=observed,
-                               predicted=predicted,
-                               cosmology=cosmo, title=title or f"{model.name}: z_s = {z_source:g}")
-    a1 = fig.axes[0]
-    crit = [np.asarray(ln.get_xydata()) for ln in a1.lines if ln.get_color() == "crimson"]
-    for s in systems:
-        c = s["observed"].mean(axis=0)
-        a1.annotate(s["id"], (c[0], c[1]), fontsize=7, color="k", xytext=(4, 4), textcoords="offset points")
-    return fig, {"region": region, "critical_curves": crit, "systems": systems, "skipped": skipped,
-                 "cosmology": cosmo.name}
-
-
 def run_plot(args) -> int:
     """``hilens lens plot MODEL --z Z --out FILE``."""
     import matplotlib.pyplot as plt
@@ -546,7 +272,9 @@ def run_plot(args) -> int:
 
     model = load_lens(args.model, args.z_lens)
     region = _floats(args.region, "--region", 4) if args.region else None
-    cosmo = resolve_cosmology(model, args.cosmology)
+    from ..plots.lens import lens_figure
+
+    cosmo = _cosmology(args.cosmology, model)
     fig, info = lens_figure(model, args.z, catalogue=args.catalogue, region=region, pixel_arcsec=args.pixel,
                             all_systems=args.all_systems, cosmology=cosmo)
     out = Path(args.out)
@@ -565,27 +293,6 @@ def run_plot(args) -> int:
     return 0
 
 
-def lens_list_rows(cluster: str | None = None) -> list[dict]:
-    """One record per lens descriptor of ``models/lenses`` (of ``cluster`` if given): the descriptor's
-    :meth:`~hilens_infer.lens.registry.LensDescriptor.record` plus ``files_present`` (bool),
-    ``missing_files`` (keys), ``images`` (path as written or None) and ``n_realisations`` (sample rows of the
-    realisations file, None without one)."""
-    from ..lens.registry import lens_catalogue, lens_clusters
-
-    descs = lens_catalogue(cluster)
-    if cluster is not None and not descs:
-        raise InputError(f"--cluster {cluster!r}: no lens descriptor of that cluster; known clusters: "
-                         f"{', '.join(lens_clusters()) or 'none'}")
-    rows = []
-    for d in descs:
-        r = d.record()
-        missing = d.missing_files()
-        r.update({"files_present": not missing, "missing_files": missing, "images": d.files.get("images"),
-                  "n_realisations": d.n_realisations() if "realisations" not in missing else None})
-        rows.append(r)
-    return rows
-
-
 def _figures(validation: dict) -> str:
     return ", ".join(f"{k} {v:g}" if isinstance(v, (int, float)) else f"{k} {v}"
                      for k, v in validation.items() if k not in ("source", "note")) or "-"
@@ -593,9 +300,10 @@ def _figures(validation: dict) -> str:
 
 def run_list(args) -> int:
     """``hilens lens list [--cluster C] [--json]``."""
-    from ..sources import shared_data_dir
+    from ..lens.registry import catalogue_rows
+    from ..paths import shared_data_dir
 
-    rows = lens_list_rows(args.cluster)
+    rows = catalogue_rows(args.cluster)
     if args.json:
         json.dump(rows, sys.stdout, indent=2)
         sys.stdout.write("\n")

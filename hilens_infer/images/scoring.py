@@ -44,6 +44,7 @@ import numpy as np
 from ..cosmology import Cosmology
 from ..errors import InputError
 from ..lens import ImageCatalogue
+from ..lens.base import model_cosmology
 from ..lens.lenstool import read_image_catalogue
 
 __all__ = ["DEFAULT_IMAGE_SETS", "DEFAULT_SIGMA_POS_ARCSEC", "DEFAULT_MATCH_RADIUS_ARCSEC", "WEIGHT_METHODS",
@@ -355,8 +356,7 @@ def _model_cosmology(model, cosmology) -> Cosmology:
         return Cosmology.planck15()
     if cosmology != "model":
         raise InputError(f"cosmology must be 'model', 'planck15' or a Cosmology, got {cosmology!r}")
-    own = getattr(model, "cosmology", None)
-    return own if isinstance(own, Cosmology) else hff_cosmology()
+    return model_cosmology(model, fallback=hff_cosmology())   # the HFF map teams' flat 70/0.3
 
 
 def _inside(model, x, y) -> np.ndarray:

@@ -10,10 +10,10 @@ Key
 SHA-256 (hex) of a canonical JSON description (sorted keys, floats written with ``repr``, which
 round-trips float64 exactly) of
 
-* the model: :func:`model_fingerprint` -- the model's own ``fingerprint()`` (``LenstoolModel``,
-  ``LenstoolPlane``, ``ParametricLens``: profile parameters, frame, cosmology, planes), the
-  SHA-256 of the arrays of a :class:`~hilens_infer.lens.deflection_map.DeflectionMapLens`, or the
-  planes of a :class:`~hilens_infer.lens.multiplane.MultiPlaneLens`;
+* the model: :func:`~hilens_infer.lens.base.model_fingerprint` -- the model's own ``fingerprint()``
+  (``LenstoolModel``, ``LenstoolPlane``, ``ParametricLens``: profile parameters, frame, cosmology, planes;
+  :class:`~hilens_infer.lens.deflection_map.DeflectionMapLens`: the SHA-256 of its arrays;
+  :class:`~hilens_infer.lens.multiplane.MultiPlaneLens`: its planes);
 * what is evaluated: the D_LS/D_S = 1 deflection of a single-plane model, or, for a model with
   several lens planes, the effective deflection (theta - beta) / (D_LS/D_S)_main for one
   ``z_source`` with the cosmology of the distance ratios (:func:`cosmology_fingerprint`);
@@ -47,6 +47,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from .base import canonical_form, cosmology_fingerprint, model_fingerprint
 
 __all__ = ["CACHE_FORMAT", "EVALUATION_VERSION", "default_cache_dir", "cosmology_fingerprint",
            "model_fingerprint", "model_hash", "grid_cache_key", "cached_deflection_grid", "evaluate_deflection_grid",
@@ -69,72 +70,9 @@ def default_cache_dir() -> Path:
 # ---------------------------------------------------------------------------------------------
 # canonical descriptions
 # ---------------------------------------------------------------------------------------------
-def _plain(v):
-    """JSON-able canonical form of astropy quantities, NumPy scalars/arrays, classes."""
-    if hasattr(v, "unit") and hasattr(v, "value"):           # astropy Quantity
-        return {"value": _plain(np.asarray(v.value).tolist()), "unit": str(v.unit)}
-    if isinstance(v, type):
-        return f"{v.__module__}.{v.__qualname__}"
-    if isinstance(v, np.ndarray):
-        return _plain(v.tolist())
-    if isinstance(v, (np.floating, np.integer, np.bool_)):
-        return v.item()
-    if isinstance(v, (list, tuple)):
-        return [_plain(u) for u in v]
-    if isinstance(v, dict):
-        return {str(k): _plain(u) for k, u in v.items()}
-    return v
-
-
-def cosmology_fingerprint(cosmo: Cosmology | None):
-    """Canonical description of a :class:`Cosmology`: astropy class and every parameter (no metadata).
-
-    H0 in km/s/Mpc, Tcmb0 in K, m_nu in eV (as astropy stores them); ``None`` stays ``None``.
-    """
-    if cosmo is None:
-        return None
-    c = getattr(cosmo, "astropy_cosmology", cosmo)
-    d = dict(c.to_format("mapping"))
-    d.pop("meta", None)
-    d.pop("name", None)
-    return _plain(d)
-
-
 def is_multiplane(model) -> bool:
     """True for a model with more than one lens plane (``len(model.planes) > 1``)."""
     return len(getattr(model, "planes", ()) or ()) > 1
-
-
-def model_fingerprint(model) -> dict:
-    """Canonical description of the numbers a lens model evaluates to (the model part of the cache key).
-
-    Uses ``model.fingerprint()`` where the class defines it; a
-    :class:`~hilens_infer.lens.deflection_map.DeflectionMapLens` is described by the SHA-256 of
-    its deflection arrays, homography, frame and interpolation; a
-    :class:`~hilens_infer.lens.multiplane.MultiPlaneLens` by its planes, main plane and
-    cosmology. Anything else raises :class:`InputError` (it cannot be cached safely).
-    """
-    fp = getattr(model, "fingerprint", None)
-    if callable(fp):
-        return _plain(fp())
-    from .deflection_map import DeflectionMapLens
-    from .multiplane import MultiPlaneLens
-
-    if isinstance(model, DeflectionMapLens):
-        h = hashlib.sha256()
-        for a in (model.alpha_east, model.alpha_north):
-            arr = np.ascontiguousarray(np.asarray(a, dtype="<f8"))
-            h.update(str(arr.shape).encode())
-            h.update(arr.tobytes())
-        return {"type": "DeflectionMapLens", "arrays_sha256": h.hexdigest(),
-                "pix_from_frame": _plain(np.asarray(model.pix_from_frame, dtype=float)),
-                "frame": [float(model.frame.ra0_deg), float(model.frame.dec0_deg)],
-                "interpolation": model.interpolation, "z_lens": float(model.z_lens)}
-    if isinstance(model, MultiPlaneLens):
-        return {"type": "MultiPlaneLens", "planes": [model_fingerprint(p) for p in model.planes],
-                "main_plane": model.main_plane, "cosmology": cosmology_fingerprint(model.cosmology)}
-    raise InputError(f"cannot cache a {type(model).__name__} ({getattr(model, 'name', '?')}): it has no "
-                     f"fingerprint() describing its numbers")
 
 
 def _canonical_json(obj) -> str:

@@ -36,7 +36,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from .base import check_source_behind
+from .base import check_source_behind, cosmology_fingerprint, model_footprint, model_fingerprint
 
 __all__ = ["MultiPlaneLens", "plane_distance_ratios", "trace_planes", "trace_with_ratios"]
 
@@ -124,6 +124,9 @@ class MultiPlaneLens:
         Cosmology for the distance ratios when ``source_positions`` gets none (default: Planck 2015).
     """
 
+    #: several planes: slow to evaluate, worth tabulating (:func:`~hilens_infer.lens.base.is_slow`)
+    slow_to_evaluate = True
+
     def __init__(self, planes: Sequence, name: str | None = None, main_plane: int = 0,
                  cosmology: Cosmology | None = None):
         planes = list(planes)
@@ -190,12 +193,18 @@ class MultiPlaneLens:
 
     def footprint(self):
         """Intersection of the planes' footprints, or None if every plane is defined everywhere."""
-        boxes = [p.footprint() for p in self.planes if hasattr(p, "footprint")]
+        boxes = [model_footprint(p) for p in self.planes]
         boxes = [b for b in boxes if b is not None]
         if not boxes:
             return None
         b = np.asarray(boxes, dtype=float)
         return (float(b[:, 0].max()), float(b[:, 1].min()), float(b[:, 2].max()), float(b[:, 3].min()))
+
+    def fingerprint(self) -> dict:
+        """Canonical description of the numbers (cache keys, ``lens/cache.py``): the planes' fingerprints, the
+        main plane and the cosmology of the distance ratios."""
+        return {"type": "MultiPlaneLens", "planes": [model_fingerprint(p) for p in self.planes],
+                "main_plane": self.main_plane, "cosmology": cosmology_fingerprint(self.cosmology)}
 
     def __repr__(self):
         return f"MultiPlaneLens(name={self.name!r}, z_planes={self.z_planes}, main_plane={self.main_plane})"

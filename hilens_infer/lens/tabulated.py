@@ -51,9 +51,9 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from .cache import cached_deflection_grid, cosmology_fingerprint, model_fingerprint, model_hash
-from .deflection_map.kernels import interp
-from .deflection_map.read import pad_keys
+from .base import cosmology_fingerprint, is_slow, model_fingerprint, model_footprint
+from .cache import cached_deflection_grid, model_hash
+from .deflection_map.kernels import interp, pad_keys
 
 __all__ = ["LensTabulation", "TabulatedLens", "tabulate_lens", "image_region_box", "tabulated_for_source",
            "should_tabulate", "DEFAULT_PIXEL_ARCSEC", "AUTO_MIN_COMPONENTS"]
@@ -112,12 +112,9 @@ def should_tabulate(lens, tabulation: LensTabulation | None) -> bool:
         return False
     if tabulation.mode == "always":
         return True
-    from .lenstool.model import LenstoolModel
-    from .multiplane import MultiPlaneLens
-
     if not (_is_linear(lens) or hasattr(lens, "effective_deflection_arcsec")):
         return False
-    if isinstance(lens, (LenstoolModel, MultiPlaneLens)) or len(getattr(lens, "planes", ()) or ()) > 1:
+    if is_slow(lens) or len(getattr(lens, "planes", ()) or ()) > 1:
         return True
     return len(getattr(lens, "components", ()) or ()) >= AUTO_MIN_COMPONENTS
 
@@ -327,7 +324,7 @@ class TabulatedLens:
 
     def footprint(self):
         """The model's footprint (the table falls back to the model outside its box)."""
-        return self.model.footprint() if hasattr(self.model, "footprint") else None
+        return model_footprint(self.model)
 
     def fingerprint(self) -> dict:
         """Canonical description of the numbers (the model, z_source, cosmology, lattice, interpolation)."""

@@ -268,3 +268,25 @@ def _finite(bx, by):
     if not (np.all(np.isfinite(bx)) and np.all(np.isfinite(by))):
         raise InputError("the lens model returned non-finite deflections (rays outside its footprint?)")
     return bx, by
+
+
+def padded_source_positions(model, x_arcsec, y_arcsec, z_source: float, cosmology: Cosmology | None = None):
+    """``model.source_positions`` (arcsec, frame offsets) with concrete 1-D inputs padded to 2^k >= 256 points.
+
+    A model's jitted kernels compile once per input shape; a caller that traces many arrays of different
+    lengths (one per critical-curve polyline) would pay one compilation each. Padding with the last point
+    caps that at a few compilations; the padding is cut off again, so the results are identical. Traced
+    inputs (inside jit/vmap) and anything but two equal 1-D non-empty arrays pass through unchanged.
+    """
+    if isinstance(x_arcsec, jax.core.Tracer) or isinstance(y_arcsec, jax.core.Tracer):
+        return model.source_positions(x_arcsec, y_arcsec, z_source, cosmology)
+    x = np.asarray(x_arcsec, dtype=float)
+    y = np.asarray(y_arcsec, dtype=float)
+    if x.ndim != 1 or x.shape != y.shape or x.size == 0:
+        return model.source_positions(x_arcsec, y_arcsec, z_source, cosmology)
+    n = x.size
+    m = max(256, 1 << (n - 1).bit_length())
+    xp = np.concatenate([x, np.full(m - n, x[-1])])
+    yp = np.concatenate([y, np.full(m - n, y[-1])])
+    bx, by = model.source_positions(jax.numpy.asarray(xp), jax.numpy.asarray(yp), z_source, cosmology)
+    return bx[:n], by[:n]

@@ -73,7 +73,7 @@ def plot_targets_on_sky(rows, cluster: str, lens_spec: str, z_curve: float = 1.0
                         ax=None, pixel_arcsec: float = 0.5):
     """A cluster's targets (colour: log10 median flux [Jy Hz]) on the sky, in arcsec East/North of ``lens_spec``'s
     reference point, over its critical curve for a source at ``z_curve``."""
-    from ..plots import critical_curves
+    from ..plots.lens import critical_curves
 
     fig, ax = _ax(ax, (6.0, 5.5))
     lens = load_lens_cached(lens_spec)

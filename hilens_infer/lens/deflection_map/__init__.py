@@ -43,12 +43,12 @@ Layout (one concept per submodule; lower layers never import higher ones):
 * ``read``: FITS reading and validation, x/y pairing and globbing (:func:`read_hff_maps`,
   :func:`find_hff_pair`, :func:`open_hff_lens`).
 * ``effective``: :class:`EffectiveDeflectionLens`, the effective map of a multi-plane model.
-* ``export``: :func:`write_hff_maps` and :func:`hff_filename` for any lens model.
+* ``export``: :func:`write_hff_maps`, :func:`export_lens_maps` and :func:`hff_filename` for any lens model.
 
 This ``__init__`` only re-exports the public names; submodules import each other directly.
 """
 from .effective import EffectiveDeflectionLens
-from .export import DEFLECTION_PRODUCTS, DERIVED_PRODUCTS, hff_filename, write_hff_maps
+from .export import DEFLECTION_PRODUCTS, DERIVED_PRODUCTS, export_lens_maps, hff_filename, write_hff_maps
 from .model import DeflectionMapLens, MapInfo
 from .read import find_hff_pair, open_hff_lens, read_hff_maps
 
@@ -59,6 +59,7 @@ __all__ = [
     "open_hff_lens",
     "find_hff_pair",
     "write_hff_maps",
+    "export_lens_maps",
     "hff_filename",
     "EffectiveDeflectionLens",
     "DEFLECTION_PRODUCTS",

@@ -2,9 +2,8 @@
 
 Holds the product names (``DEFLECTION_PRODUCTS``, ``DERIVED_PRODUCTS``, ``zNN-magnif``), the HFF
 file names (:func:`hff_filename`), the chunked jitted evaluation of a model's deflection or its
-Jacobian, and :func:`write_hff_maps`. It imports ``model`` of this package (only to recognise a
-:class:`~.model.DeflectionMapLens`, whose kernel is already jitted), ``sky``, ``cosmology``,
-``errors``, ``validate`` and astropy.
+Jacobian, :func:`write_hff_maps`, and :func:`export_lens_maps` (``hilens lens export``: any model, a
+multi-plane one through its effective deflection at one source redshift).
 
 Writing (:func:`write_hff_maps`): any :class:`~hilens_infer.lens.base.LensModel` is evaluated at
 the pixel centres of a North-up TAN grid (``SkyFrame.grid_wcs``) and written in the HFF convention
@@ -20,11 +19,12 @@ Magnification for a source at z: mu = 1 / ((1 - e kappa)^2 - e^2 gamma^2), e = D
 symmetric, as for the effective deflection of a multi-plane model). Models with several lens
 planes have no D_LS/D_S = 1 map; :class:`EffectiveDeflectionLens` wraps one for a single source
 redshift (the effective deflection rescaled to D_LS/D_S = 1 of the main plane), which
-``hilens lens export --z-source`` writes, recording it in the headers (``header_cards``).
+:func:`export_lens_maps` (``hilens lens export --z-source``) writes, recording it in the headers (``header_cards``).
 """
 from __future__ import annotations
 
 import re
+import warnings
 from pathlib import Path
 
 import jax
@@ -36,6 +36,8 @@ from ...cosmology import Cosmology, default_cosmology
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
 from ...validate import in_range
+from ..base import model_cosmology
+from .effective import EffectiveDeflectionLens
 from .model import DeflectionMapLens
 
 #: deflection products of the HFF release
@@ -340,3 +342,124 @@ def write_hff_maps(model, out_dir, prefix: str | None = None, pixel_arcsec: floa
         fits.PrimaryHDU(data=np.ascontiguousarray(out[p], dtype=dtype), header=hdr).writeto(path, overwrite=overwrite)
         written[p] = path
     return written
+
+
+# =============================================================================================
+# any lens model as HFF maps (``hilens lens export``)
+# =============================================================================================
+def n_planes(model) -> int:
+    """Number of lens planes of ``model`` (``len(model.planes)``; 1 for a model without ``planes``)."""
+    return len(getattr(model, "planes", ()) or ()) or 1
+
+
+def multiplane_error(model) -> InputError:
+    """The error for a multi-plane model exported without a source redshift (it has no D_LS/D_S = 1 map)."""
+    zs = ", ".join(f"{z:g}" for z in getattr(model, "z_planes", []))
+    return InputError(
+        f"{model.name} has {n_planes(model)} lens planes (z = {zs}): a multi-plane model has no single "
+        f"D_LS/D_S = 1 deflection map; give --z-source Z to export the effective deflection for sources at "
+        f"Z, (theta - beta(Z)) / (D_LS/D_S)(z_main, Z), rescaled to D_LS/D_S = 1 of the main plane "
+        f"(z = {model.z_lens:g}); it is exact for sources at Z only")
+
+
+def _safe_prefix(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", str(name)).strip("_") or "model"
+
+
+def export_lens_maps(model, out_dir, pixel_arcsec: float, size_arcsec, *, centre=None, z_magnif=(1, 2, 4, 9),
+                     z_source: float | None = None, cosmology: Cosmology | None = None, prefix: str | None = None,
+                     cluster: str | None = None, team: str | None = None, version: str | None = None,
+                     dtype: str = "float32", pixels_deflect: bool = False, overwrite: bool = False,
+                     source: str | None = None) -> dict:
+    """Write a lens model as HFF-convention FITS maps (``hlsp_frontier_model_...`` or ``<prefix>_...``).
+
+    Products: ``x-/y-arcsec-deflect`` (arcsec along the pixel axes, +x West, +y North,
+    D_LS/D_S = 1; with ``pixels_deflect`` also ``x-/y-pixels-deflect``), ``kappa``, ``gamma``,
+    ``gamma1``, ``gamma2`` (D_LS/D_S = 1, from second-order finite differences of the written
+    deflection, see :func:`~hilens_infer.lens.deflection_map.write_hff_maps`) and one ``zNN-magnif``
+    per redshift of ``z_magnif``: mu = 1/((1 - e kappa)^2 - e^2 gamma^2), e = D_LS/D_S in
+    ``cosmology`` (Bartelmann & Schneider 2001, Sect. 3.1). Grid: ``pixel_arcsec``, ``size_arcsec``
+    (scalar or (x, y)), North-up TAN centred on ``centre`` (RA, Dec deg; default the model frame).
+
+    Multi-plane models (``len(model.planes) > 1``) need ``z_source``: the deflection written is
+    the effective deflection (theta - beta(z_source)) / (D_LS/D_S)(z_main, z_source)
+    (:class:`~hilens_infer.lens.deflection_map.EffectiveDeflectionLens`), scaled to D_LS/D_S = 1 of
+    the main plane, exact for sources at ``z_source`` only; each ``zNN-magnif`` is computed from
+    the effective deflection *at that redshift* with the full Jacobian determinant (the
+    multi-plane Jacobian is not symmetric), so the magnification maps are exact multi-plane
+    magnifications. The headers record it (``MULTIPL``, ``ZSEFF``, ``ZMAIN``, ``EFFMAIN``,
+    ``ZPLANES``, ``COSMO`` and COMMENT lines). ``cosmology`` defaults to the model's own, else Planck 2015
+    (:func:`~hilens_infer.lens.base.model_cosmology`). ``z_source`` given for a single-plane model is not used
+    (a UserWarning says so).
+
+    Returns a dict: ``files`` {product: Path}, ``nx``, ``ny``, ``pixel_arcsec``, ``multiplane``,
+    ``z_source``, ``cosmology``.
+    """
+    from ... import __version__
+
+    cosmo = cosmology or model_cosmology(model, fallback=Cosmology.planck15())
+    zm = [] if z_magnif is None else [float(z) for z in z_magnif]
+    for z in zm:
+        if not z > model.z_lens:
+            raise InputError(f"--z-magnif {z:g}: magnification maps need sources behind the lens "
+                             f"(z > z_lens = {model.z_lens:g})")
+    if not (cluster and team and version) and not prefix:
+        prefix = _safe_prefix(getattr(model, "name", "model"))
+    if centre is not None and not hasattr(centre, "ra0_deg"):
+        ra_c, dec_c = (float(v) for v in centre)
+        if not (0.0 <= ra_c < 360.0 and -90.0 <= dec_c <= 90.0):
+            raise InputError(f"--centre must be RA in [0, 360) and Dec in [-90, 90] deg, got {ra_c}, {dec_c}")
+        centre = (ra_c, dec_c)
+    products = ["x-arcsec-deflect", "y-arcsec-deflect"]
+    if pixels_deflect:
+        products += ["x-pixels-deflect", "y-pixels-deflect"]
+    products += ["kappa", "gamma", "gamma1", "gamma2"]
+    common = dict(prefix=prefix, pixel_arcsec=pixel_arcsec, size_arcsec=size_arcsec, centre=centre,
+                  cluster=cluster, team=team, version=version, dtype=dtype, overwrite=overwrite, cosmology=cosmo)
+    base_cards = [("HLSOURCE", str(source or getattr(model, "name", ""))[:68]),   # the model exported
+                  ("COSMO", cosmo.name[:68])]                                      # cosmology of D_LS/D_S
+    multi = n_planes(model) > 1
+    files = {}
+    if not multi:
+        if z_source is not None:
+            warnings.warn(f"{model.name} is a single-plane model: its D_LS/D_S = 1 map does not depend on the source "
+                          f"redshift; --z-source {z_source:g} is not used", UserWarning, stacklevel=2)
+        files.update(write_hff_maps(model, out_dir, products=products, z_magnif=zm, header_cards=base_cards,
+                                    **common))
+        zs_used = None
+    else:
+        if z_source is None:
+            raise multiplane_error(model)
+        zp = ",".join(f"{z:g}" for z in model.z_planes)
+
+        def cards(z):
+            eff = float(cosmo.lens_efficiency(model.z_lens, z))
+            return base_cards + [
+                ("MULTIPL", True, "multi-plane model: effective deflection"),
+                ("ZSEFF", float(z), "source z of the effective deflection"),
+                ("ZMAIN", float(model.z_lens), "main plane z: D_LS/D_S = 1 refers to it"),
+                ("EFFMAIN", eff, "(D_LS/D_S)(ZMAIN, ZSEFF) used to rescale"),
+                ("ZPLANES", zp[:68], "lens-plane redshifts"),
+                ("COMMENT", f"Multi-plane model, planes at z = {zp}: no single D_LS/D_S=1 map."[:72]),
+                ("COMMENT", "Effective deflection (theta - beta(z_s)) / (D_LS/D_S)(z_main, z_s),"),
+                ("COMMENT", f"z_s = ZSEFF = {z:g}, rescaled to D_LS/D_S = 1 of the main plane ZMAIN."[:72]),
+                ("COMMENT", "Exact for sources at ZSEFF only; approximate at other redshifts."),
+                ("COMMENT", "zNN-magnif: full multi-plane Jacobian determinant at ZSOURCE = ZSEFF."),
+            ]
+
+        # the magnification at z_source comes with the same evaluation; each other z needs its own
+        same = [z for z in zm if z == float(z_source)]
+        eff_lens = EffectiveDeflectionLens(model, z_source, cosmo)
+        files.update(write_hff_maps(eff_lens, out_dir, products=products, z_magnif=same or None,
+                                    magnification="determinant", header_cards=cards(float(z_source)), **common))
+        for z in zm:
+            if z in same:
+                continue
+            files.update(write_hff_maps(EffectiveDeflectionLens(model, z, cosmo), out_dir, products=(),
+                                        z_magnif=[z], magnification="determinant", header_cards=cards(z), **common))
+        zs_used = float(z_source)
+    any_file = next(iter(files.values()))
+    with fits.open(any_file) as h:
+        ny, nx = h[0].data.shape
+    return {"files": files, "nx": int(nx), "ny": int(ny), "pixel_arcsec": float(pixel_arcsec), "multiplane": multi,
+            "z_source": zs_used, "cosmology": cosmo.name, "version": __version__}

@@ -2,8 +2,8 @@
 
 Holds the frame -> pixel homography applied in ``jnp`` (``pixel_coords``), the bilinear / bicubic
 interpolation of the ghost-padded maps with its footprint mask (``interp``), the footprint tolerance
-``EDGE_TOL_PIX`` and the tracer test ``is_tracer``. It imports JAX only (nothing from the package), so
-every other submodule may import it.
+``EDGE_TOL_PIX``, the tracer test ``is_tracer`` and Keys' ghost border of a map (``pad_keys``). It imports
+nothing from the package, so every other submodule may import it.
 
 Interpolation (JAX; differentiable, jit-able): ``"bilinear"`` (default) or ``"bicubic"`` (Keys
 1981, IEEE Trans. ASSP 29, 1153, cubic convolution, a = -1/2, i.e. Catmull-Rom, with Keys' boundary condition
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 EDGE_TOL_PIX = 1e-6
 
@@ -73,3 +74,11 @@ def _interp_impl(ae, an, h, x, y, method):
 
 
 interp = jax.jit(_interp_impl, static_argnames=("method",))
+
+
+def pad_keys(a: np.ndarray) -> None:
+    """Fill the one-pixel ghost border of ``a`` in place (Keys 1981 boundary: f_-1 = 3 f_0 - 3 f_1 + f_2)."""
+    a[0, 1:-1] = 3 * a[1, 1:-1] - 3 * a[2, 1:-1] + a[3, 1:-1]
+    a[-1, 1:-1] = 3 * a[-2, 1:-1] - 3 * a[-3, 1:-1] + a[-4, 1:-1]
+    a[:, 0] = 3 * a[:, 1] - 3 * a[:, 2] + a[:, 3]
+    a[:, -1] = 3 * a[:, -2] - 3 * a[:, -3] + a[:, -4]

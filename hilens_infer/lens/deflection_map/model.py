@@ -1,10 +1,9 @@
 """The lens model of a deflection map: :class:`DeflectionMapLens` (a JAX pytree) and its :class:`MapInfo`.
 
 Holds the data model: validation of the fields, the pytree protocol, the ``LensModel`` interface
-(deflection, footprint check, source positions) evaluated through the kernels, and the variants
-(other options, another frame). It imports ``kernels`` and ``geometry`` of this package and
-``lens.base``, ``sky``, ``errors``, ``validate``, ``cosmology``; the constructors from files or arrays
-import ``read`` inside the call (``read`` builds this class), never at module level.
+(deflection, footprint check, source positions) evaluated through the kernels, the variants
+(other options, another frame), and the builder from pixel-axis arrays (:func:`build_map_lens`: validation,
+the gradient-field check :func:`curl_ratio`, conversion to frame arcsec), which ``read`` calls for files.
 
 Footprint: the interpolation domain is between the outermost pixel centres,
 0 <= i <= nx - 1, 0 <= j <= ny - 1 (a 1e-6 pixel tolerance absorbs round-off). Points outside
@@ -17,6 +16,8 @@ cannot run: traced calls behave as ``"mask"`` (zero deflection outside); call
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import math
 from dataclasses import dataclass, field
 
 import jax
@@ -28,9 +29,9 @@ from ...cosmology import Cosmology
 from ...errors import FileFormatError, FootprintError, InputError
 from ...sky import SkyFrame
 from ...validate import in_range
-from ..base import ray_shoot_single_plane, single_plane_efficiency
-from .geometry import apply_h_np, map_geometry, tuple33
-from .kernels import EDGE_TOL_PIX, interp, is_tracer, pixel_coords
+from ..base import canonical_form, ray_shoot_single_plane, single_plane_efficiency
+from .geometry import apply_h_np, check_equatorial, frame_at_centre, frame_at_reference, map_geometry, pix2world, tuple33
+from .kernels import EDGE_TOL_PIX, interp, is_tracer, pad_keys, pixel_coords
 
 INTERPOLATIONS = ("bilinear", "bicubic")
 OUTSIDE = ("raise", "mask")
@@ -72,7 +73,7 @@ class MapInfo:
 class DeflectionMapLens:
     """A lens model given by a deflection map on a pixel grid (HFF format), interpolated in JAX.
 
-    Build it with :func:`read_hff_maps` / :meth:`from_fits` (files) or :meth:`from_arrays`.
+    Build it with :func:`read_hff_maps` (files) or :meth:`from_arrays`.
     Satisfies :class:`~hilens_infer.lens.base.LensModel`: positions are arcsec offsets (x East,
     y North) in ``frame``; deflections (East, North) in arcsec for D_LS/D_S = 1.
 
@@ -137,13 +138,6 @@ class DeflectionMapLens:
 
     # ---- construction -------------------------------------------------------------------
     @classmethod
-    def from_fits(cls, x_path, y_path, z_lens: float, **kwargs) -> "DeflectionMapLens":
-        """Same as :func:`read_hff_maps`."""
-        from .read import read_hff_maps  # read builds this class: deferred import, no cycle
-
-        return read_hff_maps(x_path, y_path, z_lens, **kwargs)
-
-    @classmethod
     def from_arrays(cls, alpha_x, alpha_y, wcs: WCS, z_lens: float, *, unit: str = "arcsec",
                     name: str = "deflection map", frame: SkyFrame | str | None = None,
                     interpolation: str = "bilinear", outside: str = "raise",
@@ -154,14 +148,12 @@ class DeflectionMapLens:
         D_LS/D_S = 1; ``wcs``: their celestial WCS; ``frame``: a SkyFrame, ``"reference"`` (default:
         tangent point at CRVAL) or ``"centre"`` (the map centre).
         """
-        from .read import _as_2d, _build  # read builds this class: deferred import, no cycle
-
-        ax = _as_2d(alpha_x, paths[0])
-        ay = _as_2d(alpha_y, paths[1])
+        ax = as_2d(alpha_x, paths[0])
+        ay = as_2d(alpha_y, paths[1])
         w = wcs.celestial if wcs.naxis > 2 else wcs
         if not w.has_celestial:
             raise FileFormatError(paths[0], "no celestial WCS")
-        return _build(ax, ay, w, w, z_lens, unit, name, frame, interpolation, outside, paths, None)
+        return build_map_lens(ax, ay, w, w, z_lens, unit, name, frame, interpolation, outside, paths, None)
 
     # ---- properties -----------------------------------------------------------------------
     @property
@@ -186,6 +178,20 @@ class DeflectionMapLens:
         rotated maps points inside this box can still be outside (see :meth:`inside`).
         """
         return self.meta.footprint
+
+    def fingerprint(self) -> dict:
+        """Canonical description of the numbers (cache keys, ``lens/cache.py``): the SHA-256 of the padded
+        deflection arrays (little-endian float64, with their shapes), the homography, frame (deg), interpolation
+        and z_lens."""
+        h = hashlib.sha256()
+        for a in (self.alpha_east, self.alpha_north):
+            arr = np.ascontiguousarray(np.asarray(a, dtype="<f8"))
+            h.update(str(arr.shape).encode())
+            h.update(arr.tobytes())
+        return {"type": "DeflectionMapLens", "arrays_sha256": h.hexdigest(),
+                "pix_from_frame": canonical_form(np.asarray(self.pix_from_frame, dtype=float)),
+                "frame": [float(self.frame.ra0_deg), float(self.frame.dec0_deg)],
+                "interpolation": self.interpolation, "z_lens": float(self.z_lens)}
 
     def pixel_coordinates(self, x_arcsec, y_arcsec):
         """Frame offsets (arcsec) -> 0-based fractional map pixels (axis 1, axis 2) via the homography."""
@@ -275,3 +281,191 @@ class DeflectionMapLens:
                        geo.footprint, m.header_z_lens, m.lens_descriptor)
         return dataclasses.replace(self, frame=frame, alpha_east=ae, alpha_north=an,
                                    pix_from_frame=tuple33(geo.pix_from_frame), meta=info)
+
+
+# =============================================================================================
+# building from pixel-axis arrays (from_arrays, and read_hff_maps for files)
+# =============================================================================================
+_CHUNK_ROWS_READ = 512
+
+#: a deflection field is a gradient (alpha = grad psi of the lensing potential; Schneider, Ehlers & Falco 1992,
+#: Gravitational Lenses, ch. 5), so its curl vanishes; the pair is refused when the robust ratio
+#: median|curl alpha| / median|grad alpha| (:func:`curl_ratio`) exceeds this. A median, not an rms: the
+#: finite-difference curl of a singular or cuspy centre (SIS, point mass) is large on the few pixels next to
+#: it, and an rms let those refuse valid analytic maps (an SIS as an HFF pair gave rms(curl)/rms(div) =
+#: 0.058-0.094 at 500-6000 px). Measured (tests/test_bad_inputs_2.py, case ``hff-analytic``): Williams v4
+#: maps 3e-6, analytic SIS / point-mass / NFW maps (cored or not, 500-6000 px, float32/64, Dec 0-89) <= 2.1e-5;
+#: x and y swapped or one sign flipped: 0.33-0.90 (the curl becomes a shear component, of the order of
+#: grad alpha). 0.01 leaves a factor >= 30 on either side.
+GRADIENT_TOLERANCE = 0.01
+#: the curl check samples the map on at most this many pixels per axis (cost and memory bounded for any map)
+_CURL_SAMPLES = 800
+
+
+def curl_ratio(alpha_east, alpha_north, jacobian) -> float:
+    """median|curl alpha| / median|grad alpha| of a deflection map (dimensionless; ~0 for a gradient field).
+
+    ``alpha_east``, ``alpha_north``: (ny, nx) deflections [arcsec] along the frame's East/North axes on the
+    map's pixel grid; ``jacobian``: d(x, y)/d(pixel axis 1, 2) [arcsec/pixel]. Derivatives by central
+    differences (``numpy.gradient``) on a strided sub-grid, 2-pixel border dropped; chain rule
+    grad f = J^-T df/dp; |grad alpha| is the Frobenius norm of the 2x2 derivative matrix (so a pure shear
+    field such as a point mass, whose divergence vanishes, is measured as well). Medians, so that the few
+    pixels next to a singular centre, where finite differences fail, do not decide. NaN when the map has
+    no gradient at all (a constant field).
+    """
+    ae = np.asarray(alpha_east, dtype=float)
+    an = np.asarray(alpha_north, dtype=float)
+    k = max(1, int(math.ceil(max(ae.shape) / _CURL_SAMPLES)))
+    ae, an = ae[::k, ::k], an[::k, ::k]
+    if min(ae.shape) < 6:
+        return float("nan")
+    g = np.linalg.inv(np.asarray(jacobian, dtype=float) * k).T
+    dae_p2, dae_p1 = np.gradient(ae)
+    dan_p2, dan_p1 = np.gradient(an)
+    dae_x = g[0, 0] * dae_p1 + g[0, 1] * dae_p2
+    dae_y = g[1, 0] * dae_p1 + g[1, 1] * dae_p2
+    dan_x = g[0, 0] * dan_p1 + g[0, 1] * dan_p2
+    dan_y = g[1, 0] * dan_p1 + g[1, 1] * dan_p2
+    sl = (slice(2, -2), slice(2, -2))
+    curl = float(np.median(np.abs(dan_x - dae_y)[sl]))
+    grad = float(np.median(np.sqrt(dae_x ** 2 + dae_y ** 2 + dan_x ** 2 + dan_y ** 2)[sl]))
+    if grad == 0.0:
+        return float("nan") if curl == 0.0 else float("inf")
+    return curl / grad
+
+
+_RATIO = "median|curl|/median|grad alpha|"
+
+
+def _check_gradient(ae, an, jac, vm, px_path, py_path) -> None:
+    """Refuse a pair whose deflection is not a gradient field, saying when the swapped pair would be one."""
+    r = curl_ratio(ae, an, jac)
+    if not r > GRADIENT_TOLERANCE:
+        return
+    # the same files read the other way round: pixel-axis components (A1, A2) -> (A2, A1)
+    inv = np.linalg.inv(vm)
+    a1 = inv[0, 0] * ae + inv[0, 1] * an
+    a2 = inv[1, 0] * ae + inv[1, 1] * an
+    rs = curl_ratio(vm[0, 0] * a2 + vm[0, 1] * a1, vm[1, 0] * a2 + vm[1, 1] * a1, jac)
+    if rs <= GRADIENT_TOLERANCE:
+        raise FileFormatError(px_path, f"the x and y maps look swapped: as given, {_RATIO} of the "
+                                       f"deflection = {r:.3g} (a deflection field is a gradient, so ~0 is expected), "
+                                       f"with the files the other way round {rs:.3g}; give the x map first: "
+                                       f"'{py_path},{px_path}'")
+    raise FileFormatError(px_path, f"the pair ({px_path}, {py_path}) is not a deflection field: {_RATIO} = "
+                                   f"{r:.3g} (expected <= {GRADIENT_TOLERANCE}; a deflection is the gradient of the "
+                                   f"lensing potential); check the files, their units and signs")
+
+
+def as_2d(data, path):
+    """``data`` as a 2-D real array of at least 3 x 3 pixels (degenerate leading axes dropped), else a
+    FileFormatError naming ``path``."""
+    shape = tuple(data.shape)
+    if len(shape) < 2 or any(n != 1 for n in shape[:-2]):
+        raise FileFormatError(path, f"deflection map must be 2-D (optionally with degenerate extra axes), got shape {shape}")
+    if len(shape) > 2:
+        data = data.reshape(shape[-2:])
+    if min(data.shape) < 3:
+        raise FileFormatError(path, f"deflection map must be at least 3 x 3 pixels, got {data.shape[::-1]} (nx, ny)")
+    if not np.issubdtype(data.dtype, np.number) or np.issubdtype(data.dtype, np.complexfloating):
+        raise FileFormatError(path, f"deflection map must hold real numbers, got dtype {data.dtype}")
+    return data
+
+
+def _compare_wcs(wx: WCS, wy: WCS, shape, px_path, py_path):
+    ny, nx = shape
+    pi = np.array([0, nx - 1, 0, nx - 1, (nx - 1) / 2.0])
+    pj = np.array([0, 0, ny - 1, ny - 1, (ny - 1) / 2.0])
+    rx, dx = pix2world(wx, pi, pj)
+    ry, dy = pix2world(wy, pi, pj)
+    dra = (np.mod(rx - ry + 180.0, 360.0) - 180.0) * np.cos(np.deg2rad(dx))
+    sep_arcsec = np.hypot(dra, dx - dy) * 3600.0
+    scale = np.abs(np.linalg.det(wx.pixel_scale_matrix)) ** 0.5 * 3600.0
+    worst = float(np.max(sep_arcsec) / scale)
+    if not np.isfinite(worst) or worst > 1e-3:
+        raise FileFormatError(py_path, f"WCS differs from that of {px_path}: the same pixel maps to sky "
+                                       f"positions {worst:.3g} pixel apart (tolerance 1e-3 pixel)")
+
+
+class _NonFinite:
+    def __init__(self):
+        self.n = 0
+        self.first = []
+        self.box = [np.inf, -np.inf, np.inf, -np.inf]
+
+    def add(self, block, row0):
+        bad = ~np.isfinite(block)
+        k = int(np.count_nonzero(bad))
+        if not k:
+            return
+        self.n += k
+        jj, ii = np.nonzero(bad)
+        jj = jj + row0
+        self.box = [min(self.box[0], ii.min()), max(self.box[1], ii.max()),
+                    min(self.box[2], jj.min()), max(self.box[3], jj.max())]
+        for i, j in zip(ii[:3], jj[:3]):
+            if len(self.first) < 3:
+                self.first.append((int(i), int(j)))
+
+    def message(self, total):
+        pts = ", ".join(f"({i}, {j})" for i, j in self.first)
+        b = [int(v) for v in self.box]
+        return (f"{self.n} of {total} pixel(s) are NaN or infinite, within 0-based pixel x (FITS axis 1) "
+                f"{b[0]}..{b[1]} and y (axis 2) {b[2]}..{b[3]}; first at (x, y) = {pts}")
+
+
+def build_map_lens(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, outside, paths, header_z_lens,
+           check_gradient: bool = True):
+    """A :class:`DeflectionMapLens` from pixel-axis deflection maps (FITS axes 1/2, numpy order [j, i], in
+    ``unit`` 'arcsec' or 'pixels', D_LS/D_S = 1) with their celestial WCS ``wx``/``wy``: validated (shapes, WCS,
+    finite values, a gradient field unless ``check_gradient`` is False), converted to frame (East, North)
+    arcsec, padded with Keys' ghost border. ``paths`` name the two maps in errors; ``header_z_lens`` is kept in
+    :class:`MapInfo`."""
+    px_path, py_path = paths
+    if data_x.shape != data_y.shape:
+        raise FileFormatError(py_path, f"shape (ny, nx) = {data_y.shape} differs from {data_x.shape} of {px_path}")
+    shape = data_x.shape
+    check_equatorial(wx, px_path)
+    check_equatorial(wy, py_path)
+    _compare_wcs(wx, wy, shape, px_path, py_path)
+    z_lens = in_range("z_lens", z_lens, 0.0, None, lo_open=True)
+    if interpolation not in INTERPOLATIONS:
+        raise InputError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
+    if outside not in OUTSIDE:
+        raise InputError(f"outside must be one of {OUTSIDE}, got {outside!r}")
+    if frame is None or (isinstance(frame, str) and frame == "reference"):
+        frame = frame_at_reference(wx)
+    elif isinstance(frame, str) and frame == "centre":
+        frame = frame_at_centre(wx, shape)
+    elif not isinstance(frame, SkyFrame):
+        raise InputError(f"frame must be a SkyFrame, 'reference' or 'centre', got {frame!r}")
+    geo = map_geometry(wx, shape, frame, px_path)
+    jac = geo.jacobian
+    scales = np.hypot(jac[0], jac[1])
+    vm = jac if unit == "pixels" else jac / scales[None, :]
+
+    ny, nx = shape
+    ae = np.empty((ny + 2, nx + 2), dtype=np.float64)
+    an = np.empty((ny + 2, nx + 2), dtype=np.float64)
+    badx, bady = _NonFinite(), _NonFinite()
+    for r0 in range(0, ny, _CHUNK_ROWS_READ):
+        r1 = min(ny, r0 + _CHUNK_ROWS_READ)
+        bx = np.asarray(data_x[r0:r1], dtype=np.float64)  # byte order and float32 handled here
+        by = np.asarray(data_y[r0:r1], dtype=np.float64)
+        badx.add(bx, r0)
+        bady.add(by, r0)
+        ae[1 + r0:1 + r1, 1:-1] = vm[0, 0] * bx + vm[0, 1] * by
+        an[1 + r0:1 + r1, 1:-1] = vm[1, 0] * bx + vm[1, 1] * by
+    if badx.n or bady.n:
+        which, other, bad = (px_path, py_path, badx) if badx.n else (py_path, px_path, bady)
+        extra = f" ({other} has {bady.n if badx.n else badx.n} too)" if (badx.n and bady.n) else ""
+        raise FileFormatError(which, bad.message(nx * ny) + extra)
+    if check_gradient:
+        _check_gradient(ae[1:-1, 1:-1], an[1:-1, 1:-1], jac, vm, px_path, py_path)
+    for a in (ae, an):
+        pad_keys(a)
+    info = MapInfo(wx, px_path, py_path, unit, data_x.dtype, jac, vm, geo.fit_error_pix, geo.footprint,
+                   header_z_lens)
+    return DeflectionMapLens(name=str(name), z_lens=z_lens, frame=frame, alpha_east=jnp.asarray(ae),
+                             alpha_north=jnp.asarray(an), pix_from_frame=tuple33(geo.pix_from_frame),
+                             interpolation=interpolation, outside=outside, meta=info)

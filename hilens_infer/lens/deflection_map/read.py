@@ -2,11 +2,9 @@
 
 Holds the file side (after astropy io/fits: file handling apart from the data model): opening the
 image HDU, unit detection, the checks of data, headers and WCS of an x/y pair (shape, equatorial
-WCS, same sky positions, no NaN/inf), the conversion of pixel-axis deflections to frame (East,
-North) arcsec with the ghost border (``_build``), :func:`read_hff_maps`, and locating a pair
-(explicit, a directory with a glob prefix, or an x file and its y twin: :func:`find_hff_pair`,
-:func:`open_hff_lens`). It imports ``model`` and ``geometry`` of this package, ``sky``, ``errors``,
-``validate`` and astropy.
+WCS cards), :func:`read_hff_maps` (the arrays go to ``model.build_map_lens``: validation, conversion to
+frame arcsec, ghost border), and locating a pair (explicit, a directory with a glob prefix, or an x file
+and its y twin: :func:`find_hff_pair`, :func:`open_hff_lens`).
 """
 from __future__ import annotations
 
@@ -17,100 +15,13 @@ import re
 import warnings
 from pathlib import Path
 
-import jax.numpy as jnp
 import numpy as np
 from astropy.io import fits
 from astropy.wcs import WCS
 
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame, celestial_wcs
-from ...validate import in_range
-from .geometry import check_equatorial, frame_at_centre, frame_at_reference, map_geometry, pix2world, tuple33
-from .model import INTERPOLATIONS, OUTSIDE, DeflectionMapLens, MapInfo
-
-_CHUNK_ROWS_READ = 512
-
-#: a deflection field is a gradient (alpha = grad psi of the lensing potential; Schneider, Ehlers & Falco 1992,
-#: Gravitational Lenses, ch. 5), so its curl vanishes; the pair is refused when the robust ratio
-#: median|curl alpha| / median|grad alpha| (:func:`curl_ratio`) exceeds this. A median, not an rms: the
-#: finite-difference curl of a singular or cuspy centre (SIS, point mass) is large on the few pixels next to
-#: it, and an rms let those refuse valid analytic maps (an SIS as an HFF pair gave rms(curl)/rms(div) =
-#: 0.058-0.094 at 500-6000 px). Measured (tests/test_bad_inputs_2.py, case ``hff-analytic``): Williams v4
-#: maps 3e-6, analytic SIS / point-mass / NFW maps (cored or not, 500-6000 px, float32/64, Dec 0-89) <= 2.1e-5;
-#: x and y swapped or one sign flipped: 0.33-0.90 (the curl becomes a shear component, of the order of
-#: grad alpha). 0.01 leaves a factor >= 30 on either side.
-GRADIENT_TOLERANCE = 0.01
-#: the curl check samples the map on at most this many pixels per axis (cost and memory bounded for any map)
-_CURL_SAMPLES = 800
-
-
-def curl_ratio(alpha_east, alpha_north, jacobian) -> float:
-    """median|curl alpha| / median|grad alpha| of a deflection map (dimensionless; ~0 for a gradient field).
-
-    ``alpha_east``, ``alpha_north``: (ny, nx) deflections [arcsec] along the frame's East/North axes on the
-    map's pixel grid; ``jacobian``: d(x, y)/d(pixel axis 1, 2) [arcsec/pixel]. Derivatives by central
-    differences (``numpy.gradient``) on a strided sub-grid, 2-pixel border dropped; chain rule
-    grad f = J^-T df/dp; |grad alpha| is the Frobenius norm of the 2x2 derivative matrix (so a pure shear
-    field such as a point mass, whose divergence vanishes, is measured as well). Medians, so that the few
-    pixels next to a singular centre, where finite differences fail, do not decide. NaN when the map has
-    no gradient at all (a constant field).
-    """
-    ae = np.asarray(alpha_east, dtype=float)
-    an = np.asarray(alpha_north, dtype=float)
-    k = max(1, int(math.ceil(max(ae.shape) / _CURL_SAMPLES)))
-    ae, an = ae[::k, ::k], an[::k, ::k]
-    if min(ae.shape) < 6:
-        return float("nan")
-    g = np.linalg.inv(np.asarray(jacobian, dtype=float) * k).T
-    dae_p2, dae_p1 = np.gradient(ae)
-    dan_p2, dan_p1 = np.gradient(an)
-    dae_x = g[0, 0] * dae_p1 + g[0, 1] * dae_p2
-    dae_y = g[1, 0] * dae_p1 + g[1, 1] * dae_p2
-    dan_x = g[0, 0] * dan_p1 + g[0, 1] * dan_p2
-    dan_y = g[1, 0] * dan_p1 + g[1, 1] * dan_p2
-    sl = (slice(2, -2), slice(2, -2))
-    curl = float(np.median(np.abs(dan_x - dae_y)[sl]))
-    grad = float(np.median(np.sqrt(dae_x ** 2 + dae_y ** 2 + dan_x ** 2 + dan_y ** 2)[sl]))
-    if grad == 0.0:
-        return float("nan") if curl == 0.0 else float("inf")
-    return curl / grad
-
-
-_RATIO = "median|curl|/median|grad alpha|"
-
-
-def _check_gradient(ae, an, jac, vm, px_path, py_path) -> None:
-    """Refuse a pair whose deflection is not a gradient field, saying when the swapped pair would be one."""
-    r = curl_ratio(ae, an, jac)
-    if not r > GRADIENT_TOLERANCE:
-        return
-    # the same files read the other way round: pixel-axis components (A1, A2) -> (A2, A1)
-    inv = np.linalg.inv(vm)
-    a1 = inv[0, 0] * ae + inv[0, 1] * an
-    a2 = inv[1, 0] * ae + inv[1, 1] * an
-    rs = curl_ratio(vm[0, 0] * a2 + vm[0, 1] * a1, vm[1, 0] * a2 + vm[1, 1] * a1, jac)
-    if rs <= GRADIENT_TOLERANCE:
-        raise FileFormatError(px_path, f"the x and y maps look swapped: as given, {_RATIO} of the "
-                                       f"deflection = {r:.3g} (a deflection field is a gradient, so ~0 is expected), "
-                                       f"with the files the other way round {rs:.3g}; give the x map first: "
-                                       f"'{py_path},{px_path}'")
-    raise FileFormatError(px_path, f"the pair ({px_path}, {py_path}) is not a deflection field: {_RATIO} = "
-                                   f"{r:.3g} (expected <= {GRADIENT_TOLERANCE}; a deflection is the gradient of the "
-                                   f"lensing potential); check the files, their units and signs")
-
-
-def _as_2d(data, path):
-    shape = tuple(data.shape)
-    if len(shape) < 2 or any(n != 1 for n in shape[:-2]):
-        raise FileFormatError(path, f"deflection map must be 2-D (optionally with degenerate extra axes), got shape {shape}")
-    if len(shape) > 2:
-        data = data.reshape(shape[-2:])
-    if min(data.shape) < 3:
-        raise FileFormatError(path, f"deflection map must be at least 3 x 3 pixels, got {data.shape[::-1]} (nx, ny)")
-    if not np.issubdtype(data.dtype, np.number) or np.issubdtype(data.dtype, np.complexfloating):
-        raise FileFormatError(path, f"deflection map must hold real numbers, got dtype {data.dtype}")
-    return data
-
+from .model import DeflectionMapLens, as_2d, build_map_lens
 
 def _open_map(path, memmap=True):
     """(hdul, data, header, hdu index) of the primary HDU or the first image extension."""
@@ -164,109 +75,6 @@ def _detect_unit(path, header, unit):
                                 "or unit='pixels'")
 
 
-def _compare_wcs(wx: WCS, wy: WCS, shape, px_path, py_path):
-    ny, nx = shape
-    pi = np.array([0, nx - 1, 0, nx - 1, (nx - 1) / 2.0])
-    pj = np.array([0, 0, ny - 1, ny - 1, (ny - 1) / 2.0])
-    rx, dx = pix2world(wx, pi, pj)
-    ry, dy = pix2world(wy, pi, pj)
-    dra = (np.mod(rx - ry + 180.0, 360.0) - 180.0) * np.cos(np.deg2rad(dx))
-    sep_arcsec = np.hypot(dra, dx - dy) * 3600.0
-    scale = np.abs(np.linalg.det(wx.pixel_scale_matrix)) ** 0.5 * 3600.0
-    worst = float(np.max(sep_arcsec) / scale)
-    if not np.isfinite(worst) or worst > 1e-3:
-        raise FileFormatError(py_path, f"WCS differs from that of {px_path}: the same pixel maps to sky "
-                                       f"positions {worst:.3g} pixel apart (tolerance 1e-3 pixel)")
-
-
-class _NonFinite:
-    def __init__(self):
-        self.n = 0
-        self.first = []
-        self.box = [np.inf, -np.inf, np.inf, -np.inf]
-
-    def add(self, block, row0):
-        bad = ~np.isfinite(block)
-        k = int(np.count_nonzero(bad))
-        if not k:
-            return
-        self.n += k
-        jj, ii = np.nonzero(bad)
-        jj = jj + row0
-        self.box = [min(self.box[0], ii.min()), max(self.box[1], ii.max()),
-                    min(self.box[2], jj.min()), max(self.box[3], jj.max())]
-        for i, j in zip(ii[:3], jj[:3]):
-            if len(self.first) < 3:
-                self.first.append((int(i), int(j)))
-
-    def message(self, total):
-        pts = ", ".join(f"({i}, {j})" for i, j in self.first)
-        b = [int(v) for v in self.box]
-        return (f"{self.n} of {total} pixel(s) are NaN or infinite, within 0-based pixel x (FITS axis 1) "
-                f"{b[0]}..{b[1]} and y (axis 2) {b[2]}..{b[3]}; first at (x, y) = {pts}")
-
-
-def _build(data_x, data_y, wx, wy, z_lens, unit, name, frame, interpolation, outside, paths, header_z_lens,
-           check_gradient: bool = True):
-    """Validate, convert pixel-axis deflections to frame (East, North) arcsec, pad, wrap."""
-    px_path, py_path = paths
-    if data_x.shape != data_y.shape:
-        raise FileFormatError(py_path, f"shape (ny, nx) = {data_y.shape} differs from {data_x.shape} of {px_path}")
-    shape = data_x.shape
-    check_equatorial(wx, px_path)
-    check_equatorial(wy, py_path)
-    _compare_wcs(wx, wy, shape, px_path, py_path)
-    z_lens = in_range("z_lens", z_lens, 0.0, None, lo_open=True)
-    if interpolation not in INTERPOLATIONS:
-        raise InputError(f"interpolation must be one of {INTERPOLATIONS}, got {interpolation!r}")
-    if outside not in OUTSIDE:
-        raise InputError(f"outside must be one of {OUTSIDE}, got {outside!r}")
-    if frame is None or (isinstance(frame, str) and frame == "reference"):
-        frame = frame_at_reference(wx)
-    elif isinstance(frame, str) and frame == "centre":
-        frame = frame_at_centre(wx, shape)
-    elif not isinstance(frame, SkyFrame):
-        raise InputError(f"frame must be a SkyFrame, 'reference' or 'centre', got {frame!r}")
-    geo = map_geometry(wx, shape, frame, px_path)
-    jac = geo.jacobian
-    scales = np.hypot(jac[0], jac[1])
-    vm = jac if unit == "pixels" else jac / scales[None, :]
-
-    ny, nx = shape
-    ae = np.empty((ny + 2, nx + 2), dtype=np.float64)
-    an = np.empty((ny + 2, nx + 2), dtype=np.float64)
-    badx, bady = _NonFinite(), _NonFinite()
-    for r0 in range(0, ny, _CHUNK_ROWS_READ):
-        r1 = min(ny, r0 + _CHUNK_ROWS_READ)
-        bx = np.asarray(data_x[r0:r1], dtype=np.float64)  # byte order and float32 handled here
-        by = np.asarray(data_y[r0:r1], dtype=np.float64)
-        badx.add(bx, r0)
-        bady.add(by, r0)
-        ae[1 + r0:1 + r1, 1:-1] = vm[0, 0] * bx + vm[0, 1] * by
-        an[1 + r0:1 + r1, 1:-1] = vm[1, 0] * bx + vm[1, 1] * by
-    if badx.n or bady.n:
-        which, other, bad = (px_path, py_path, badx) if badx.n else (py_path, px_path, bady)
-        extra = f" ({other} has {bady.n if badx.n else badx.n} too)" if (badx.n and bady.n) else ""
-        raise FileFormatError(which, bad.message(nx * ny) + extra)
-    if check_gradient:
-        _check_gradient(ae[1:-1, 1:-1], an[1:-1, 1:-1], jac, vm, px_path, py_path)
-    for a in (ae, an):
-        pad_keys(a)
-    info = MapInfo(wx, px_path, py_path, unit, data_x.dtype, jac, vm, geo.fit_error_pix, geo.footprint,
-                   header_z_lens)
-    return DeflectionMapLens(name=str(name), z_lens=z_lens, frame=frame, alpha_east=jnp.asarray(ae),
-                             alpha_north=jnp.asarray(an), pix_from_frame=tuple33(geo.pix_from_frame),
-                             interpolation=interpolation, outside=outside, meta=info)
-
-
-def pad_keys(a: np.ndarray) -> None:
-    """Fill the one-pixel ghost border of ``a`` in place (Keys 1981 boundary: f_-1 = 3 f_0 - 3 f_1 + f_2)."""
-    a[0, 1:-1] = 3 * a[1, 1:-1] - 3 * a[2, 1:-1] + a[3, 1:-1]
-    a[-1, 1:-1] = 3 * a[-2, 1:-1] - 3 * a[-3, 1:-1] + a[-4, 1:-1]
-    a[:, 0] = 3 * a[:, 1] - 3 * a[:, 2] + a[:, 3]
-    a[:, -1] = 3 * a[:, -2] - 3 * a[:, -3] + a[:, -4]
-
-
 def _default_name(x_path) -> str:
     n = Path(x_path).name
     n = re.sub(r"\.fits(\.gz)?$", "", n, flags=re.I)
@@ -299,8 +107,8 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
     interpolation, outside:
         See :class:`DeflectionMapLens`.
     check_gradient:
-        Refuse a pair that is not a gradient field (median|curl|/median|grad alpha| > :data:`GRADIENT_TOLERANCE`,
-        :func:`curl_ratio`): the x and
+        Refuse a pair that is not a gradient field (median|curl|/median|grad alpha| > :data:`~.model.GRADIENT_TOLERANCE`,
+        :func:`~.model.curl_ratio`): the x and
         y files swapped, a component with the wrong sign, or not deflections at all. File names that say the
         opposite axis (``y-...-deflect`` given as the x map) are refused too.
 
@@ -330,8 +138,8 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
         wy = celestial_wcs(heady, y_path)
         _check_wcs_cards(headx, x_path)
         _check_wcs_cards(heady, y_path)
-        dx = _as_2d(dx, x_path)
-        dy = _as_2d(dy, y_path)
+        dx = as_2d(dx, x_path)
+        dy = as_2d(dy, y_path)
         ux = _detect_unit(x_path, headx, unit)
         uy = _detect_unit(y_path, heady, unit)
         if ux != uy:
@@ -340,8 +148,8 @@ def read_hff_maps(x_path, y_path, z_lens: float, *, name: str | None = None, fra
         if hz is not None and abs(float(hz) - float(z_lens)) > 1e-6:
             warnings.warn(f"{x_path}: header ZLENS = {hz} differs from the given z_lens = {z_lens}; using {z_lens}",
                           stacklevel=2)
-        lens = _build(dx, dy, wx, wy, z_lens, ux, name or _default_name(x_path), frame, interpolation, outside,
-                      (str(x_path), str(y_path)), hz, check_gradient)
+        lens = build_map_lens(dx, dy, wx, wy, z_lens, ux, name or _default_name(x_path), frame, interpolation, outside,
+                              (str(x_path), str(y_path)), hz, check_gradient)
     finally:
         del dx, dy
         hx.close()

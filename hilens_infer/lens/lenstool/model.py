@@ -41,7 +41,7 @@ import numpy as np
 from ...cosmology import Cosmology
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
-from ..base import check_source_behind
+from ..base import check_source_behind, cosmology_fingerprint
 from ..multiplane import MultiPlaneLens
 from .frame import internal_to_lt, kpc_function, lt_to_internal, par_reference, lenstool_cosmology, radec_to_lenstool
 from .par import ParFile, entry_value, z_m_limits, read_par
@@ -71,6 +71,8 @@ class LenstoolModel:
     #: ``source_positions`` runs module-level compiled kernels with the potentials as arguments, so callers
     #: need not wrap it in ``jax.jit`` (raytrace.imagefinding evaluates it directly: no per-redshift compile)
     source_positions_compiled = True
+    #: hundreds of potentials, possibly several planes: worth tabulating (:func:`~hilens_infer.lens.base.is_slow`)
+    slow_to_evaluate = True
 
     def __init__(self, potentials: Sequence[LenstoolPotential], frame: SkyFrame, cosmology: Cosmology,
                  name: str = "lenstool", path: str | None = None, metadata: dict | None = None,
@@ -225,6 +227,28 @@ class LenstoolModel:
         """None: the model is defined everywhere (its ``champ`` is kept in ``metadata``)."""
         return None
 
+    def field_box(self):
+        """(xmin, xmax, ymin, ymax) arcsec (x East, y North) of the model's ``champ`` block, or None without one.
+
+        Lenstool's ``champ`` gives ``xmin xmax ymin ymax`` in its own coordinates (+x West), or
+        ``dmax`` (half width); the East axis is x_internal = -x_lenstool (to < 0.01" over an HST field).
+        """
+        ch = (self.metadata.get("other_blocks") or {}).get("champ")
+        if ch:
+            d = ch[0]
+            try:
+                if all(k in d for k in ("xmin", "xmax", "ymin", "ymax")):
+                    xmin, xmax, ymin, ymax = (float(str(d[k]).split()[0]) for k in ("xmin", "xmax", "ymin", "ymax"))
+                    if xmin < xmax and ymin < ymax:
+                        return (-xmax, -xmin, ymin, ymax)
+                if "dmax" in d:
+                    r = float(str(d["dmax"]).split()[0])
+                    if r > 0:
+                        return (-r, r, -r, r)
+            except ValueError:
+                pass
+        return None
+
     def fingerprint(self) -> dict:
         """Canonical description of the model's numbers (for cache keys; see ``lens/cache.py``).
 
@@ -233,8 +257,6 @@ class LenstoolModel:
         metadata and realisation bookkeeping are left out: two models with the same numbers give
         the same fingerprint.
         """
-        from ..cache import cosmology_fingerprint
-
         return {"type": "LenstoolModel", "frame": [float(self.frame.ra0_deg), float(self.frame.dec0_deg)],
                 "cosmology": cosmology_fingerprint(self.cosmology), "z_lens": self.z_lens,
                 "z_planes": [float(z) for z in self.z_planes], "main_plane": self.multiplane.main_plane,

@@ -6,14 +6,13 @@ potfile definitions of ``bestopt.par`` with their members among a model's potent
 realisations rescale (``realisations``). A potfile member (a potential of ``best.par`` named after a
 catalogue id of that potfile, at its ``zlens``) scales as sigma = sigma* 10^(0.4 (mag0 - mag) / vdslope),
 rcut = rcut* 10^(0.4 (mag0 - mag) 2 / slope) (``set_potfile.c``, ``scale_pot``). Imports ``par``,
-``frame`` and ``potentials`` (the model only for annotations).
+``frame`` and ``potentials``.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -22,8 +21,6 @@ from .frame import lenstool_to_radec, radec_to_lenstool
 from .par import ParBlock, ParFile, fmt_loc, entry_value
 from .potentials import TOL_Z, LenstoolPotential, pow10
 
-if TYPE_CHECKING:
-    from .model import LenstoolModel
 
 def potfile_potentials(par: ParFile, block: ParBlock, kpc_of, ref) -> list:
     """The clumps of a ``potfile`` block of the model file (set_potfile.c, ftype 1/3, profil 81).
@@ -155,8 +152,9 @@ class _Potfile:
     members: list          # indices into model.potentials
 
 
-def potfile_definitions(opt: ParFile, model: LenstoolModel) -> list:
-    """Potfile definitions of bestopt.par with their members among the model's potentials."""
+def potfile_definitions(opt: ParFile, potentials, model_path) -> list:
+    """Potfile definitions of bestopt.par with their members among a model's ``potentials``
+    (:class:`LenstoolPotential`, file order; ``model_path`` names the model file in errors)."""
     out = []
     base = Path(opt.path).parent
     for j, b in enumerate(opt.blocks_of("potfile")):
@@ -184,14 +182,14 @@ def potfile_definitions(opt: ParFile, model: LenstoolModel) -> list:
                 t = line.split()
                 if t and not t[0].startswith("#"):
                     ids.add(t[0])
-        members = [i for i, p in enumerate(model.potentials)
+        members = [i for i, p in enumerate(potentials)
                    if p.name in ids and abs(p.z_lens - zl) <= TOL_Z and p.mag != 0]
         # consistency: the best model's members follow one scaling relation
         if members:
-            s = np.array([model.potentials[i].v_disp_kms / pow10(0.4 * (mag0 - model.potentials[i].mag) / vdslope)
+            s = np.array([potentials[i].v_disp_kms / pow10(0.4 * (mag0 - potentials[i].mag) / vdslope)
                           for i in members])
             if s.max() - s.min() > 1e-3 * max(abs(s.mean()), 1e-30):
-                raise FileFormatError(opt.path, f"{fmt_loc(b)}: the potentials of {model.path} named after "
+                raise FileFormatError(opt.path, f"{fmt_loc(b)}: the potentials of {model_path} named after "
                                                 f"{cat.name} do not follow one sigma scaling relation "
                                                 f"(sigma* from {s.min():.4g} to {s.max():.4g} km/s)", b.line)
         out.append(_Potfile(index=j, path=str(cat), zlens=zl, mag0=mag0, slope=slope, vdslope=vdslope,

@@ -3,9 +3,8 @@
 :func:`read_bayes` (``bayes.dat`` / ``bayestot.dat``: :class:`BayesSamples`, :class:`BayesColumn`),
 :func:`free_parameters` of an optimisation file (``bestopt.par``), the check that both agree, and
 ``RealisationSource``, which :meth:`~hilens_infer.lens.lenstool.LenstoolModel.realisation` uses to
-build the k-th sample (potentials by name, system redshifts, potfile scaling relations). Imports
-``par``, ``frame``, ``potentials`` and ``potfile`` (the model only for annotations; it calls
-methods of the model it is given).
+build the k-th sample (potentials by name, system redshifts, potfile scaling relations) of any
+:class:`RealisedModel`.
 
 * **bayes.dat** columns (``#``-lines, in order): ``#Nsample``, ``#ln(Lhood)``, then per optimised
   potential ``#NAME : x (arcsec)``, ``y (arcsec)``, ``emass`` (or ``gamma`` for profil 14),
@@ -20,7 +19,7 @@ import math
 import re
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -30,8 +29,22 @@ from .par import ParFile, fmt_loc, is_float, entry_value, z_m_limits, read_par
 from .potentials import LenstoolPotential, pow10
 from .potfile import potfile_definitions
 
-if TYPE_CHECKING:
-    from .model import LenstoolModel
+
+
+class RealisedModel(Protocol):
+    """What :class:`RealisationSource` uses of the model it turns into realisations
+    (:class:`~hilens_infer.lens.lenstool.LenstoolModel` implements it): the model file (``path``), its potentials
+    (file order), optimised system redshifts, cosmology (kpc <-> arcsec of the samples), metadata, and
+    ``copy``, which builds the realisation from new potentials, name, system redshifts and metadata."""
+
+    name: str
+    path: str | None
+    potentials: list
+    system_redshifts: dict
+    cosmology: object
+    metadata: dict
+
+    def copy(self, potentials=None, name=None, system_redshifts=None, metadata=None): ...
 
 # =============================================================================================
 # bayes.dat
@@ -192,7 +205,7 @@ def free_parameters(par: ParFile) -> list:
 class RealisationSource:
     """bayes.dat + bestopt.par of a model, checked against each other, producing realisations."""
 
-    def __init__(self, model: LenstoolModel, samples: BayesSamples, bestopt_path: str | None,
+    def __init__(self, model: RealisedModel, samples: BayesSamples, bestopt_path: str | None,
                  potfiles: list):
         self.model = model
         self.samples = samples
@@ -200,7 +213,7 @@ class RealisationSource:
         self.potfiles = potfiles
 
     @classmethod
-    def discover(cls, model: LenstoolModel):
+    def discover(cls, model: RealisedModel):
         if model.path is None:
             return None
         d = Path(model.path).parent
@@ -211,19 +224,19 @@ class RealisationSource:
         return cls.load(model, bayes, bestopt if bestopt.is_file() else None)
 
     @classmethod
-    def load(cls, model: LenstoolModel, bayes: Path, bestopt: Path | None):
+    def load(cls, model: RealisedModel, bayes: Path, bestopt: Path | None):
         samples = read_bayes(bayes)
         potfiles: list = []
         if bestopt is not None:
             opt = read_par(bestopt)
             _check_columns(samples, opt)
-            potfiles = potfile_definitions(opt, model)
+            potfiles = potfile_definitions(opt, model.potentials, model.path)
         elif any(c.kind == "potfile" for c in samples.columns):
             raise FileFormatError(str(bayes), "has potfile columns but there is no bestopt.par next to it "
                                               "(needed for the potfile scaling relations)")
         return cls(model, samples, str(bestopt) if bestopt else None, potfiles)
 
-    def model_for(self, k: int) -> LenstoolModel:
+    def model_for(self, k: int) -> RealisedModel:
         m = self.model
         row = self.samples.data[k]
         pots = list(m.potentials)
