@@ -43,7 +43,8 @@ from ..cosmology import Cosmology, hff_cosmology
 from ..errors import InputError
 from ..lens.registry import expand_lens_specs, lens_descriptor_record, load_lens
 from ..raytrace.imagefinding import find_images, point_magnification, trace_points
-from .catalogue import ImageCatalogue
+from ..lens import ImageCatalogue
+from ..lens.base import model_cosmology
 from .sets import DEFAULT_SIGMA_POS_ARCSEC, ImageSet, as_image_set
 from .weights import image_weights
 
@@ -182,8 +183,7 @@ def _model_cosmology(model, cosmology) -> Cosmology:
         return Cosmology.planck15()
     if cosmology != "model":
         raise InputError(f"cosmology must be 'model', 'planck15' or a Cosmology, got {cosmology!r}")
-    own = getattr(model, "cosmology", None)
-    return own if isinstance(own, Cosmology) else hff_cosmology()
+    return model_cosmology(model, fallback=hff_cosmology())   # the HFF map teams' flat 70/0.3
 
 
 def _inside(model, x, y) -> np.ndarray:
@@ -246,7 +246,7 @@ def predicted_images(model, images, z: float, cosmology: Cosmology | None = None
     """The images a lens model predicts for one multiple-image system: barycentre of the traced images, then its images.
 
     ``images``: the system's observed images (objects with ``ra_deg``, ``dec_deg`` [deg], e.g.
-    :class:`~hilens_infer.images.MultipleImage`); ``z``: the system's redshift; ``cosmology``: distances D_LS/D_S
+    :class:`~hilens_infer.lens.MultipleImage`); ``z``: the system's redshift; ``cosmology``: distances D_LS/D_S
     (None: the model's default). Each image theta_i is traced to beta_i (the image search's own compiled tracer,
     :func:`~hilens_infer.raytrace.imagefinding.trace_points`); the barycentre B is the |mu_i|-weighted mean
     (``barycentre="magnification"``, the 2017 CATS convention; the plain mean if the weights are not finite and

@@ -16,7 +16,8 @@ from ..errors import InputError
 from ..lens.lenstool.par import read_par, z_m_limits
 from ..lens.registry import builtin_lenses, lens_catalogue, lens_clusters, read_lens_descriptor
 from ..paths import BUILTIN_LENSES
-from .catalogue import ImageCatalogue, read_image_catalogue
+from ..lens import ImageCatalogue
+from ..lens.lenstool import read_image_catalogue
 
 __all__ = ["DEFAULT_IMAGE_SETS", "DEFAULT_SIGMA_POS_ARCSEC", "ImageSet", "common_image_set", "as_image_set"]
 

@@ -51,9 +51,9 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from .cache import cached_deflection_grid, cosmology_fingerprint, model_fingerprint, model_hash
-from .deflection_map.kernels import _interp
-from .deflection_map.read import _pad_keys
+from .base import cosmology_fingerprint, is_slow, model_fingerprint, model_footprint
+from .cache import cached_deflection_grid, model_hash
+from .deflection_map.kernels import interp, pad_keys
 
 __all__ = ["LensTabulation", "TabulatedLens", "tabulate_lens", "image_region_box", "tabulated_for_source",
            "should_tabulate", "DEFAULT_PIXEL_ARCSEC", "AUTO_MIN_COMPONENTS"]
@@ -112,12 +112,9 @@ def should_tabulate(lens, tabulation: LensTabulation | None) -> bool:
         return False
     if tabulation.mode == "always":
         return True
-    from .lenstool.model import LenstoolModel
-    from .multiplane import MultiPlaneLens
-
     if not (_is_linear(lens) or hasattr(lens, "effective_deflection_arcsec")):
         return False
-    if isinstance(lens, (LenstoolModel, MultiPlaneLens)) or len(getattr(lens, "planes", ()) or ()) > 1:
+    if is_slow(lens) or len(getattr(lens, "planes", ()) or ()) > 1:
         return True
     return len(getattr(lens, "components", ()) or ()) >= AUTO_MIN_COMPONENTS
 
@@ -174,7 +171,7 @@ _DIRECT_CALL = 1 << 13
 
 @functools.partial(jax.jit, static_argnames=("method",))
 def _table_eval(ae, an, h, x, y, method):
-    a, b, _ = _interp(ae, an, h, x, y, method=method)
+    a, b, _ = interp(ae, an, h, x, y, method=method)
     return a, b
 
 
@@ -232,8 +229,8 @@ class TabulatedLens:
         pn = np.empty_like(pe)
         pe[1:-1, 1:-1] = ae
         pn[1:-1, 1:-1] = an
-        _pad_keys(pe)     # Keys' boundary condition on the ghost border (as the HFF maps)
-        _pad_keys(pn)
+        pad_keys(pe)     # Keys' boundary condition on the ghost border (as the HFF maps)
+        pad_keys(pn)
         self._ae = jnp.asarray(pe)
         self._an = jnp.asarray(pn)
         # frame (x East, y North) -> fractional node indices (column = x, row = y)
@@ -327,7 +324,7 @@ class TabulatedLens:
 
     def footprint(self):
         """The model's footprint (the table falls back to the model outside its box)."""
-        return self.model.footprint() if hasattr(self.model, "footprint") else None
+        return model_footprint(self.model)
 
     def fingerprint(self) -> dict:
         """Canonical description of the numbers (the model, z_source, cosmology, lattice, interpolation)."""

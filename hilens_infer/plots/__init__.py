@@ -13,11 +13,13 @@ ensembles), :mod:`.systematics` (mu_HI(M_HI) of every lens model of a comparison
 """
 from __future__ import annotations
 
-from .lens import critical_curves, inverse_magnification_grid, plot_critical_curves, plot_lensed_image
+from .lens import (critical_curves, default_region, inverse_magnification_grid, lens_figure, plot_critical_curves,
+                   plot_lensed_image, select_systems)
 from .simulate import (plot_flux_cdf, plot_mean_image_field, plot_mu_mhi, plot_mu_mhi_emulator, plot_mu_vs_pa,
                        plot_source_plane_map)
 from .systematics import plot_mu_mhi_models
 
 __all__ = ["critical_curves", "inverse_magnification_grid", "plot_critical_curves", "plot_lensed_image",
+           "lens_figure", "select_systems", "default_region",
            "plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
            "plot_mu_mhi_emulator", "plot_mu_mhi_models"]

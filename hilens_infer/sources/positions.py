@@ -14,7 +14,8 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import FootprintError, InputError
-from ..images import ImageCatalogue, read_image_catalogue
+from ..lens import ImageCatalogue
+from ..lens.lenstool import read_image_catalogue
 from ..lens.base import check_source_behind
 from ..lens.registry import load_lens
 
