@@ -49,9 +49,8 @@ import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from hilens_infer.raytrace import GridSettings, warm_up_tracer  # noqa: E402
-from hilens_infer.simulate import (SimulationConfig, chunk_plan, load_lens_cached, simulate_chunk,  # noqa: E402
-                                   warm_up)
+from hilens_infer.raytrace import GridSettings, warm_up, warm_up_tracer  # noqa: E402
+from hilens_infer.simulate import SimulationConfig, chunk_plan, load_lens_cached, simulate_chunk  # noqa: E402
 from hilens_infer.sources import Source, load_source, shared_data_dir  # noqa: E402
 
 TARGET_S = 30 * 60

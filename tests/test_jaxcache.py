@@ -115,7 +115,7 @@ def test_map_tracer_runs_a_stored_executable_with_the_jitted_numbers(folder, mon
 
     def trace(lens):
         T._JITS.clear()
-        return T._Tracer(lens, 1.0, None).points(x, y)
+        return T.Tracer(lens, 1.0, None).points(x, y)
 
     lens = DeflectionMapLens.from_arrays(-ae, an, wcs, 0.375)
     monkeypatch.setitem(jaxcache._STATE, "dir", None)

@@ -98,7 +98,7 @@ def test_ray_table_over_several_chunks_equals_the_grid_sum(lens, monkeypatch):
 
     st = dataclasses.replace(FAST, pixel_arcsec=0.2, search_half_size_arcsec=80.0)
     g = build_source_plane_grid(lens, 1.0, CENTRE, hi_disk_radius_arcsec(rd.max()), st)
-    t = RayTable.from_grid(g)
+    t = g.to_ray_table()
     assert t.n_chunks >= 3
     ref = np.array([float(g.magnification(HI_DISK, {k: v[i] for k, v in p.items()})) for i in range(rd.size)])
     got64 = t.magnifications(p, precision="float64")
@@ -118,7 +118,7 @@ def test_ray_table_over_several_chunks_equals_the_grid_sum(lens, monkeypatch):
     np.testing.assert_allclose(got32, got64, rtol=1e-6)
     big = int(np.argmax(rd))
     assert got64[big] == pytest.approx(ref[big], rel=1e-9)
-    lean = RayTable.from_grid(g, keep_float64=False)  # the simulations' table: the same float32 numbers
+    lean = g.to_ray_table(keep_float64=False)  # the simulations' table: the same float32 numbers
     np.testing.assert_array_equal(lean.magnifications(p), got32)
     with pytest.raises(InputError, match="keep_float64"):
         lean.magnifications(p, precision="float64")

@@ -307,14 +307,14 @@ def test_coarse_lattice_cut_from_a_larger_one_is_the_same_trace():
     GX, GY = np.meshgrid(-g, g)
     ae, an = (np.asarray(v) for v in sis.deflection_arcsec(jnp.asarray(GX), jnp.asarray(GY)))
     lens = DeflectionMapLens.from_arrays(-ae, an, wcs, 0.375)
-    tr = T._Tracer(lens, 1.0, None)
-    big = T._search_lattice(lens, 0.0, 0.3, 1.0)[:4]
-    full = T._coarse_footprints(tr, 1.0, *big)
+    tr = T.Tracer(lens, 1.0, None)
+    big = T.search_lattice(lens, 0.0, 0.3, 1.0)[:4]
+    full = T.coarse_footprints(tr, 1.0, *big)
     sub = (big[0] + 7, big[1] - 11, big[2] + 3, big[3] - 5)
-    cut = T._coarse_footprints(tr, 1.0, *sub)
+    cut = T.coarse_footprints(tr, 1.0, *sub)
     for k in [k for k in T._COARSE if k[0] == id(lens)]:
         del T._COARSE[k]
-    direct = T._coarse_footprints(tr, 1.0, *sub)
+    direct = T.coarse_footprints(tr, 1.0, *sub)
     assert cut.shape == direct.shape == (4, sub[1] - sub[0], sub[3] - sub[2])
     assert np.array_equal(cut, direct)
     assert np.array_equal(full[:, 7:full.shape[1] - 11, 3:full.shape[2] - 5], direct)
@@ -390,7 +390,7 @@ def test_one_ray_fast_path_is_the_general_builder_bit_for_bit(monkeypatch, pixel
     for a in ("ij", "bx", "by", "rbx", "rby", "ref_rows"):
         assert np.array_equal(getattr(fast, a), getattr(ref, a)), a
     assert fast.info == ref.info
-    tf, tr = RayTable.from_grid(fast, keep_float64=False), RayTable.from_grid(ref, keep_float64=False)
+    tf, tr = fast.to_ray_table(keep_float64=False), ref.to_ray_table(keep_float64=False)
     sf, sr = tf.sorted_float32(), tr.sorted_float32()
     for k in ("x", "y", "w", "shell_counts"):
         assert np.array_equal(sf[k], sr[k]), k
@@ -403,9 +403,9 @@ def test_one_ray_fast_path_is_the_general_builder_bit_for_bit(monkeypatch, pixel
 
 
 def test_shell_keys_equal_hypot_keys_at_shell_boundaries():
-    """_shell_keys (sqrt(dx^2 + dy^2), hypot where it could matter) gives the shell width and the keys that np.hypot
+    """shell_keys (sqrt(dx^2 + dy^2), hypot where it could matter) gives the shell width and the keys that np.hypot
     gives, also for rays put exactly on shell boundaries and on the farthest ray."""
-    from hilens_infer.raytrace.raytable import _shell_keys
+    from hilens_infer.raytrace.raytable import shell_keys
 
     rng = np.random.default_rng(5)
     cx, cy = 0.3, -1.7
@@ -420,7 +420,7 @@ def test_shell_keys_equal_hypot_keys_at_shell_boundaries():
     phi = rng.uniform(0, 2 * np.pi, r.size)
     x = np.concatenate([x, cx + r * np.cos(phi), [cx]])
     y = np.concatenate([y, cy + r * np.sin(phi), [cy]])
-    key, sh = _shell_keys(x, y, cx, cy)
+    key, sh = shell_keys(x, y, cx, cy)
     d = np.hypot(x - cx, y - cy)
     ref_shell = float(d.max()) / 65535.0
     ref = np.empty(d.size, np.uint16)

@@ -348,7 +348,7 @@ def test_ray_table_equals_the_grid_sum_and_prefix_is_exact_to_the_tail():
     from hilens_infer.raytrace import build_source_plane_grid, hi_disk_radius_arcsec
 
     g = build_source_plane_grid(lens, 1.0, centre, hi_disk_radius_arcsec(rd.max()), st.for_disk(rd.min()), PLANCK15)
-    table = RayTable.from_grid(g)
+    table = g.to_ray_table()
     assert g.ref_rows.size > 0
     ref = np.array([float(g.magnification(HI_DISK, {k: v[i] for k, v in p.items()})) for i in range(rd.size)])
     got64 = table.magnifications(p, precision="float64")

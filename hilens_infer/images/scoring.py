@@ -397,7 +397,7 @@ def _descriptor_field(model, key):
 
 
 def _score_one(model, systems, redshifts, n_outside, cosmo, barycentre, sigma, radius, pixel) -> ModelScore:
-    from ..raytrace.imagefinding import _trace, find_images, point_magnification
+    from ..raytrace.imagefinding import find_images, point_magnification, trace_points
 
     fp = model.footprint() if hasattr(model, "footprint") else None
     scores = []
@@ -405,7 +405,7 @@ def _score_one(model, systems, redshifts, n_outside, cosmo, barycentre, sigma, r
         z = redshifts[label]
         x, y = _offsets(model, ims)
         # the search's own compiled tracer (padded chunks: no compilation per system size)
-        bx, by = _trace(model, x, y, z, cosmo)
+        bx, by = trace_points(model, x, y, z, cosmo)
         mu = np.asarray(point_magnification(model, x, y, z, cosmo), dtype=float)
         w = np.abs(mu) if barycentre == "magnification" else np.ones_like(mu)
         if not (np.all(np.isfinite(w)) and w.sum() > 0):

@@ -19,9 +19,6 @@ Grid construction:
 
 The source-plane magnification map is the 2-D histogram of ray positions on a source-plane grid
 times the ray/cell area ratio (METHOD.md).
-
-Imports ``cosmology``, ``errors``, ``validate`` and the raytrace submodules ``settings``, ``tracer``,
-``profiles`` and ``raytable``.
 """
 from __future__ import annotations
 
@@ -35,10 +32,10 @@ from scipy import ndimage
 from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
 from ..validate import in_range
-from .profiles import HI_DISK, SourceProfile, _batched_mu
+from .profiles import HI_DISK, SourceProfile, batched_mu
 from .raytable import RayTable, sum_rays64
 from .settings import GridSettings
-from .tracer import _Tracer, _coarse_footprints, _search_lattice
+from .tracer import Tracer, coarse_footprints, search_lattice
 
 
 @jax.tree_util.register_pytree_node_class
@@ -126,6 +123,14 @@ class SourcePlaneGrid:
             object.__setattr__(self, "_ray_table_cache", t)  # frozen dataclass: a private memo
         return t
 
+    def to_ray_table(self, keep_float64: bool = True) -> RayTable:
+        """The sorted :class:`RayTable` of every ray of this grid with its quadrature weight (:meth:`ray_arrays`;
+        the weights passed as the two values they take, not as a per-ray array). ``keep_float64=False`` drops
+        the float64 rays (the simulations' table)."""
+        x, y, w_split = self.ray_arrays(weights="split")
+        return RayTable.from_rays(x, y, w_split, self.centre_arcsec, self.radius_arcsec, self.settings.tail_fraction,
+                                  keep_float64)
+
     def magnification(self, profile: SourceProfile, params) -> jax.Array:
         """Total magnification mu = lensed integral / source integral (METHOD.md) for one source.
 
@@ -152,12 +157,12 @@ class SourcePlaneGrid:
         if profile is HI_DISK:
             t = getattr(self, "_ray_table_sorted", None)
             if t is None:
-                t = RayTable.from_grid(self)
+                t = self.to_ray_table()
                 object.__setattr__(self, "_ray_table_sorted", t)  # frozen dataclass: a private memo
             return t.magnifications(params, precision=precision)
         if batch is None:
             batch = int(max(1, min(n, 2e7 // max(self.n_rays, 1))))
-        fn = _batched_mu(profile)
+        fn = batched_mu(profile)
         x, y, w = self.ray_table()
         out = np.empty(n)
         for start in range(0, n, batch):
@@ -274,18 +279,18 @@ def build_source_plane_grid(lens, z_source: float, centre_arcsec, radius_arcsec:
     p = st.pixel_arcsec
     m = max(1, int(round(st.coarse_pixel_arcsec / p)))
     cp = m * p
-    tracer = _Tracer(lens, z_source, cosmology)
+    tracer = Tracer(lens, z_source, cosmology)
 
     # coarse lattice: cell (I, J) holds fine pixels i in [I m, I m + m), j likewise
     cx0, cy0 = st.search_centre_arcsec
     H = st.search_half_size_arcsec
     # a map is defined only inside its footprint: search there (one coarse cell inside its edge)
-    Imin, Imax, Jmin, Jmax, fp = _search_lattice(lens, xs, ys, cp, (cx0 - H, cx0 + H, cy0 - H, cy0 + H))
+    Imin, Imax, Jmin, Jmax, fp = search_lattice(lens, xs, ys, cp, (cx0 - H, cx0 + H, cy0 - H, cy0 + H))
     nI, nJ = Imax - Imin, Jmax - Jmin
     if nI * nJ > 4e6:
         raise InputError(f"search region too large for coarse_pixel_arcsec={st.coarse_pixel_arcsec}: "
                          f"{nI} x {nJ} cells; reduce search_half_size_arcsec or raise coarse_pixel_arcsec")
-    fx_lo, fx_hi, fy_lo, fy_hi = _coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
+    fx_lo, fx_hi, fy_lo, fy_hi = coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
     dx = np.maximum(np.maximum(fx_lo - xs, xs - fx_hi), 0.0)
     dy = np.maximum(np.maximum(fy_lo - ys, ys - fy_hi), 0.0)
     sel = dx**2 + dy**2 < radius_arcsec**2

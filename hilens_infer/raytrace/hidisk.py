@@ -1,7 +1,5 @@
 """HI disks through a lens: the traced radius of a disk (:func:`hi_disk_radius_arcsec`) and the
 :data:`~hilens_infer.raytrace.profiles.HI_DISK` parameters of physical quantities (:func:`hi_disk_params`).
-
-Imports ``cosmology`` and (lazily) ``hi.disk``; no other raytrace submodule.
 """
 from __future__ import annotations
 
@@ -10,6 +8,7 @@ import functools
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
+from ..hi.disk import solve_rd_kpc_numpy
 
 
 def hi_disk_radius_arcsec(r_d_arcsec: float, tail_fraction: float = 1e-4) -> float:
@@ -37,8 +36,6 @@ def _disk_arrays(log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset):
 
     NumPy, not a jitted kernel: this is per-draw set-up (microseconds per draw), and a kernel's compile (~1 s for
     the r_d solver's two loops) would sit on the critical path of a fresh process, before any grid can be sized."""
-    from ..hi.disk import solve_rd_kpc_numpy
-
     lm, rc, inc, pa, off = np.broadcast_arrays(*(np.asarray(v, dtype=np.float64)
                                                  for v in (log_mhi, r_c, inc_deg, pa_deg, log_dhi_offset)))
     return lm.shape, (solve_rd_kpc_numpy(lm, rc, off), 10.0**lm, np.deg2rad(inc), np.deg2rad(pa))

@@ -8,8 +8,7 @@ are compiled. Lenses whose ``source_positions`` already runs module-level compil
 as arguments declare ``source_positions_compiled = True`` (``LenstoolModel``): they are evaluated without
 an enclosing ``jax.jit``, whose per-redshift compilation (2-3 s for a 260-potential model) is what
 would cost. Before, each call compiled both afresh (1-4 s per call for Lenstool and map models, which
-made scoring a catalogue of tens of systems cost minutes). Imports ``cosmology`` and the raytrace
-submodule ``tracer`` only.
+made scoring a catalogue of tens of systems cost minutes).
 """
 from __future__ import annotations
 
@@ -20,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..cosmology import Cosmology
-from .tracer import _chunked, _finite, _shooter
+from .tracer import chunked, check_finite, shooter
 
 
 #: compiled (Jacobian, Newton step) per lens (LRU), see the module docstring
@@ -113,7 +112,7 @@ def find_images(lens, beta_x: float, beta_y: float, z_source: float, cosmology: 
     gx = np.linspace(xmin, xmax, nx)
     gy = np.linspace(ymin, ymax, ny)
     X, Y = np.meshgrid(gx, gy, indexing="ij")
-    BX, BY = _trace(lens, X, Y, z_source, cosmology)
+    BX, BY = trace_points(lens, X, Y, z_source, cosmology)
     BX = BX.reshape(X.shape) - beta_x
     BY = BY.reshape(X.shape) - beta_y
 
@@ -153,19 +152,19 @@ def find_images(lens, beta_x: float, beta_y: float, z_source: float, cosmology: 
     return out
 
 
-def _trace(lens, x, y, z_source, cosmology, finite: bool = True):
+def trace_points(lens, x, y, z_source, cosmology, finite: bool = True):
     """beta (arcsec, flattened NumPy) of image-plane points: the compiled tracer, or ``source_positions`` in
     fixed-size chunks for lenses that compile it themselves (``source_positions_compiled``)."""
     if getattr(lens, "linear_efficiency", None) is None and getattr(lens, "source_positions_compiled", False):
-        bx, by = _chunked(lambda a, b: lens.source_positions(a, b, z_source, cosmology), x, y)
-        return _finite(bx, by) if finite else (bx, by)
-    return _shooter(lens, z_source, cosmology)(x, y, finite=finite)
+        bx, by = chunked(lambda a, b: lens.source_positions(a, b, z_source, cosmology), x, y)
+        return check_finite(bx, by) if finite else (bx, by)
+    return shooter(lens, z_source, cosmology)(x, y, finite=finite)
 
 
 def _residual(lens, pts, bx, by, z_source, cosmology):
     """Source-plane miss (arcsec) of each point; through the compiled tracer, so a point that Newton moved
     outside a map's footprint gets a large (or non-finite) miss instead of raising."""
-    rx, ry = _trace(lens, pts[:, 0], pts[:, 1], z_source, cosmology, finite=False)
+    rx, ry = trace_points(lens, pts[:, 0], pts[:, 1], z_source, cosmology, finite=False)
     return np.hypot(np.asarray(rx) - bx, np.asarray(ry) - by)
 
 

@@ -1,8 +1,7 @@
 """One HI disk, end to end: :func:`magnify_hi_disk` (validate, size and build the grid, mu_HI, flux) and
 its :class:`MagnifyResult` (summary dict, lensed image with WCS, FITS output).
 
-Top layer of the package: imports ``cosmology``, ``hi.disk`` and ``lens.base`` (lazily) and the raytrace
-submodules ``settings``, ``profiles``, ``hidisk`` and ``grid``.
+Top layer of the package.
 """
 from __future__ import annotations
 
@@ -11,6 +10,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
+from ..hi.disk import HIDisk
+from ..lens.base import check_source_behind
+from ..validate import source_redshift
 from .grid import SourcePlaneGrid, build_source_plane_grid
 from .hidisk import hi_disk_params, hi_disk_radius_arcsec
 from .profiles import HI_DISK
@@ -73,10 +75,6 @@ def magnify_hi_disk(lens, source_x_arcsec: float, source_y_arcsec: float, z_sour
     (default exp(-0.1), the median of METHOD.md's prior). ``cosmology`` (default Planck15) gives
     D_LS/D_S, angular scales and D_L.
     """
-    from ..hi.disk import HIDisk
-    from ..lens.base import check_source_behind
-    from ..validate import source_redshift
-
     HIDisk(log_mhi=log_mhi, r_c=r_c, inc_deg=inc_deg, pa_deg=pa_deg)  # validates, names bad parameters
     source_redshift("z_source", z_source)
     check_source_behind(lens.z_lens, z_source)

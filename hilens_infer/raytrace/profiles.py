@@ -1,8 +1,6 @@
 """Source profiles: :class:`SourceProfile` (a density and its exact total) with :data:`UNIFORM_DISK`,
 :data:`GAUSSIAN` and :data:`HI_DISK`, and the generic jitted many-draw evaluator of a profile
-(:func:`_batched_mu`, compiled once per profile in ``_MU_FUNCS``).
-
-Imports only JAX and (lazily) ``hi.disk``; no other raytrace submodule.
+(:func:`batched_mu`, compiled once per profile in ``_MU_FUNCS``).
 """
 from __future__ import annotations
 
@@ -10,6 +8,8 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from ..hi.disk import projected_surface_density
 
 
 class SourceProfile(NamedTuple):
@@ -38,8 +38,6 @@ GAUSSIAN = SourceProfile(_gaussian_density, lambda p: p["flux"])
 
 
 def _hi_disk_density(bx, by, p):
-    from ..hi.disk import projected_surface_density
-
     return projected_surface_density(bx, by, p["x0"], p["y0"], p["r_d_arcsec"], p["r_c"], p["mass"],
                                      p["inc_rad"], p["pa_rad"])
 
@@ -51,7 +49,9 @@ HI_DISK = SourceProfile(_hi_disk_density, lambda p: p["mass"])
 _MU_FUNCS: dict = {}
 
 
-def _batched_mu(profile: SourceProfile):
+def batched_mu(profile: SourceProfile):
+    """The jitted many-draw mu of ``profile``: ``fn(x, y, w, params)`` sums w * density over the rays (x, y arcsec,
+    w arcsec^2) for each draw of ``params`` (a dict of arrays with a leading draw axis) over the profile's total."""
     fn = _MU_FUNCS.get(profile)
     if fn is None:
         # lax.map (one fused reduction per draw) beats vmap's (draws, rays) blocks on CPU caches

@@ -1,23 +1,21 @@
 """Many draws of one HI disk: :class:`RayTable`, a grid's rays sorted by source-plane distance so that each
 draw sums only the rays within its tail radius, its float32/float64 evaluators and :func:`warm_up`.
 
-Imports ``errors``, ``hi.disk`` (lazily) and the raytrace submodule ``hidisk``; the grid
-module imports this one (``SourcePlaneGrid`` appears here only as a type).
+A table is built from ray arrays (:meth:`RayTable.from_rays`); the grid module builds one from a grid's rays
+(:meth:`~hilens_infer.raytrace.grid.SourcePlaneGrid.to_ray_table`).
 """
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import InputError
+from ..hi.disk import disk_constants, surface_density_from_constants
+from ..jaxcache import stored_kernel
 from .hidisk import hi_disk_radius_arcsec
-
-if TYPE_CHECKING:
-    from .grid import SourcePlaneGrid
 
 
 #: ray-count buckets of a draw's prefix: multiples of 1024 near 1024 x 2^(j/2). A draw sums the rays of its bucket
@@ -69,9 +67,9 @@ class RayTable:
         # sorted by distance quantised to 2^16 shells (a linear-time radix sort, ~5x faster than sorting
         # floats); a prefix cut at distance D keeps every ray of every shell starting within D, so every
         # ray with d <= D (plus at most the rest of one shell of width max(d) / 65535). The distances are those of
-        # np.hypot, formed in slices of _CHUNK rays (_shell_keys: sqrt(dx^2 + dy^2), the few rays where that could
+        # np.hypot, formed in slices of _CHUNK rays (shell_keys: sqrt(dx^2 + dy^2), the few rays where that could
         # round differently checked with hypot): no full-length float64 temporaries.
-        key, shell = _shell_keys(bx, by, cx, cy)
+        key, shell = shell_keys(bx, by, cx, cy)
         order = np.argsort(key, kind="stable")
         self.n_chunks = max(1, -(-n // _CHUNK))
         self.size = self.n_chunks * _CHUNK
@@ -167,12 +165,13 @@ class RayTable:
                 for c in range(self.n_chunks)]
 
     @classmethod
-    def from_grid(cls, g: "SourcePlaneGrid", keep_float64: bool = True) -> "RayTable":
-        """The table of every ray of ``g`` with its quadrature weight (:meth:`SourcePlaneGrid.ray_arrays`; the
-        weights passed as the two values they take, not as a per-ray array)."""
-        x, y, w_split = g.ray_arrays(weights="split")
-        return cls(x, y, None, g.centre_arcsec, g.radius_arcsec, g.settings.tail_fraction, keep_float64,
-                   w_split=w_split)
+    def from_rays(cls, x, y, w_split: tuple, centre_arcsec, radius_arcsec: float, tail_fraction: float,
+                  keep_float64: bool = True) -> "RayTable":
+        """The table of rays at source-plane (``x``, ``y``) [arcsec] about ``centre_arcsec`` whose quadrature
+        weights take two values: ``w_split`` = (n0, w0, w1), rays [0, n0) weigh w0 and the rest w1 [arcsec^2]
+        (the plain and refined rays of a grid, :meth:`SourcePlaneGrid.ray_arrays` with ``weights="split"``).
+        ``radius_arcsec``: the traced source-plane radius; ``tail_fraction``: the HI-disk tail of the settings."""
+        return cls(x, y, None, centre_arcsec, radius_arcsec, tail_fraction, keep_float64, w_split=w_split)
 
     @property
     def nbytes(self) -> int:
@@ -234,7 +233,7 @@ class RayTable:
         return acc
 
 
-def _shell_keys(bx: np.ndarray, by: np.ndarray, cx: float, cy: float) -> tuple[np.ndarray, float]:
+def shell_keys(bx: np.ndarray, by: np.ndarray, cx: float, cy: float) -> tuple[np.ndarray, float]:
     """(uint16 shell index of every ray, shell width [arcsec]): d = hypot(x - cx, y - cy), shell = max(d) / 65535
     (1 where max(d) = 0), key = min(d / shell, 65535) truncated, exactly as with np.hypot throughout.
 
@@ -292,8 +291,6 @@ def _eval_chunk64(bx, by, w, q, cnt):
     float64: the reference, the density of :data:`~hilens_infer.raytrace.profiles.HI_DISK` (hi.disk) on every
     ray. Each draw loops over steps of :data:`_STEP_BLOCKS` x :data:`_BLOCK` rays up to its own count (rays of
     the last step past it masked to 0), so padded draws (count 0) cost nothing."""
-    from ..hi.disk import disk_constants, surface_density_from_constants
-
     step = _STEP_BLOCKS * _BLOCK
     ray = jnp.arange(step)
 
@@ -341,8 +338,6 @@ def _evaluator32():
     call does not rebuild the example arrays."""
     hit = _EVAL32.get(_CHUNK)
     if hit is None:
-        from ..jaxcache import stored_kernel
-
         z = np.zeros(_CHUNK, np.float32)
         hit = _EVAL32[_CHUNK] = stored_kernel("eval_chunk32", _eval_chunk32, z, z, z, np.zeros((_EVAL_BATCH, 7)),
                                               np.zeros(_EVAL_BATCH, np.int32))
@@ -361,8 +356,6 @@ def _eval_chunk32(bx, by, w, q, cnt):
     (vectorised). Each draw loops over steps of :data:`_STEP_BLOCKS` blocks up to its own count (data, not shape);
     the blocks of its last step past the count are multiplied by 0.
     """
-    from ..hi.disk import disk_constants
-
     f = jnp.float32
     step = _STEP_BLOCKS * _BLOCK
     ones = jnp.ones(_BLOCK, dtype=f)

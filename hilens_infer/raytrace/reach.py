@@ -10,8 +10,7 @@ lattice's outer ring. A circle smaller than that puts no ray of the outer ring i
 grid builder's own test for "the images reach the edge" (:class:`~hilens_infer.errors.FootprintError`).
 
 The cell boxes come from each cell's mapped corners and centre, so a fold crossing an edge cell can put a
-few of its rays slightly outside its box: callers keep a margin (:data:`REACH_MARGIN`). Imports
-``tracer`` only.
+few of its rays slightly outside its box: callers keep a margin (:data:`REACH_MARGIN`).
 """
 from __future__ import annotations
 
@@ -20,7 +19,7 @@ import math
 import numpy as np
 
 from ..cosmology import Cosmology
-from .tracer import _Tracer, _coarse_footprints, _search_lattice
+from .tracer import Tracer, coarse_footprints, search_lattice
 
 #: fraction of the reach a caller should use (the cell boxes are approximate, see the module docstring)
 REACH_MARGIN = 0.95
@@ -41,9 +40,9 @@ def footprint_reach_arcsec(lens, z_source: float, centre_arcsec, coarse_pixel_ar
     xs, ys = (float(v) for v in centre_arcsec)
     cp = float(coarse_pixel_arcsec)
     # the grid builder's own lattice, laid over the whole footprint (one cell inside its edge)
-    Imin, Imax, Jmin, Jmax, _ = _search_lattice(lens, xs, ys, cp)
-    tracer = _Tracer(lens, float(z_source), cosmology)
-    fx_lo, fx_hi, fy_lo, fy_hi = _coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
+    Imin, Imax, Jmin, Jmax, _ = search_lattice(lens, xs, ys, cp)
+    tracer = Tracer(lens, float(z_source), cosmology)
+    fx_lo, fx_hi, fy_lo, fy_hi = coarse_footprints(tracer, cp, Imin, Imax, Jmin, Jmax)
     dx = np.maximum(np.maximum(fx_lo - xs, xs - fx_hi), 0.0)
     dy = np.maximum(np.maximum(fy_lo - ys, ys - fy_hi), 0.0)
     d = np.hypot(dx, dy)

@@ -1,8 +1,7 @@
 """Accuracy settings of the ray tracer: :class:`GridSettings` (pixel, supersampling, search box, region
 growth, adaptive refinement, HI-disk tail and the pixel-level rules of simulations).
 
-Lowest layer of the package: imports only ``errors``, ``validate`` and (lazily) ``hi.disk``; every other
-submodule may import it.
+Lowest layer of the package: every other submodule may import it.
 """
 from __future__ import annotations
 
@@ -12,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import InputError
+from ..hi.disk import Q_MIN
 from ..validate import in_range
 
 
@@ -92,8 +92,6 @@ class GridSettings:
         coarsest pixel up to ``max_pixel_arcsec`` that still does (k <= 0), else k = 0. Resolving: r_d / p >= min_pixels_per_rd and
         q r_d / p >= min_pixels_per_thickness. Vectorised over r_d and q (int array of their broadcast shape).
         """
-        from ..hi.disk import Q_MIN
-
         rd = np.asarray(r_d_arcsec, float)
         qq = np.maximum(np.asarray(q, float), Q_MIN)
         k = np.zeros(np.broadcast(rd, qq).shape, dtype=int)
@@ -136,3 +134,14 @@ class GridSettings:
         d = dataclasses.asdict(self)
         d["search_centre_arcsec"] = list(self.search_centre_arcsec)
         return d
+
+
+#: ray-tracer settings of the demo, the notebooks' quick mode and the calibration tests: the default
+#: GridSettings except that nearly edge-on disks need only 1/8 of a pixel across their projected scale
+#: length cos(i) r_d instead of 1/2 (``min_pixels_per_thickness``), so draws with cos i < 1/4 are traced on
+#: pixels up to 4x coarser than the default. Calibration studies are unaffected because the simulations and
+#: the fresh mocks share the settings. Measured against the default for the demo source at i = 85-89 deg
+#: (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %; next to a caustic cusp of the SIE + shear test lens at
+#: i = 80-90 deg (log M_HI 9) it reaches 1.4 %, and 3.3 % for an SIS's image at i = 86.5 deg
+#: (tests/test_calibration.py), so it is not the default.
+FAST_GRID_SETTINGS = GridSettings(min_pixels_per_thickness=0.125)

@@ -1,9 +1,8 @@
-"""Tracing helpers: compiled ray shooters cached per lens (:func:`_jitted`, :class:`_Tracer`,
-:func:`_shooter`), chunked evaluation, :func:`warm_up_tracer`, and the cached coarse search lattice of the
-grid builder (:func:`_coarse_footprints`).
+"""Tracing helpers: compiled ray shooters cached per lens (:func:`_jitted`, :class:`Tracer`,
+:func:`shooter`), chunked evaluation (:func:`chunked`), :func:`warm_up_tracer`, and the cached coarse search
+lattice of the grid builder (:func:`coarse_footprints`).
 
-Both module-level LRU caches (``_JITS``, ``_COARSE``) live here only. Imports ``cosmology`` and ``errors``,
-no other raytrace submodule.
+Both module-level LRU caches (``_JITS``, ``_COARSE``) live here only.
 """
 from __future__ import annotations
 
@@ -16,11 +15,13 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
+from ..jaxcache import persistent_cache_status, stored_kernel
+from ..lens.cache import cosmology_fingerprint, model_hash_memo
 
 #: rays per jitted call of a tracer (bounds memory): every call is padded to whole chunks of this one shape, so a
 #: lens has one compiled tracer (a map tracer compiles in ~0.3 s; a second, smaller shape for short calls cost one
 #: more compile per process and saved only ~4 ms per short call)
-_TRACE_CHUNK = 1 << 16
+TRACE_CHUNK = 1 << 16
 
 
 #: jitted deflection / trace functions per lens (LRU): compiling one per grid cost ~0.1 s each
@@ -70,11 +71,9 @@ def _jitted(lens, z_source=None, cosmology=None):
         resolved: list = []  # the chunk kernel, resolved on the first chunk (a stored executable, or inner itself)
 
         def fn(x, y):
-            if np.shape(x) != (_TRACE_CHUNK,) or np.shape(y) != (_TRACE_CHUNK,):
+            if np.shape(x) != (TRACE_CHUNK,) or np.shape(y) != (TRACE_CHUNK,):
                 return inner(leaves, x, y)
             if not resolved:
-                from ..jaxcache import persistent_cache_status, stored_kernel
-
                 key = _stored_key(lens, z_source, cosmology) if persistent_cache_status()["dir"] else None
                 resolved.append(inner if key is None else stored_kernel("tracer", inner, leaves, x, y, key=key))
             return resolved[0](leaves, x, y)
@@ -93,8 +92,6 @@ def _stored_key(lens, z_source, cosmology) -> dict | None:
     class, the SHA-256 of the model's numbers (``lens.cache.model_hash``: the maps and every static parameter
     the trace reads), and for a source-plane trace the redshift and cosmology. None (plain jit) for a lens with no
     fingerprint: its program could depend on numbers nothing describes."""
-    from ..lens.cache import cosmology_fingerprint, model_hash_memo
-
     h = model_hash_memo(lens)
     if h is None:
         return None
@@ -107,19 +104,21 @@ def _stored_key(lens, z_source, cosmology) -> dict | None:
     return d
 
 
-def _shooter(lens, z_source: float, cosmology: Cosmology | None):
+def shooter(lens, z_source: float, cosmology: Cosmology | None):
     """beta(theta) for one lens and source redshift, traced in chunks (NumPy in and out, arcsec; the returned
     function takes ``finite=False`` to return non-finite positions instead of raising)."""
-    return _Tracer(lens, z_source, cosmology).points
+    return Tracer(lens, z_source, cosmology).points
 
 
-def _chunked(fn, x, y):
+def chunked(fn, x, y):
+    """``fn`` (a traced (x, y) -> (a, b) of :data:`TRACE_CHUNK`-ray arrays) over arbitrary points, in whole chunks
+    (the last zero-padded): flattened NumPy float64 (a, b), in ``fn``'s units (arcsec for the tracers)."""
     x = np.asarray(x, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
     n = x.size
     ox = np.empty(n)
     oy = np.empty(n)
-    chunk = _TRACE_CHUNK
+    chunk = TRACE_CHUNK
     for start in range(0, n, chunk):
         stop = min(start + chunk, n)
         if stop - start == chunk:  # a whole chunk: passed as it is (the call copies it to the device anyway)
@@ -136,17 +135,17 @@ def _chunked(fn, x, y):
 
 
 def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) -> float:
-    """Compile the ray shooter of ``lens`` at ``z_source`` for the chunk shape :func:`_chunked` uses (seconds taken;
+    """Compile the ray shooter of ``lens`` at ``z_source`` for the chunk shape :func:`chunked` uses (seconds taken;
     once per process and lens, or per redshift for multi-plane lenses)."""
     t0 = time.perf_counter()
-    tr = _Tracer(lens, z_source, cosmology)
+    tr = Tracer(lens, z_source, cosmology)
     c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
     x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
-    _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0))
+    chunked(tr.fn, np.full(TRACE_CHUNK, x0), np.full(TRACE_CHUNK, y0))
     return time.perf_counter() - t0
 
 
-class _Tracer:
+class Tracer:
     """Source-plane positions beta (arcsec) for one (lens, z_source).
 
     Single-plane lenses (``linear_efficiency``): beta = theta - (D_LS/D_S) alpha(theta) with one compiled
@@ -160,23 +159,23 @@ class _Tracer:
         self.cosmology = cosmology
         lin = getattr(lens, "linear_efficiency", None)
         self.eff = None if lin is None else float(lin(z_source, cosmology))
-        self._fn = _jitted(lens) if self.eff is not None else _jitted(lens, z_source, cosmology)
+        self.fn = _jitted(lens) if self.eff is not None else _jitted(lens, z_source, cosmology)
 
     def points(self, x, y, finite: bool = True):
         """beta (arcsec) of arbitrary image-plane points (flattened NumPy arrays); ``finite``: raise a named
         error if any is not finite (else return them as they are)."""
         if self.eff is None:
-            bx, by = _chunked(self._fn, x, y)
+            bx, by = chunked(self.fn, x, y)
         else:
             x = np.asarray(x, dtype=float).ravel()
             y = np.asarray(y, dtype=float).ravel()
-            bx, by = _chunked(self._fn, x, y)
+            bx, by = chunked(self.fn, x, y)
             # beta = theta - eff alpha in place (the same numbers: negation is exact and addition commutes)
             bx *= -self.eff
             bx += x
             by *= -self.eff
             by += y
-        return _finite(bx, by) if finite else (bx, by)
+        return check_finite(bx, by) if finite else (bx, by)
 
 
 #: traced coarse lattices per (lens, z, cosmology, cell, box) (LRU): a box inside one traced before is cut from it, so
@@ -186,7 +185,7 @@ _COARSE_LIMIT = 8
 _COARSE_LOCK = threading.Lock()
 
 
-def _search_lattice(lens, xs: float, ys: float, cp: float, box=None):
+def search_lattice(lens, xs: float, ys: float, cp: float, box=None):
     """Coarse-cell index ranges (Imin, Imax, Jmin, Jmax) of the grid builder's search lattice, and the footprint.
 
     ``box``: (x0, x1, y0, y1) arcsec to search, clipped to one cell ``cp`` inside the lens model's footprint when it
@@ -211,7 +210,7 @@ def _search_lattice(lens, xs: float, ys: float, cp: float, box=None):
     return (int(np.ceil(-bx1 / cp)), int(np.floor(-bx0 / cp)), int(np.ceil(by0 / cp)), int(np.floor(by1 / cp)), fp)
 
 
-def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: int, Jmax: int) -> np.ndarray:
+def coarse_footprints(tracer: Tracer, cp: float, Imin: int, Imax: int, Jmin: int, Jmax: int) -> np.ndarray:
     """Source-plane bounding boxes (4, nI, nJ: x min, x max, y min, y max; arcsec) of the coarse cells
     I in [Imin, Imax), J in [Jmin, Jmax) of size ``cp``, from the mapped corners and centre of each cell.
 
@@ -242,7 +241,7 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
                 traced = (arrays[0][ci, cj], arrays[1][ci, cj], arrays[2][mi, mj], arrays[3][mi, mj])
                 break
         if traced is None:
-            a, b = _chunked(tracer._fn, np.concatenate([EX.ravel(), CX.ravel()]),
+            a, b = chunked(tracer.fn, np.concatenate([EX.ravel(), CX.ravel()]),
                             np.concatenate([EY.ravel(), CY.ravel()]))
             nc = EX.size
             traced = (a[:nc].reshape(EX.shape), b[:nc].reshape(EX.shape), a[nc:].reshape(CX.shape),
@@ -254,8 +253,8 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
     ac, bc, am, bm = traced
     if tracer.eff is not None:
         ac, bc, am, bm = EX - tracer.eff * ac, EY - tracer.eff * bc, CX - tracer.eff * am, CY - tracer.eff * bm
-    bxc, byc = _finite(ac, bc)
-    bxm, bym = _finite(am, bm)
+    bxc, byc = check_finite(ac, bc)
+    bxm, bym = check_finite(am, bm)
     out = np.empty((4,) + CX.shape)
     for k, (c, mid) in enumerate(((bxc, bxm), (byc, bym))):
         st = (c[:-1, :-1], c[1:, :-1], c[:-1, 1:], c[1:, 1:], mid)
@@ -264,7 +263,8 @@ def _coarse_footprints(tracer: _Tracer, cp: float, Imin: int, Imax: int, Jmin: i
     return out
 
 
-def _finite(bx, by):
+def check_finite(bx, by):
+    """(bx, by) unchanged (arcsec), or an :class:`InputError` if any position is not finite."""
     if not (np.all(np.isfinite(bx)) and np.all(np.isfinite(by))):
         raise InputError("the lens model returned non-finite deflections (rays outside its footprint?)")
     return bx, by

@@ -10,7 +10,7 @@ seeded by ``SeedSequence(seed, spawn_key=(k,))`` (:func:`.draws.chunk_rng`), so 
 depend on which other chunks ran, in which process, or in which order; with the same seed every
 (source, lens model) pair sees the same nuisance draws (common random numbers).
 
-Submodules, lowest layer first (each imports only those before it):
+Submodules, lowest layer first:
 
 * :mod:`.priors`: ``NuisancePriors``, ``MassPrior``, ``LN_RC_MEAN``, ``LN_RC_SD``, ``LOG_MHI_LIMITS``;
 * :mod:`.config`: ``SimulationConfig``, ``ChunkSpec``, ``chunk_plan``, ``realisation_indices``;
@@ -30,8 +30,6 @@ This package's ``__init__`` only re-exports; submodules never import from it.
 """
 from __future__ import annotations
 
-from ..lens.tabulated import LensTabulation
-from ..raytrace import warm_up
 from .chunk import config_hash, simulate_chunk
 from .config import ChunkSpec, SimulationConfig, chunk_plan, realisation_indices
 from .draws import chunk_rng, draw_parameters
@@ -46,9 +44,9 @@ from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, 
 
 __all__ = [
     "LN_RC_MEAN", "LN_RC_SD", "LOG_MHI_LIMITS", "MassPrior", "NuisancePriors", "SimulationConfig", "ChunkSpec",
-    "chunk_plan", "realisation_indices", "resolve_realisations", "warm_up", "draw_parameters", "chunk_rng",
+    "chunk_plan", "realisation_indices", "resolve_realisations", "draw_parameters", "chunk_rng",
     "magnify_draws",
-    "source_q_min", "LensTabulation", "Magnifier",
+    "source_q_min", "Magnifier",
     "simulate_chunk", "simulate",
     "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",

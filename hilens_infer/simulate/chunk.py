@@ -1,5 +1,5 @@
 """One chunk of an ensemble, in memory: :func:`simulate_chunk` (draws, magnifications, provenance
-attributes) and :func:`config_hash` (what fixes a chunk's numbers). Imports config, lenses, draws and grids.
+attributes) and :func:`config_hash` (what fixes a chunk's numbers).
 """
 from __future__ import annotations
 

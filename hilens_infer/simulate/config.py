@@ -1,8 +1,7 @@
 """What fixes an ensemble's numbers (:class:`SimulationConfig`) and how its draws split into chunks.
 
 :class:`ChunkSpec`, :func:`chunk_plan` (``chunk`` draws per file, realisations spread evenly) and
-:func:`realisation_indices` (which MCMC rows a run uses). Imports priors (and raytrace's
-``GridSettings``, cosmology); no other simulate submodule.
+:func:`realisation_indices` (which MCMC rows a run uses).
 """
 from __future__ import annotations
 

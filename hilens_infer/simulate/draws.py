@@ -6,7 +6,7 @@ in which process, or in which order; each chunk spawns one stream per quantity (
 same seed every (source, lens model) pair sees the same nuisance draws (common random numbers: differences
 between lens models are not noise). NumPy rather than jax.random: the draws are a few thousand numbers, and
 JAX's generator compiled five kernels (threefry seed, fold-in, split, uniform, normal) per process, ~0.8 s of a
-cold start. Imports priors only.
+cold start.
 """
 from __future__ import annotations
 

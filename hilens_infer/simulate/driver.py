@@ -1,5 +1,5 @@
 """Whole ensembles: :func:`simulate` (all chunks in memory) and :func:`simulate_to_dir` (chunk files,
-resumable; :class:`SimulateResult`). The top layer: imports config, lenses, chunk and files.
+resumable; :class:`SimulateResult`). The top layer.
 """
 from __future__ import annotations
 

@@ -2,7 +2,7 @@
 
 A SimulationSet (:mod:`hilens_infer.simset`) is one netCDF file per (source, lens model, chunk),
 ``<source>__<lens tag>__c<k>.nc``, written atomically (temporary name, then ``os.replace``): an
-interrupted run resumes without losing or duplicating draws. Imports config and lenses (and simset).
+interrupted run resumes without losing or duplicating draws.
 """
 from __future__ import annotations
 

@@ -23,8 +23,7 @@ image region of the configuration's largest disk (:mod:`hilens_infer.lens.tabula
 argument; :func:`_tabulated` is the one hook).
 
 Holds the per-process caches ``_GRID_CACHE`` (built grids, LRU of ``_GRID_CACHE_SIZE``) and
-``_ALPHA_CACHE`` (max|alpha| per lens, z, box). Imports priors, raytrace and lens.tabulated; no higher
-simulate submodule.
+``_ALPHA_CACHE`` (max|alpha| per lens, z, box).
 """
 from __future__ import annotations
 
@@ -46,8 +45,8 @@ from ..validate import env_grid_threads
 from ..hi.disk import Q_MIN, solve_rd_kpc_numpy
 from ..jaxcache import compile_stats
 from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
-from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
-from ..raytrace.tracer import _shooter, _Tracer
+from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec, warm_up
+from ..raytrace.tracer import TRACE_CHUNK, Tracer, chunked, shooter
 from ..sources import Source
 from . import gridstore
 from .priors import NuisancePriors
@@ -64,7 +63,7 @@ _GRID_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
 
 
 @functools.lru_cache(maxsize=4096)
-def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tuple[float, float]:
+def rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tuple[float, float]:
     """Min and max r_d [kpc] over log M_HI in [lo, hi] and ln R_c in [ln_rc_lo, ln_rc_hi] (dense 17 x 17 sample)."""
     m = np.linspace(lo, hi, 17)
     lr = np.linspace(ln_rc_lo, ln_rc_hi, 17)
@@ -76,7 +75,7 @@ def _rd_range_kpc(lo: float, hi: float, ln_rc_lo: float, ln_rc_hi: float) -> tup
     return float(rd.min()), float(rd.max())
 
 
-def _ln_rc_bounds(nuisance: NuisancePriors, rc_range=None) -> tuple[float, float]:
+def ln_rc_bounds(nuisance: NuisancePriors, rc_range=None) -> tuple[float, float]:
     """ln R_c bounds the level grids are sized for: ``rc_range`` (R_c lo, hi; equal bounds fix R_c exactly), else
     the prior's mean +- 6 sigma."""
     if rc_range is None:
@@ -100,7 +99,7 @@ def _alpha_max(lens, z, centre, reach, cosmo) -> float:
     g = np.arange(-reach, reach + 1e-9, 4.0)
     X, Y = np.meshgrid(centre[0] + g, centre[1] + g)
     x, y = X.ravel(), Y.ravel()
-    bx, by = _shooter(lens, float(z), cosmo)(x, y, finite=False)
+    bx, by = shooter(lens, float(z), cosmo)(x, y, finite=False)
     a = np.hypot(x - bx, y - by)
     a = float(np.max(a[np.isfinite(a)])) if np.any(np.isfinite(a)) else 0.0
     _ALPHA_CACHE[key] = (lens, a)
@@ -109,7 +108,7 @@ def _alpha_max(lens, z, centre, reach, cosmo) -> float:
     return a
 
 
-def _search_settings(st: GridSettings, centre, radius: float, lens=None, z=None, cosmo=None) -> GridSettings:
+def search_settings(st: GridSettings, centre, radius: float, lens=None, z=None, cosmo=None) -> GridSettings:
     """Settings whose search box surely holds every image of a disk of ``radius`` at ``centre`` (arcsec).
 
     Every image theta of a source point beta satisfies |theta - beta| = |alpha(theta)|, so the images of
@@ -149,14 +148,14 @@ class _GridSummary:
     settings: GridSettings
 
 
-def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=None):
+def level_grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=None):
     """(grid summary, ray table) of the images of the circle (centre, ``radius``) [arcsec] traced with the
     settings ``st`` (pixel already chosen; search box sized here), cached when ``cache_key`` is given (in
     ``grid_cache``, a dict the caller owns, else the per-process LRU ``_GRID_CACHE``). The table keeps float32
     rays only (the grid's float64 arrays are dropped: 36 bytes per ray)."""
     cache = _GRID_CACHE if grid_cache is None else grid_cache
     ts, cs = time.perf_counter(), time.process_time()
-    st = _search_settings(st, centre, radius, lens, z, cosmo)
+    st = search_settings(st, centre, radius, lens, z, cosmo)
     if timings is not None:  # sizing the search box (deflection sampled once per lens, z, box) counts as grid time
         timings["grid_s"] = timings.get("grid_s", 0.0) + time.perf_counter() - ts
         timings["grid_cpu_s"] = timings.get("grid_cpu_s", 0.0) + time.process_time() - cs
@@ -190,7 +189,7 @@ def _grid(lens, z, centre, radius, st, cosmo, cache_key, timings, grid_cache=Non
             st = dataclasses.replace(st, search_half_size_arcsec=2 * st.search_half_size_arcsec)
             g = build_source_plane_grid(lens, z, centre, radius, st, cosmo)
         hit = (_GridSummary(g.pixel_arcsec, g.radius_arcsec, g.n_pixels, g.n_rays, g.settings),
-               RayTable.from_grid(g, keep_float64=False))
+               g.to_ray_table(keep_float64=False))
         del g
         if stored is not None:
             sm = hit[0]
@@ -230,22 +229,19 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
     if seen in _AHEAD:  # every chunk's plan calls this: decided once per (lens, z, cosmology, tabulation); an id
         return None  # reused by a later object only skips a warm-up (the kernel then compiles when first called)
     _AHEAD.add(seen)
-    from ..raytrace import warm_up
-    from ..raytrace.tracer import _TRACE_CHUNK, _chunked
-
     jobs = []
     try:
         tab = should_tabulate(lens, LensTabulation() if tabulation is None else tabulation)
         # made here: the cached jitted function is created on the caller's thread (one compile, not one per thread)
-        tr = None if tab else _Tracer(lens, z, cosmology)
+        tr = None if tab else Tracer(lens, z, cosmology)
     except Exception:  # noqa: BLE001 -- the simulation's own call reports it
         tr = None
-    tkey = ("tracer", id(tr._fn) if tr is not None else None)
+    tkey = ("tracer", id(tr.fn) if tr is not None else None)
     if tr is not None and tkey not in _AHEAD:
         _AHEAD.add(tkey)
         fp = lens.footprint() if hasattr(lens, "footprint") else None
         x0, y0 = (0.5 * (fp[0] + fp[1]), 0.5 * (fp[2] + fp[3])) if fp is not None else (0.0, 0.0)
-        jobs.append(lambda: _chunked(tr._fn, np.full(_TRACE_CHUNK, x0), np.full(_TRACE_CHUNK, y0)))
+        jobs.append(lambda: chunked(tr.fn, np.full(TRACE_CHUNK, x0), np.full(TRACE_CHUNK, y0)))
     if "eval32" not in _AHEAD:
         _AHEAD.add("eval32")
         jobs.append(warm_up)
@@ -283,11 +279,11 @@ def _grid_workers() -> int:
 
 
 def _grid_trimmed(*args):
-    """:func:`_grid` in a worker thread, then the freed heap returned to the system: each thread allocates from its
+    """:func:`level_grid` in a worker thread, then the freed heap returned to the system: each thread allocates from its
     own malloc arena, and glibc keeps what a finished build freed there (the builds' transients added up to ~100 MB
     of resident memory that was no longer used)."""
     try:
-        return _grid(*args)
+        return level_grid(*args)
     finally:
         _malloc_trim()
 
@@ -313,16 +309,16 @@ _LIBC = None
 
 def _grids_for(lens, z, centre, jobs, cosmo, timings, grid_cache):
     """[(summary, RayTable)] of ``jobs`` [(settings at the level, radius arcsec, cache key or None)] through
-    :func:`_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
+    :func:`level_grid`; the grids are traced (or read from the store, or taken from memory) in :func:`_grid_workers`
     threads, costliest (finest pixel) first, so the threads end together. Each grid is a pure function of its
     arguments, so the results do not depend on the threads. ``timings``: ``grid_s`` and ``grid_cpu_s`` get the
     phase's wall and process CPU seconds, the counts are summed over the grids."""
     workers = min(_grid_workers(), len(jobs))
     if workers <= 1:
-        return [_grid(lens, z, centre, r, st_k, cosmo, key, timings, grid_cache) for st_k, r, key in jobs]
+        return [level_grid(lens, z, centre, r, st_k, cosmo, key, timings, grid_cache) for st_k, r, key in jobs]
     from concurrent.futures import ThreadPoolExecutor
 
-    _Tracer(lens, z, cosmo)  # the lens's jitted tracer is made on this thread: one compiled kernel, not one per thread
+    Tracer(lens, z, cosmo)  # the lens's jitted tracer is made on this thread: one compiled kernel, not one per thread
     t0, c0 = time.perf_counter(), time.process_time()
     local = [{} for _ in jobs]
     # costliest first (finest pixel first): the longest build starts at once and the short ones fill in after
@@ -362,7 +358,7 @@ def _tabulated(lens, z, centre, radius, st, cosmo, tabulation, timings):
     if not should_tabulate(lens, tabulation):
         return lens, None
     t0, c0 = time.perf_counter(), time.process_time()
-    ss = _search_settings(st, centre, radius, lens, z, cosmo)
+    ss = search_settings(st, centre, radius, lens, z, cosmo)
     out = tabulated_for_source(lens, z, centre, radius, ss.search_centre_arcsec, ss.search_half_size_arcsec,
                                tabulation, cosmo, outer_pixel_arcsec=0.5 * st.coarse_pixel_arcsec)
     if timings is not None:  # tabulating (or reading the table from the disk cache) counts as grid time
@@ -403,7 +399,7 @@ def _plan(lens, z, centre, draws, st, cosmo, nuisance, cache_key, timings, log_m
     kpa = float(cosmo.kpc_per_arcsec(z))
     lm = np.asarray(draws["log_mhi"], float)
     lo, hi = log_mhi_range or (float(lm.min()), float(lm.max()))
-    rd_hi = _rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nz, rc_range))[1] / kpa
+    rd_hi = rd_range_kpc(float(lo), float(hi), *ln_rc_bounds(nz, rc_range))[1] / kpa
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
     lens, tab, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
     level = st.pixel_levels(rd, np.abs(np.cos(p["inc_rad"])))
@@ -512,14 +508,14 @@ def prepare_level_grids(lens, z: float, centre, settings: GridSettings | None = 
     cosmo = cosmology or default_cosmology()
     nz = nuisance or NuisancePriors()
     kpa = float(cosmo.kpc_per_arcsec(z))
-    rd_lo, rd_hi = (v / kpa for v in _rd_range_kpc(float(log_mhi_range[0]), float(log_mhi_range[1]),
-                                                    *_ln_rc_bounds(nz, rc_range)))
+    rd_lo, rd_hi = (v / kpa for v in rd_range_kpc(float(log_mhi_range[0]), float(log_mhi_range[1]),
+                                                    *ln_rc_bounds(nz, rc_range)))
     q_lo = Q_MIN if q_min is None else max(float(q_min), Q_MIN)
     lens, _, cache_key = _traced_lens(lens, z, centre, rd_hi, st, cosmo, tabulation, timings, cache_key)
     k0, k1 = int(st.pixel_levels(rd_hi, 1.0)), int(st.pixel_levels(rd_lo, q_lo))
     for k in range(k0, k1 + 1):
         radius = hi_disk_radius_arcsec(_level_rd_max(k, rd_hi, q_lo, st) * (1 + 1e-9), st.tail_fraction)
-        _grid(lens, z, centre, radius, st.at_level(k), cosmo, cache_key, timings, grid_cache)
+        level_grid(lens, z, centre, radius, st.at_level(k), cosmo, cache_key, timings, grid_cache)
     return list(range(k0, k1 + 1))
 
 

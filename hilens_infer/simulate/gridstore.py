@@ -28,7 +28,7 @@ write the least recently used files (modification time; a read touches it) are r
 
 Folder: ``$HILENS_GRID_CACHE_DIR``, else ``$HILENS_CACHE/grids``, else ``~/.cache/hilens/grids``;
 ``HILENS_GRID_CACHE=0`` (or off/false/no) turns the store off. A folder that cannot be written warns once and the
-grids are traced as before. Imports ``lens.cache`` and ``raytrace``; no other simulate submodule.
+grids are traced as before.
 """
 from __future__ import annotations
 

@@ -1,8 +1,7 @@
 """Lens models as a simulation sees them: readable labels, file-name tags, and the per-process cache.
 
 :func:`lens_label`, :func:`lens_tag`, :func:`load_lens_cached` (``_LENS_CACHE``, LRU of 16 models:
-a campaign's workers reuse their models) and :func:`resolve_realisations`. Imports config (and
-lens.registry, lazily); no higher simulate submodule.
+a campaign's workers reuse their models) and :func:`resolve_realisations`.
 """
 from __future__ import annotations
 
@@ -12,14 +11,13 @@ from collections import OrderedDict
 from pathlib import Path
 
 from ..errors import InputError
+from ..lens.registry import builtin_lenses, load_lens
 from .config import SimulationConfig, realisation_indices
 
 
 def lens_label(spec: str) -> str:
     """Readable name of a lens spec: a file's last three path parts (``abell370/cats_v4/best.par``), a lens
     descriptor's name or path (``abell370-cats-v4``; like a file, without its ``#K``), else the spec."""
-    from ..lens.registry import builtin_lenses
-
     s = str(spec).strip()
     head = s.split("#", 1)[0]
     if head.endswith(".toml") or head in builtin_lenses():
@@ -43,8 +41,6 @@ _LENS_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
 
 def load_lens_cached(spec: str, z_lens: float | None = None, realisation: int | None = None):
     """``load_lens(spec)`` (realisation ``spec#k`` when given), cached per process (a campaign's workers reuse it)."""
-    from ..lens.registry import load_lens
-
     key = (str(spec), z_lens, realisation)
     m = _LENS_CACHE.get(key)
     if m is None:

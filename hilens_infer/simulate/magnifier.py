@@ -9,8 +9,6 @@ needs it and kept in the object. The compiled kernels are shared by every grid a
 the persistent compilation cache, :mod:`hilens_infer.jaxcache`). Numbers are those of ``magnify_draws``
 (the simulations' method: each disk on the coarsest pixel level that resolves it, its rays within the tail
 radius, float32 rays with float64 block sums, |d mu| / mu ~ 1e-8).
-
-Imports sources, lens.registry (lazily), hi.disk, raytrace and simulate's grids and priors.
 """
 from __future__ import annotations
 
@@ -20,6 +18,9 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..lens.base import check_source_behind
+from ..lens.registry import load_lens
+from ..sources import load_source
 from ..raytrace import GridSettings
 from ..validate import LOG_MHI_RANGE, in_range, source_redshift
 from .grids import compile_ahead, magnify_draws, prepare_level_grids, source_q_min
@@ -65,16 +66,12 @@ class Magnifier:
                  log_mhi_range=(8.0, 11.0), r_c: float | None = None, q_min: float | None = None,
                  settings: GridSettings | None = None, cosmology: Cosmology | None = None, position: str = "auto"):
         if isinstance(lens, str):
-            from ..lens.registry import load_lens
-
             lens = load_lens(lens, z_lens)
         self.lens = lens
         self.cosmology = cosmology or default_cosmology()
         self.settings = settings or GridSettings()
         self.source = None
         if source is not None:
-            from ..sources import load_source
-
             if z is not None or ra_deg is not None or dec_deg is not None or centre_arcsec is not None:
                 raise InputError("give either source or z with ra_deg/dec_deg or centre_arcsec, not both")
             self.source = load_source(source)
@@ -83,8 +80,6 @@ class Magnifier:
         else:
             if z is None:
                 raise InputError("Magnifier needs a source, or z (source redshift) and its position")
-            from ..lens.base import check_source_behind
-
             self.z = source_redshift("z", z)
             check_source_behind(float(lens.z_lens), self.z)
             if centre_arcsec is not None:

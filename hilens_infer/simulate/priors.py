@@ -11,7 +11,7 @@ METHOD.md "Per-source simulation ensembles": for one source behind one lens mode
   mod 180, i folded back into [0, 90] by reflection at 0 and 90 deg).
 
 Holds :class:`NuisancePriors`, :class:`MassPrior` and the constants ``LN_RC_MEAN``, ``LN_RC_SD``,
-``LOG_MHI_LIMITS``. Imports only errors, hi.scaling and sources (no other simulate submodule).
+``LOG_MHI_LIMITS``.
 """
 from __future__ import annotations
 

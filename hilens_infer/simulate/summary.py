@@ -1,6 +1,6 @@
 """Summaries of an ensemble: mu-M_HI bands, flux distribution, correlations, the summary-table row,
 mean lensed image (and its FITS), source-plane products, mu versus PA. Inputs are SimulationSets;
-imports priors and grids (and raytrace, hi.disk lazily); nothing imports it within simulate.
+nothing imports it within simulate.
 """
 from __future__ import annotations
 
@@ -14,10 +14,11 @@ import xarray as xr
 
 from .. import __version__
 from ..cosmology import Cosmology, default_cosmology
+from ..hi.disk import projected_surface_density
 from ..raytrace import HI_DISK, GridSettings, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec
 from ..simset import DRAW_DIM
 from ..sources import Source
-from .grids import _grid, _search_settings
+from .grids import level_grid, search_settings
 from .priors import LN_RC_MEAN
 
 
@@ -108,7 +109,7 @@ def _image_grid(lens, z, centre, ds, settings, cosmo):
     rd = np.asarray(ds["r_d_kpc"].values, float) / float(cosmo.kpc_per_arcsec(z))
     st = (settings or GridSettings()).for_disk(float(rd.min()))
     radius = hi_disk_radius_arcsec(float(rd.max()), st.tail_fraction)
-    st = _search_settings(st, centre, radius, lens, z, cosmo)
+    st = search_settings(st, centre, radius, lens, z, cosmo)
     return build_source_plane_grid(lens, z, centre, radius, st, cosmo)
 
 
@@ -179,8 +180,6 @@ def source_plane_products(ds: xr.Dataset, grid, n_max: int = 64, cosmology: Cosm
     projected Sigma_HI of the draws in Msun / arcsec^2 on a 201 x 201 lattice ``disk_x``, ``disk_y``
     spanning the map) and ``centre``.
     """
-    from ..hi.disk import projected_surface_density
-
     cosmo = cosmology or default_cosmology()
     sub = _subset(ds, n_max)
     z = float(ds.attrs["z_source"])
@@ -223,7 +222,7 @@ def mu_versus_pa(source: Source, lens, log_mhi: float, pa_deg=None, inc_deg: flo
     p = {k: np.asarray(v, float) for k, v in p.items()}
     rd = float(p["r_d_arcsec"][0])
     st = (settings or GridSettings()).for_disk(rd, abs(math.cos(math.radians(inc))))
-    g, table = _grid(lens, source.z, centre, hi_disk_radius_arcsec(rd, st.tail_fraction), st, cosmo, None, None)
+    g, table = level_grid(lens, source.z, centre, hi_disk_radius_arcsec(rd, st.tail_fraction), st, cosmo, None, None)
     mu = table.magnifications(p)
     return {"pa_deg": pa, "mu": mu, "log_mhi": float(log_mhi), "inc_deg": inc, "r_c": float(r_c),
             "pixel_arcsec": g.pixel_arcsec, "n_rays": g.n_rays}

@@ -19,8 +19,7 @@ model supports, and this range is computed, reported and carried, never hidden:
 * only when less than :data:`MIN_SUPPORTED_DEX` of the prior's range is left is the model refused
   (:class:`~hilens_infer.errors.FootprintError`, naming the supported maximum).
 
-Models without a footprint (analytic, Lenstool traced directly) support every mass. Imports priors, grids
-(the r_d range the grids are sized for) and raytrace.
+Models without a footprint (analytic, Lenstool traced directly) support every mass.
 """
 from __future__ import annotations
 
@@ -30,11 +29,11 @@ import warnings
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from ..cosmology import Cosmology
+from ..cosmology import Cosmology, default_cosmology
 from ..errors import FootprintError
 from ..raytrace import GridSettings, hi_disk_radius_arcsec
 from ..raytrace.reach import REACH_MARGIN, footprint_reach_arcsec
-from .grids import _ln_rc_bounds, _rd_range_kpc
+from .grids import ln_rc_bounds, rd_range_kpc
 from .priors import MassPrior, NuisancePriors
 
 #: a model supporting less than this much of the prior's log M_HI range [dex] is refused
@@ -90,7 +89,7 @@ def _floor_cdex(v: float) -> int:
 
 
 def _radius_arcsec(lo: float, hi: float, nuisance: NuisancePriors, kpc_per_arcsec: float, tail: float) -> float:
-    return hi_disk_radius_arcsec(_rd_range_kpc(float(lo), float(hi), *_ln_rc_bounds(nuisance))[1] / kpc_per_arcsec,
+    return hi_disk_radius_arcsec(rd_range_kpc(float(lo), float(hi), *ln_rc_bounds(nuisance))[1] / kpc_per_arcsec,
                                  tail)
 
 
@@ -104,8 +103,6 @@ def mass_support(lens, z_source: float, centre_arcsec, prior: MassPrior, setting
     Cached per (lens, source, prior, settings). Raises :class:`FootprintError` if less than
     :data:`MIN_SUPPORTED_DEX` of the prior's range is supported.
     """
-    from ..cosmology import default_cosmology
-
     st = settings or GridSettings()
     nz = nuisance or NuisancePriors()
     cosmo = cosmology or default_cosmology()
