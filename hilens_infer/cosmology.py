@@ -144,6 +144,23 @@ class Cosmology:
         return np.asarray(length_kpc, dtype=float) / self.kpc_per_arcsec(z)
 
     # ---- HI flux <-> mass --------------------------------------------------------------
+    def hi_mass_per_flux(self, z):
+        """The HI flux constant 49.7 D_L(z)^2 [Msun per Jy Hz, D_L in Mpc]: M_HI = 49.7 D_L^2 S_HI / mu
+        (METHOD.md "Forward model"; Meyer et al. 2017 Eq. 50, :data:`~hilens_infer.constants.HI_MASS_CONST`).
+
+        A float64 scalar for a scalar ``z``, an array for an array. Every flux <-> mass conversion of the
+        package goes through this method or :meth:`log_flux_constant`.
+        """
+        dl = self.luminosity_distance_mpc(z)
+        return HI_MASS_CONST * dl**2
+
+    def log_flux_constant(self, z):
+        """c(z) = log10(49.7 D_L(z)^2 / Mpc^2), so that S_HI = 10^(log M_HI + log mu - c) [Jy Hz] (METHOD.md
+        "Forward model"); the log10 of :meth:`hi_mass_per_flux`. A float for a scalar ``z``, an array for an
+        array."""
+        c = np.log10(self.hi_mass_per_flux(z))
+        return float(c) if np.ndim(c) == 0 else c
+
     def hi_flux_jyhz(self, log_mhi, mu, z) -> np.ndarray:
         """Lensed HI flux S_HI [Jy Hz] = mu M_HI / (49.7 D_L^2) (METHOD.md; Meyer et al. 2017 Eq. 50).
 

@@ -26,6 +26,14 @@ class FootprintError(HilensError, ValueError):
     """Rays fall outside the region where a lens model (e.g. a deflection map) is defined."""
 
 
+class HilensWarning(UserWarning):
+    """Base of every warning hilens-infer emits."""
+
+
+class EmulatorWarning(HilensWarning):
+    """The emulator is used or fitted in a way that may bias it (outside its range, odd design)."""
+
+
 def read_text_lines(path) -> list[str]:
     """The lines of a text file (undecodable bytes replaced), or a FileFormatError naming the file."""
     p = str(path)
