@@ -22,7 +22,7 @@ the HFF teams publish their models, so what a 5-team campaign reads). Deflection
 ``--repeat`` times from scratch (grid, search-lattice and deflection caches cleared) and the median is
 reported: single runs on this shared 2-core VM scatter by up to 2x (memory first-touch, neighbours).
 The script re-executes itself with the campaign workers' malloc settings
-(``hilens_infer.campaign.WORKER_MALLOC_ENV``: freed memory is reused instead of being faulted in again;
+(``hilens_infer.simulate.campaign.WORKER_MALLOC_ENV``: freed memory is reused instead of being faulted in again;
 ``--default-malloc`` keeps the process's own).
 
 Projection: wall = n_sources x n_models x (seconds per (source, model) ensemble) / cores, for the
@@ -132,7 +132,7 @@ def main(argv=None) -> int:
     ap.add_argument("--default-malloc", action="store_true",
                     help="keep this process's malloc settings instead of a campaign worker's")
     args = ap.parse_args(argv)
-    from hilens_infer.campaign import WORKER_ENV, WORKER_MALLOC_ENV
+    from hilens_infer.simulate import WORKER_ENV, WORKER_MALLOC_ENV
 
     if not args.default_malloc and any(os.environ.get(k) != v for k, v in WORKER_MALLOC_ENV.items()):
         # glibc reads them at start-up only: run again as a campaign worker is started (local_cluster)

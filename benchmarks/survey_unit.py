@@ -4,7 +4,7 @@ Run:  python benchmarks/survey_unit.py [--k 8] [--lenstool] [--seed 7] [--save-m
 
 A survey runs every selected background galaxy of a cluster catalogue (~100 per cluster) through every lens
 model of the cluster, 1000 draws each, in Dask LocalCluster workers with one compute thread, level grids
-traced in the worker's thread and no grid store (``hilens_infer.campaign.WORKER_ENV``, and the workers'
+traced in the worker's thread and no grid store (``hilens_infer.simulate.campaign.WORKER_ENV``, and the workers'
 malloc settings ``WORKER_MALLOC_ENV``; this script re-executes itself with both). Once a worker is warm
 (tracer and evaluator compiled, lens model loaded) the cost of one more source is: its level grids, the
 1000 draws' evaluation, and the rest (draws, mass support, flux, the chunk Datasets). That is what this
@@ -48,7 +48,7 @@ def _use_checkout() -> None:
 def _reexec(argv) -> None:
     """Run again with a campaign worker's environment (glibc reads the malloc settings at start-up only)."""
     _use_checkout()
-    from hilens_infer.campaign import WORKER_ENV, WORKER_MALLOC_ENV
+    from hilens_infer.simulate import WORKER_ENV, WORKER_MALLOC_ENV
 
     want = {**WORKER_ENV, **WORKER_MALLOC_ENV}
     if any(os.environ.get(k) != v for k, v in want.items()):

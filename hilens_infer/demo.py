@@ -21,7 +21,7 @@ Re-running with the same output folder REUSES a finished step only when a hash o
 (settings, seeds, the hashes of the steps it depends on, the package version) matches the one recorded
 in ``state.json`` and its output files exist; any other step is recomputed and its files OVERWRITTEN
 (``reuse=False`` / ``--fresh`` recomputes everything). Ray tracing uses
-:data:`hilens_infer.calibration.FAST_GRID_SETTINGS` (the default ray tracer with a relaxed thin-disk rule)
+:data:`hilens_infer.raytrace.FAST_GRID_SETTINGS` (the default ray tracer with a relaxed thin-disk rule)
 so that the job runs in about two minutes on two cores.
 """
 from __future__ import annotations
@@ -40,8 +40,12 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
-from .calibration import FAST_GRID_SETTINGS, ForwardModel, bias_experiment, fresh_key, quadrature_posteriors, \
-    run_sbc, plot_sbc, to_jsonable
+from .calibration import bias_experiment, run_sbc, to_jsonable
+from .infer import quadrature_posteriors
+from .plots.calibration import plot_sbc
+from .plots.emulator import plot_pit
+from .raytrace import FAST_GRID_SETTINGS
+from .simulate import ForwardModel, fresh_key
 
 __all__ = ["DemoConfig", "run_demo", "DEMO_LENS", "DEMO_SOURCE"]
 
@@ -150,7 +154,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     inputs are unchanged (module docstring); ``progress``: callable(str) for progress lines (None: silent).
     Returns the summary dict also written to ``out_dir/summary.json``.
     """
-    from .emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, plot_pit, validate_emulator
+    from .emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, validate_emulator
     from .infer import corner_plot, load_posterior, parse_prior, reconstruct, save_posterior, summarize
     from .observe import galaxy_area_arcsec2, observing_time_hours
     from .simulate import (SimulationConfig, chunk_path, config_hash, flux_distribution, mu_mhi_bands,
@@ -211,7 +215,11 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     # ---- 3. validate ---------------------------------------------------------------------------------
     def do_val():
         v = validate_emulator(emu, held)
-        plot_pit(v, out / "figures" / "pit.png", title=f"{src.name} / {DEMO_LENS}: emulator PIT (held-out draws)")
+        import matplotlib.pyplot as plt
+
+        fig = plot_pit(v, title=f"{src.name} / {DEMO_LENS}: emulator PIT (held-out draws)")
+        fig.savefig(out / "figures" / "pit.png", dpi=110)
+        plt.close(fig)
         d = v.to_dict()
         d["table"] = v.table()
         d["passed"] = bool(v.passed())
@@ -275,8 +283,11 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     # ---- 6. coverage + bias --------------------------------------------------------------------------
     def do_cov():
         sbc = run_sbc(forward(), emu, prior, int(cfg.n_coverage), seed=int(cfg.seed), engine="quadrature")
-        plot_sbc(sbc, out / "figures" / "coverage.png",
-                 title=f"{src.name} / {DEMO_LENS}: SBC with {sbc.n} fresh ray-traced mocks")
+        import matplotlib.pyplot as plt
+
+        fig = plot_sbc(sbc, title=f"{src.name} / {DEMO_LENS}: SBC with {sbc.n} fresh ray-traced mocks")
+        fig.savefig(out / "figures" / "coverage.png", dpi=110)
+        plt.close(fig)
         b = bias_experiment(forward(), emu, x0, prior, int(cfg.n_bias), snr=float(cfg.snr), seed=int(cfg.seed),
                             n_mu=min(200, int(cfg.n_bias)))
         d = {"sbc": sbc.to_dict(arrays=True), "bias": b.row()}

@@ -16,8 +16,11 @@ from hilens_infer import calibration as C
 from hilens_infer.cosmology import default_cosmology
 from hilens_infer.emulator import fit_emulator
 from hilens_infer.errors import InputError
-from hilens_infer.infer import LogUniformPrior, grid_posterior
+from hilens_infer.infer import LogUniformPrior, grid_posterior, quadrature_posteriors
+from hilens_infer.plots.calibration import plot_relative_uncertainty
+from hilens_infer.raytrace import FAST_GRID_SETTINGS
 from hilens_infer.simset import SyntheticMuModel, synthetic_simset
+from hilens_infer.simulate import ForwardModel, fresh_key
 
 PRIOR = LogUniformPrior(8.0, 11.0)
 
@@ -84,7 +87,7 @@ def test_quadrature_matches_brute_force(fake, snr):
     _, emu = fake
     mu = float(C.median_mu(emu, 9.6)[0])
     s = float(default_cosmology().hi_flux_jyhz(9.6, mu, emu.z_source))
-    q = C.quadrature_posteriors(emu, s, s / snr, PRIOR)
+    q = quadrature_posteriors(emu, s, s / snr, PRIOR)
     ref = _brute_force_posterior(emu, s, s / snr, PRIOR, q.log_mhi)
     cref = np.concatenate([[0], np.cumsum(0.5 * (ref[1:] + ref[:-1]) * np.diff(q.log_mhi))])
     assert np.max(np.abs(q.cdf[0] - cref / cref[-1])) < 2e-3
@@ -96,7 +99,7 @@ def test_quadrature_noise_free_limit_is_the_emulator_width(fake):
     _, emu = fake
     mu = float(C.median_mu(emu, 9.0)[0])
     s = float(default_cosmology().hi_flux_jyhz(9.0, mu, emu.z_source))
-    q = C.quadrature_posteriors(emu, s, s * 1e-5, PRIOR, n_x=2048)
+    q = quadrature_posteriors(emu, s, s * 1e-5, PRIOR, n_x=2048)
     c = math.log10(49.7 * float(default_cosmology().luminosity_distance_mpc(emu.z_source)) ** 2)
     x = q.log_mhi
     ref = np.exp(np.asarray(emu.log_prob(np.log10(s) + c - x, x)))
@@ -116,7 +119,7 @@ def test_quadrature_agrees_with_raw_draw_grid_posterior(fake):
     ds, emu = fake
     fl = np.array([0.5, 3.0, 15.0, 60.0])
     levels = [0.16, 0.5, 0.84]
-    q = C.quadrature_posteriors(emu, fl, fl / 5, PRIOR).quantile(levels)
+    q = quadrature_posteriors(emu, fl, fl / 5, PRIOR).quantile(levels)
     rng = np.random.default_rng(11)
     n = ds.sizes["draw"]
     boots = [ds.isel(draw=rng.integers(0, n, n)) for _ in range(20)]
@@ -129,15 +132,15 @@ def test_quadrature_agrees_with_raw_draw_grid_posterior(fake):
 def test_quadrature_upper_limit_and_mixture(fake):
     _, emu = fake
     s_lim = 2.0
-    q = C.quadrature_posteriors([emu, emu], s_lim, 0.5, PRIOR, upper_limit=True, weights=[0.3, 0.7])
+    q = quadrature_posteriors([emu, emu], s_lim, 0.5, PRIOR, upper_limit=True, weights=[0.3, 0.7])
     m = q.summary()[0]
     assert 8.0 <= m["log_mhi_lo95"] < m["log_mhi_median"] < m["log_mhi_hi95"] < 11.0
-    q1 = C.quadrature_posteriors(emu, s_lim, 0.5, PRIOR, upper_limit=True)
+    q1 = quadrature_posteriors(emu, s_lim, 0.5, PRIOR, upper_limit=True)
     assert np.allclose(q.cdf, q1.cdf, atol=1e-9)  # the same emulator twice = that emulator
     with pytest.raises(InputError):
-        C.quadrature_posteriors(emu, 1.0, 0.0, PRIOR)
+        quadrature_posteriors(emu, 1.0, 0.0, PRIOR)
     with pytest.raises(InputError):
-        C.quadrature_posteriors(emu, 1.0, 0.1, PRIOR, weights=[0.5, 0.5])
+        quadrature_posteriors(emu, 1.0, 0.1, PRIOR, weights=[0.5, 0.5])
 
 
 def test_sbc_on_emulator_data_is_calibrated(fake):
@@ -161,7 +164,8 @@ def test_relative_uncertainty_curves(fake, tmp_path):
     # noise widens the posterior; the 95 % interval is wider than the 68 %
     assert np.all(cur["d68_noise"] > cur["d68_lensing"])
     assert np.all(cur["d95_lensing"] > cur["d68_lensing"]) and np.all(cur["d95_noise"] > cur["d68_noise"])
-    fig = C.plot_relative_uncertainty(cur, tmp_path / "c.png")
+    fig = plot_relative_uncertainty(cur)
+    fig.savefig(tmp_path / "c.png", dpi=110)
     assert (tmp_path / "c.png").stat().st_size > 1000
     import matplotlib.pyplot as plt
     plt.close(fig)
@@ -177,15 +181,15 @@ def test_forward_model_fresh_draws_match_single_disk_tracing():
 
     spec = "sis:theta_e=20,ra=39.97134,dec=-1.58226"
     src = Source(name="sis-test", z=1.0, ra_deg=39.97134 + 8.0 / 3600, dec_deg=-1.58226 + 3.0 / 3600)
-    fm = C.ForwardModel(src, spec, SimulationConfig(prior="uniform:9,9.5"), z_lens=0.375)
-    d = fm.draw(C.fresh_key(0), np.array([9.1, 9.3, 9.45]))
+    fm = ForwardModel(src, spec, SimulationConfig(prior="uniform:9,9.5"), z_lens=0.375)
+    d = fm.draw(fresh_key(0), np.array([9.1, 9.3, 9.45]))
     assert set(d) >= {"log_mhi", "r_c", "inc_deg", "pa_deg", "mu", "flux_jyhz"}
     for i in range(3):
         r = magnify_hi_disk(fm.lens, fm.centre[0], fm.centre[1], src.z, d["log_mhi"][i], d["inc_deg"][i],
                             d["pa_deg"][i], r_c=d["r_c"][i])
         assert d["mu"][i] == pytest.approx(r.mu, rel=5e-3)
         assert d["flux_jyhz"][i] == pytest.approx(r.mu * 10 ** d["log_mhi"][i] * r.flux_per_mass, rel=5e-3)
-    d2 = fm.draw(C.fresh_key(0), np.array([9.1, 9.3, 9.45]))
+    d2 = fm.draw(fresh_key(0), np.array([9.1, 9.3, 9.45]))
     assert np.array_equal(d["mu"], d2["mu"])  # same key, same numbers
 
 
@@ -197,9 +201,9 @@ def demo_model():
     """The demo source behind the demo cluster: 3000 simulated draws (fast grids), emulator, forward model."""
     from hilens_infer.simulate import SimulationConfig
 
-    cfg = SimulationConfig(n=3000, prior="uniform:8,11", chunk=3000, seed=0, settings=C.FAST_GRID_SETTINGS)
+    cfg = SimulationConfig(n=3000, prior="uniform:8,11", chunk=3000, seed=0, settings=FAST_GRID_SETTINGS)
     r = C.prepare_emulator("demo-source", "demo-cluster", config=cfg)
-    fm = C.ForwardModel("demo-source", "demo-cluster", cfg)
+    fm = ForwardModel("demo-source", "demo-cluster", cfg)
     return r["emulator"], fm, r["validation"]
 
 

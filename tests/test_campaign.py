@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from hilens_infer import campaign as C
+from hilens_infer.simulate import campaign as C
 from hilens_infer.errors import InputError
 from hilens_infer.raytrace import GridSettings
 from hilens_infer.simulate import SimulationConfig, find_chunks, open_ensemble

@@ -14,7 +14,9 @@ import xarray as xr
 
 import hilens_infer  # noqa: F401
 from hilens_infer import emulator as E
+from hilens_infer.emulator.basis import cox_de_boor
 from hilens_infer.errors import FileFormatError, InputError
+from hilens_infer.plots.emulator import plot_pit
 from hilens_infer.simset import (VARIABLES, SyntheticMuModel, open_simsets, parse_prior_attr, synthetic_simset,
                                  validate_simset)
 
@@ -126,7 +128,7 @@ def test_bspline_basis_partition_of_unity_and_recursion():
     assert b.shape == (501, 8)
     assert np.all(b >= -1e-14)
     np.testing.assert_allclose(b.sum(axis=1), 1.0, atol=1e-12)
-    cdb = jax.jit(lambda v: E._cox_de_boor(jnp.clip(v, 0, 1 - 1e-12), k, 3))
+    cdb = jax.jit(lambda v: cox_de_boor(jnp.clip(v, 0, 1 - 1e-12), k, 3))
     np.testing.assert_allclose(b, np.asarray(cdb(t)), atol=1e-12)
     # non-uniform knots fall back to the recursion and still sum to one
     k2 = np.array([0, 0, 0, 0, 0.1, 0.5, 1, 1, 1, 1.0])
@@ -284,7 +286,11 @@ def test_validate_emulator_on_heldout(emu, heldout, tmp_path):
     own MC error (reported) is ~0.003 dex.
     """
     fig = tmp_path / "pit.png"
-    v = E.validate_emulator(emu, heldout, n_bins=5, figure=fig)
+    v = E.validate_emulator(emu, heldout, n_bins=5)
+    f = plot_pit(v, title=f"{emu.source} / {emu.lens_model}")
+    f.savefig(fig, dpi=110)
+    import matplotlib.pyplot as plt
+    plt.close(f)
     assert v.n.sum() == N_FIT and len(v.ks_pvalue) == 5
     assert np.all(v.ks_pvalue > 1e-3), v.table()
     assert v.max_abs_diff <= 0.02, v.table()

@@ -20,8 +20,8 @@ import hilens_infer  # noqa: F401
 from hilens_infer import infer as I
 from hilens_infer.infer.stack import _prepare
 from hilens_infer.cosmology import default_cosmology
-from hilens_infer.emulator import EmulatorWarning, fit_emulator
-from hilens_infer.errors import InputError
+from hilens_infer.emulator import fit_emulator
+from hilens_infer.errors import EmulatorWarning, InputError
 from hilens_infer.simset import SyntheticMuModel, synthetic_simset
 
 FAST = dict(num_chains=4, num_warmup=300, num_samples=500, num_prior_samples=1000)

@@ -199,7 +199,7 @@ def test_cli_lens_list_says_when_files_are_missing(tmp_path, monkeypatch, capsys
 
 def test_cli_commands_with_several_lenses_expand_at_cluster(monkeypatch, tmp_path):
     """``--lens @CLUSTER`` reaches campaign and systematics expanded (the runners are stubbed)."""
-    import hilens_infer.campaign as campaign
+    import hilens_infer.simulate as simulate
     import hilens_infer.systematics as systematics
     from hilens_infer.cli import main
 
@@ -214,7 +214,7 @@ def test_cli_commands_with_several_lenses_expand_at_cluster(monkeypatch, tmp_pat
             raise Stop
         return f
 
-    monkeypatch.setattr(campaign, "run_campaign", stub("campaign"))
+    monkeypatch.setattr(simulate, "run_campaign", stub("campaign"))
     monkeypatch.setattr(systematics, "compare_lens_models", stub("systematics"))
     for argv in (["campaign", "demo-source", "--lens", "@abell370", "--out", str(tmp_path / "o1")],
                  ["systematics", "demo-source", "--lens", "@abell370", "demo-cluster", "--image-weights", "none",

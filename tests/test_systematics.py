@@ -34,7 +34,7 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
     inferred mass (to 0.02 dex: NUTS medians carry ~0.005 dex Monte Carlo error each, and a median of log mu
     differs from the posterior's effective mu by <~0.01 dex for these narrow p(mu)), and the equal-weight
     mixture's median lies between them."""
-    from hilens_infer.calibration import FAST_GRID_SETTINGS
+    from hilens_infer.raytrace import FAST_GRID_SETTINGS
     from hilens_infer.simulate import SimulationConfig
     from hilens_infer.systematics import compare_lens_models
 

@@ -1,7 +1,7 @@
 """The bias experiment (METHOD.md "Validation experiments"): one fixed true log10 M_HI (hence mu_HI and S_HI)
 observed many times with sigma_S = S_HI / snr, reconstructed, and summarised as the mean recovered mass with its
 68 % spread and the interval coverages. Holds :class:`BiasResult`, :func:`bias_experiment` and the Markdown
-:func:`bias_table`. Imports errors and calibration.util, .forward, .stats and .common.
+:func:`bias_table`.
 """
 from __future__ import annotations
 
@@ -14,10 +14,12 @@ import jax
 import numpy as np
 
 from ..errors import InputError
-from .common import _reconstruct
-from .forward import fresh_key
+from ..infer.quadrature import reconstruction_prior
+from ..simulate import fresh_key
+from ..validate import mixture_weights
+from .common import reconstruct_mocks
 from .stats import interval_coverage
-from .util import _as_list, _parse_prior, _weights
+from .util import as_list
 
 
 @dataclass
@@ -86,10 +88,10 @@ def bias_experiment(forward, emulators, log_mhi_true: float, prior, n: int = 100
     in :func:`run_sbc` (the first forward model is used for mu). sigma_S = S_HI / snr [Jy Hz].
     """
     t0 = time.perf_counter()
-    emus = _as_list(emulators)
-    fwd = _as_list(forward)
-    prior = _parse_prior(prior)
-    w = _weights(weights, len(emus))
+    emus = as_list(emulators)
+    fwd = as_list(forward)
+    prior = reconstruction_prior(prior)
+    w = mixture_weights(weights, len(emus))
     x0 = float(log_mhi_true)
     k_mu, k_noise, k_post = jax.random.split(fresh_key(seed, 1), 3)
     if mu_mode == "median":
@@ -102,7 +104,7 @@ def bias_experiment(forward, emulators, log_mhi_true: float, prior, n: int = 100
     sig = s_true / float(snr)
     s_obs = s_true + sig * np.asarray(jax.random.normal(k_noise, (int(n),)), float)
     t1 = time.perf_counter()
-    rec = _reconstruct(engine, emus, s_obs, sig, prior, w, k_post, 9, fwd[0].cosmo, fwd[0].z_source, nuts_kwargs,
+    rec = reconstruct_mocks(engine, emus, s_obs, sig, prior, w, k_post, 9, fwd[0].cosmo, fwd[0].z_source, nuts_kwargs,
                        quad_kwargs)
     q = rec["q"]
     in68 = (x0 >= q[:, 1]) & (x0 <= q[:, 2])

@@ -1,7 +1,6 @@
 """Helpers shared by the studies (SBC, bias experiment, uncertainty curves): the median emulated magnification
 (:func:`median_mu`), the SBC's default fixed noise (:func:`default_sigma_jyhz`) and the dispatch to the two
-reconstruction engines (``_reconstruct``: ``"quadrature"`` or ``"nuts"``). Imports cosmology, errors and
-calibration.util, .quadrature and .nuts; never the studies.
+reconstruction engines (:func:`reconstruct_mocks`: ``"quadrature"`` or ``"nuts"``); never the studies.
 """
 from __future__ import annotations
 
@@ -11,15 +10,16 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..infer.quadrature import quadrature_posteriors, reconstruction_prior
+from ..validate import mixture_weights
 from .nuts import nuts_posteriors
-from .quadrature import quadrature_posteriors
-from .util import _as_list, _parse_prior, _weights
+from .util import as_list
 
 
 def median_mu(emulators, log_mhi, weights=None) -> np.ndarray:
     """Median of the emulated lens-model mixture p(mu | M_HI) at ``log_mhi`` [log10 Msun] (bisection on its CDF)."""
-    emus = _as_list(emulators)
-    w = _weights(weights, len(emus))
+    emus = as_list(emulators)
+    w = mixture_weights(weights, len(emus))
     x = np.atleast_1d(np.asarray(log_mhi, float))
     if len(emus) == 1:
         return 10.0 ** np.asarray(emus[0].quantiles(jnp.asarray(x), jnp.asarray([0.5])), float)[:, 0]
@@ -36,8 +36,8 @@ def median_mu(emulators, log_mhi, weights=None) -> np.ndarray:
 def default_sigma_jyhz(emulators, prior, snr_ref: float = 5.0, weights=None, z_source=None,
                        cosmology: Cosmology | None = None) -> float:
     """The SBC's fixed noise [Jy Hz]: S_HI of the prior-median mass at the median emulated mu, divided by ``snr_ref``."""
-    emus = _as_list(emulators)
-    prior = _parse_prior(prior)
+    emus = as_list(emulators)
+    prior = reconstruction_prior(prior)
     cosmo = cosmology or default_cosmology()
     z = float(z_source if z_source is not None else emus[0].z_source)
     x = float(prior.median())
@@ -45,9 +45,11 @@ def default_sigma_jyhz(emulators, prior, snr_ref: float = 5.0, weights=None, z_s
     return float(cosmo.hi_flux_jyhz(x, mu, z)) / float(snr_ref)
 
 
-def _reconstruct(engine: str, emus, flux, sigma, prior, weights, key, n_rank_draws, cosmo, z, nuts_kwargs,
-                 quad_kwargs):
-    """Median, 68/95 % intervals, CDF at a point (via draws or grid), and L rank draws for each mock."""
+def reconstruct_mocks(engine: str, emus, flux, sigma, prior, weights, key, n_rank_draws, cosmo, z, nuts_kwargs,
+                      quad_kwargs):
+    """Posteriors of many mocks (``flux``, ``sigma`` [Jy Hz]) by ``engine`` (``"quadrature"`` or ``"nuts"``): a dict
+    with ``q`` (n, 5: median, 16/84 and 2.5/97.5 % of log10 M_HI [log10 Msun]) and ``rank_draws`` (n, L: the
+    ``n_rank_draws`` draws per mock of the SBC ranks), and what the engine adds (``post``, ``n_divergent``, ...)."""
     if engine == "quadrature":
         post = quadrature_posteriors(emus, flux, sigma, prior, weights=weights, z_source=z, cosmology=cosmo,
                                      **(quad_kwargs or {}))

@@ -1,18 +1,17 @@
 """Relative uncertainty Delta M_HI / <M_HI> versus S_HI, lensing only and with noise (METHOD.md "Validation
 experiments"), from quadrature posteriors at the median emulated magnification: :func:`relative_uncertainty_curves`
-and its figure :func:`plot_relative_uncertainty`. Imports cosmology, plots (lazily) and calibration.util,
-.quadrature and .common.
+(its figure is :func:`hilens_infer.plots.calibration.plot_relative_uncertainty`).
 """
 from __future__ import annotations
 
-from pathlib import Path
 
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
+from ..infer.quadrature import prior_support, quadrature_posteriors, reconstruction_prior
+from ..validate import mixture_weights
 from .common import median_mu
-from .quadrature import quadrature_posteriors
-from .util import _as_list, _parse_prior, _prior_support, _weights
+from .util import as_list
 
 
 def relative_uncertainty_curves(emulators, prior, log_mhi=None, *, snr: float = 5.0, noiseless_snr: float = 1e4,
@@ -28,13 +27,13 @@ def relative_uncertainty_curves(emulators, prior, log_mhi=None, *, snr: float = 
     masses and <M> the posterior mean. Returns arrays ``log_mhi``, ``mu``, ``flux_jyhz``, ``d68_lensing``,
     ``d95_lensing``, ``d68_noise``, ``d95_noise`` and the settings.
     """
-    emus = _as_list(emulators)
-    prior = _parse_prior(prior)
-    w = _weights(weights, len(emus))
+    emus = as_list(emulators)
+    prior = reconstruction_prior(prior)
+    w = mixture_weights(weights, len(emus))
     cosmo = cosmology or default_cosmology()
     z = float(z_source if z_source is not None else emus[0].z_source)
     if log_mhi is None:
-        lo, hi = _prior_support(prior)
+        lo, hi = prior_support(prior)
         log_mhi = np.linspace(lo + 0.25, hi - 0.25, 25)
     x = np.asarray(log_mhi, float)
     mu = median_mu(emus, x, w)
@@ -48,27 +47,3 @@ def relative_uncertainty_curves(emulators, prior, log_mhi=None, *, snr: float = 
         out[f"d68_{tag}"] = (q[:, 1] - q[:, 0]) / mm
         out[f"d95_{tag}"] = (q[:, 3] - q[:, 2]) / mm
     return out
-
-
-def plot_relative_uncertainty(curves: dict, path=None, title: str = ""):
-    """Figure of :func:`relative_uncertainty_curves`: Delta M_HI / <M_HI> (68 %: solid, 95 %: dashed) versus S_HI
-    [Jy Hz], lensing only and with noise. Saved to ``path`` when given."""
-    from .. import plots as _plots  # noqa: F401
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 4.2))
-    s = curves["flux_jyhz"]
-    ax.plot(s, curves["d68_lensing"], color="tab:blue", label="lensing only, 68 %")
-    ax.plot(s, curves["d95_lensing"], color="tab:blue", ls="--", label="lensing only, 95 %")
-    ax.plot(s, curves["d68_noise"], color="tab:red", label=f"with noise (S/N = {curves['snr']:g}), 68 %")
-    ax.plot(s, curves["d95_noise"], color="tab:red", ls="--", label=f"with noise (S/N = {curves['snr']:g}), 95 %")
-    ax.set_xscale("log")
-    ax.set_xlabel(r"$S_{\rm HI}$ [Jy Hz]")
-    ax.set_ylabel(r"$\Delta M_{\rm HI} / \langle M_{\rm HI} \rangle$")
-    ax.set_ylim(bottom=0)
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=10)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(Path(path), dpi=110)
-    return fig

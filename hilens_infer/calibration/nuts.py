@@ -1,6 +1,6 @@
-"""The NUTS engine: the same posterior as :mod:`.quadrature`, sampled with
+"""The NUTS engine: the same posterior as :mod:`hilens_infer.infer.quadrature`, sampled with
 :func:`hilens_infer.infer.reconstruct_many` (NUTS, all mocks in one vectorised call). Holds
-:func:`nuts_posteriors`. Imports infer (lazily) and calibration.util only.
+:func:`nuts_posteriors`.
 """
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ import warnings
 
 import numpy as np
 
-from .util import _as_list, _parse_prior
+from ..infer import SourceInput, reconstruct_many, summarize
+from ..infer.quadrature import reconstruction_prior
+from .util import as_list
 
 
 def nuts_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, upper_limit=False, num_chains: int = 2,
@@ -27,10 +29,8 @@ def nuts_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, up
     [log10 Msun], ``summary`` (list of :func:`infer.summarize` dicts), ``n_divergent`` (n,), ``idata`` and
     ``wall_s``. Other keywords go to :func:`infer.reconstruct_many`.
     """
-    from ..infer import SourceInput, reconstruct_many, summarize
-
-    emus = _as_list(emulators)
-    prior = _parse_prior(prior)
+    emus = as_list(emulators)
+    prior = reconstruction_prior(prior)
     f = np.atleast_1d(np.asarray(flux_jyhz, float))
     sg = np.broadcast_to(np.asarray(sigma_jyhz, float), f.shape)
     up = np.broadcast_to(np.asarray(upper_limit, bool), f.shape)

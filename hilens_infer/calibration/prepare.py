@@ -1,16 +1,19 @@
 """Simulate + fit: the emulator a calibration study needs (:func:`prepare_emulator`: simulate draws of a source
-behind a lens model, fit the emulator on most of them and validate it on the rest). Imports errors, simulate and
-emulator (lazily); no other calibration submodule.
+behind a lens model, fit the emulator on most of them and validate it on the rest). It uses no other calibration submodule.
 """
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from ..errors import InputError
-from ..simulate import SimulationConfig
+from ..emulator import Emulator, fit_emulator, min_simulated_draws, validate_emulator
+from ..errors import HilensError, InputError
+from ..lens.registry import expand_lens_specs
+from ..simulate import SimulationConfig, config_hash, lens_tag, open_ensemble, simulate, simulate_to_dir
+from ..sources import load_source
 
 
 def prepare_emulator(source, lens_spec: str, *, n: int = 3000, prior: str = "uniform:8,11", seed: int = 0,
@@ -23,9 +26,6 @@ def prepare_emulator(source, lens_spec: str, *, n: int = 3000, prior: str = "uni
     otherwise simulate in memory. Returns ``ensemble`` (xarray Dataset), ``emulator``, ``validation``
     (EmulatorValidation), ``config`` and ``timings`` [s].
     """
-    from ..emulator import fit_emulator, min_simulated_draws, validate_emulator
-    from ..simulate import open_ensemble, simulate, simulate_to_dir
-
     say = progress or (lambda m: None)
     if not 0.0 < float(holdout) < 1.0:
         raise InputError(f"holdout must lie in (0, 1), got {holdout!r}")
@@ -73,15 +73,6 @@ def emulators_for(source, lens_specs, work_dir, *, n: int = 2000, prior: str = "
     (:func:`prepare_emulator`; 20 % held out for its validation, reported by ``progress``). Returns a list of
     (lens spec, Emulator, path).
     """
-    from pathlib import Path
-
-    from ..emulator import Emulator
-    from ..errors import HilensError
-    from ..lens.registry import expand_lens_specs
-    from ..simulate.chunk import config_hash
-    from ..simulate.lenses import lens_tag
-    from ..sources import load_source
-
     say = progress or (lambda m: None)
     src = load_source(source)
     specs = expand_lens_specs(lens_specs)

@@ -1,9 +1,9 @@
 """Simulation-based calibration (SBC) of the HI-mass posterior: mocks from the forward model with fresh
-ray-traced disks (:mod:`.forward`), reconstructed with the emulator-based posterior (:mod:`.quadrature` or
+ray-traced disks (:mod:`hilens_infer.simulate.forward`), reconstructed with the emulator-based posterior
+(:mod:`hilens_infer.infer.quadrature` or
 :mod:`.nuts`), ranked and tested for uniformity and coverage (:mod:`.stats`; Talts et al. 2018). Holds
-:class:`SBCResult`, :func:`run_sbc`, :func:`plot_sbc`, :func:`compare_engines` (NUTS against quadrature) and
-:func:`diagnose_sbc`. Imports cosmology, errors, plots (lazily) and calibration.util, .forward, .quadrature,
-.nuts, .stats and .common.
+:class:`SBCResult`, :func:`run_sbc`, :func:`compare_engines` (NUTS against quadrature) and
+:func:`diagnose_sbc` (the figure is :func:`hilens_infer.plots.calibration.plot_sbc`).
 
 Noise model of the SBC. sigma_S must not carry information about the truth that the analysis ignores:
 with sigma_S = S_HI,true / 5 (the bias experiment's choice), the quoted sigma_S would reveal S_HI
@@ -16,7 +16,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Callable
 
 import jax
@@ -25,12 +24,13 @@ import numpy as np
 
 from ..cosmology import default_cosmology
 from ..errors import InputError
-from .common import _reconstruct, default_sigma_jyhz
-from .forward import fresh_key
+from ..infer.quadrature import quadrature_posteriors, reconstruction_prior
+from ..simulate import fresh_key
+from ..validate import mixture_weights
+from .common import default_sigma_jyhz, reconstruct_mocks
 from .nuts import nuts_posteriors
-from .quadrature import quadrature_posteriors
 from .stats import interval_coverage, rank_uniformity, sbc_ranks
-from .util import _as_list, _parse_prior, _weights
+from .util import as_list
 
 
 @dataclass
@@ -123,19 +123,19 @@ def run_sbc(forward, emulators, prior, n: int = 1000, *, weights=None, sigma_jyh
     ``quad_kwargs`` to :func:`quadrature_posteriors`. Deterministic given ``seed``.
     """
     t_all = time.perf_counter()
-    emus = _as_list(emulators)
+    emus = as_list(emulators)
     if forward is None:
         if data_from != "emulator":
             raise InputError("forward=None is only allowed with data_from='emulator' (no ray tracing)")
         fwd = []
         z, cosmo = float(emus[0].z_source), default_cosmology()
     else:
-        fwd = _as_list(forward)
+        fwd = as_list(forward)
         if len(fwd) != len(emus):
             raise InputError(f"{len(fwd)} forward model(s) for {len(emus)} emulator(s): give one per lens model")
         z, cosmo = fwd[0].z_source, fwd[0].cosmo
-    w = _weights(weights, len(emus))
-    prior = _parse_prior(prior)
+    w = mixture_weights(weights, len(emus))
+    prior = reconstruction_prior(prior)
     n = int(n)
     if n < 1:
         raise InputError(f"n must be >= 1, got {n}")
@@ -167,7 +167,7 @@ def run_sbc(forward, emulators, prior, n: int = 1000, *, weights=None, sigma_jyh
     flux_obs = flux_true + sig * np.asarray(jax.random.normal(k_noise, (n,)), float)
     say(f"SBC: {n} mocks ({data_from}, {t_draw:.1f} s), sigma_S = {sig:.4g} Jy Hz; reconstructing with {engine}")
     t0 = time.perf_counter()
-    rec = _reconstruct(engine, emus, flux_obs, sig, prior, w, k_post, int(n_rank_draws), cosmo, z, nuts_kwargs,
+    rec = reconstruct_mocks(engine, emus, flux_obs, sig, prior, w, k_post, int(n_rank_draws), cosmo, z, nuts_kwargs,
                        quad_kwargs)
     t_rec = time.perf_counter() - t0
     q = rec["q"]
@@ -193,54 +193,13 @@ def run_sbc(forward, emulators, prior, n: int = 1000, *, weights=None, sigma_jyh
     return res
 
 
-def plot_sbc(result: SBCResult, path=None, title: str = ""):
-    """Figure: rank histogram with the 99 % binomial band of a uniform histogram, and the empirical
-    coverage of the 68/95 % intervals with binomial 1- and 2-sigma bars. Saved to ``path`` when given."""
-    from .. import plots as _plots  # noqa: F401  (headless backend)
-    import matplotlib.pyplot as plt
-    from scipy import stats
-
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(9.5, 3.6), gridspec_kw={"width_ratios": [2.2, 1]})
-    u = result.uniformity
-    b = u["n_bins"]
-    cnt = np.asarray(u["counts"])
-    exp = np.asarray(u["expected"])
-    x = np.arange(b)
-    pb = exp / result.n
-    lo = stats.binom.ppf(0.005, result.n, pb)
-    hi = stats.binom.ppf(0.995, result.n, pb)
-    a1.fill_between(np.r_[x, b] - 0.5, np.r_[lo, lo[-1]], np.r_[hi, hi[-1]], step="post", color="0.85",
-                    label="99 % band (uniform)")
-    a1.bar(x, cnt, width=0.9, color="tab:blue", alpha=0.8, label="ranks")
-    a1.axhline(result.n / b, color="k", lw=0.8)
-    a1.set_xlabel(f"rank of truth among L = {result.n_rank_draws} draws (binned)")
-    a1.set_ylabel("mocks")
-    a1.set_title(f"SBC ranks: chi2 p = {u['p_chi2']:.2f}, KS p = {u['p_ks']:.2f}", fontsize=9)
-    a1.legend(fontsize=7, loc="lower right")
-    for i, (k, c) in enumerate(result.coverage.items()):
-        a2.errorbar([i], [c["fraction"]], yerr=[[2 * c["sigma_nominal"]], [2 * c["sigma_nominal"]]], fmt="none",
-                    ecolor="0.6", elinewidth=6, alpha=0.6)
-        a2.errorbar([i], [c["fraction"]], yerr=[c["sigma_empirical"]], fmt="o", color="tab:red", capsize=3)
-        a2.plot([i - 0.3, i + 0.3], [c["nominal"]] * 2, color="k", lw=1.2)
-    a2.set_xticks(range(len(result.coverage)))
-    a2.set_xticklabels([f"{k} %" for k in result.coverage])
-    a2.set_xlim(-0.6, len(result.coverage) - 0.4)
-    a2.set_ylabel("empirical coverage")
-    a2.set_title("coverage (black: nominal;\ngrey: nominal-centred 2 sigma)", fontsize=8)
-    fig.suptitle(title or f"SBC: {result.n} mocks, {result.engine}", fontsize=10)
-    fig.tight_layout()
-    if path is not None:
-        fig.savefig(Path(path), dpi=110)
-    return fig
-
-
 def compare_engines(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, nuts_kwargs=None, quad_kwargs=None,
                     seed: int = 0) -> dict:
     """NUTS against quadrature on the same fluxes: per mock, the differences of the median and of the 16/84 and
     2.5/97.5 % quantiles [dex], also in units of the quadrature posterior sd. A sampler problem shows as
     |d median| >> the Monte Carlo error (~ sd / sqrt(ESS)). Returns arrays and their summary (max, rms)."""
-    emus = _as_list(emulators)
-    prior = _parse_prior(prior)
+    emus = as_list(emulators)
+    prior = reconstruction_prior(prior)
     quad = quadrature_posteriors(emus, flux_jyhz, sigma_jyhz, prior, weights=weights, **(quad_kwargs or {}))
     nut = nuts_posteriors(emus, flux_jyhz, sigma_jyhz, prior, weights=weights, seed=seed, **(nuts_kwargs or {}))
     qq = quad.quantile([0.5, 0.16, 0.84, 0.025, 0.975])
@@ -270,9 +229,9 @@ def diagnose_sbc(forward, emulators, prior, n: int = 500, *, weights=None, sigma
     """
     from scipy import stats
 
-    emus = _as_list(emulators)
-    fwd = _as_list(forward)
-    prior = _parse_prior(prior)
+    emus = as_list(emulators)
+    fwd = as_list(forward)
+    prior = reconstruction_prior(prior)
     say = progress or (lambda m: None)
     out: dict = {}
     key = fresh_key(seed, 17)

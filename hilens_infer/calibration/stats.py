@@ -4,7 +4,7 @@ simulation-based calibration", Sec. 3-4): the rank r of the truth among L poster
 bins (Pearson 1900) and a Kolmogorov-Smirnov test on the randomised PIT (r + U)/(L + 1) (Massey 1951)
 (:func:`rank_uniformity`). The empirical coverage of the 68 % / 95 % central intervals is binomial: its standard
 error at the nominal level p is sqrt(p (1 - p) / n) (e.g. Casella & Berger 2002, Sec. 10.4;
-:func:`interval_coverage`). Pure NumPy/SciPy: imports errors only.
+:func:`interval_coverage`). Pure NumPy/SciPy.
 """
 from __future__ import annotations
 

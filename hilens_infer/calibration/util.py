@@ -1,7 +1,8 @@
-"""Helpers of the calibration package that every other submodule shares: the flux constant c = log10(49.7 D_L^2)
-(:func:`_log_c`), argument normalisation (one-or-many emulators, lens-model weights, the reconstruction prior and
-its support) and :func:`to_jsonable` for the JSON reports. The lowest layer: imports only cosmology, errors and
-(lazily) infer, never another calibration submodule.
+"""Helpers of the calibration package that every other submodule shares: one-or-many emulators (:func:`as_list`)
+and :func:`to_jsonable` for the JSON reports (the population package still takes the flux constant ``_log_c`` and
+the weight check ``_weights`` from here; their package-wide replacements are
+:meth:`hilens_infer.cosmology.Cosmology.log_flux_constant` and :func:`hilens_infer.validate.mixture_weights`).
+The lowest layer: never another calibration submodule.
 """
 from __future__ import annotations
 
@@ -18,7 +19,8 @@ def _log_c(z: float, cosmo: Cosmology) -> float:
     return float(np.log10(HI_MASS_CONST * float(cosmo.luminosity_distance_mpc(z)) ** 2))
 
 
-def _as_list(x) -> list:
+def as_list(x) -> list:
+    """``x`` as a list: a list or tuple (of emulators, forward models) as it is, anything else as its one element."""
     return list(x) if isinstance(x, (list, tuple)) else [x]
 
 
@@ -29,22 +31,6 @@ def _weights(weights, n: int) -> np.ndarray:
     if w.size != n or np.any(~np.isfinite(w)) or np.any(w < 0) or abs(w.sum() - 1.0) > 1e-6:
         raise InputError(f"weights must be {n} finite numbers >= 0 summing to 1, got {w.tolist()}")
     return w
-
-
-def _parse_prior(prior):
-    from ..infer import LogUniformPrior, MstarPrior, parse_prior
-
-    if isinstance(prior, str):
-        prior = parse_prior(prior)
-    if not isinstance(prior, (LogUniformPrior, MstarPrior)):
-        raise InputError(f"prior must be an infer.LogUniformPrior, MstarPrior or a parse_prior string, got "
-                         f"{type(prior).__name__}")
-    return prior
-
-
-def _prior_support(prior) -> tuple[float, float]:
-    lo, hi = prior.support(1e-6) if getattr(prior, "kind", "") == "mstar" else prior.support()
-    return float(lo), float(hi)
 
 
 def to_jsonable(obj):

@@ -52,7 +52,7 @@ def register(sub) -> None:
     p.add_argument("--mu-mode", default="median", choices=("median", "fresh"),
                    help="mu_HI of the bias truth: median of fresh disks, or one fresh disk (default median)")
     p.add_argument("--fast-grids", action="store_true",
-                   help="relaxed thin-disk ray-tracer rule (calibration.FAST_GRID_SETTINGS; ~7x less tracing)")
+                   help="relaxed thin-disk ray-tracer rule (raytrace.FAST_GRID_SETTINGS; ~7x less tracing)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.set_defaults(func=run)
 
@@ -67,8 +67,9 @@ def run(args) -> int:
     from .. import calibration as C
     from ..emulator import load_emulator
     from ..infer import parse_prior
-    from ..raytrace import GridSettings
-    from ..simulate import SimulationConfig, lens_tag
+    from ..plots.calibration import plot_relative_uncertainty, plot_sbc
+    from ..raytrace import FAST_GRID_SETTINGS, GridSettings
+    from ..simulate import ForwardModel, SimulationConfig, lens_tag
     from ..sources import load_source
 
     from ..lens.registry import expand_lens_specs
@@ -86,7 +87,7 @@ def run(args) -> int:
     prior = parse_prior(args.prior)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    settings = C.FAST_GRID_SETTINGS if args.fast_grids else GridSettings()
+    settings = FAST_GRID_SETTINGS if args.fast_grids else GridSettings()
     say = lambda m: print(m, flush=True)  # noqa: E731
     report = {"prior": prior.describe(), "studies": sorted(studies), "sources": {}}
     md = ["# hilens calibrate", ""]
@@ -111,13 +112,14 @@ def run(args) -> int:
                 val[lens] = {"max_abs_quantile_diff_dex": r["validation"].max_abs_diff,
                              "ks_pvalue": r["validation"].ks_pvalue.tolist()}
             emus.append(emu)
-            fwds.append(C.ForwardModel(src, lens, cfg, z_lens=args.z_lens))
+            fwds.append(ForwardModel(src, lens, cfg, z_lens=args.z_lens))
         rep: dict = {"emulator_validation": val}
         md += [f"## {src.name}", ""]
         if "sbc" in studies:
             sbc = C.run_sbc(fwds, emus, prior, int(args.n_sbc), weights=weights, sigma_jyhz=args.sigma,
                             snr_ref=args.snr_ref, engine=args.engine, seed=int(args.seed), progress=say)
-            fig = C.plot_sbc(sbc, out / f"sbc_{src.name}.png", title=f"{src.name}: SBC, {sbc.n} fresh mocks")
+            fig = plot_sbc(sbc, title=f"{src.name}: SBC, {sbc.n} fresh mocks")
+            fig.savefig(out / f"sbc_{src.name}.png", dpi=110)
             plt.close(fig)
             rep["sbc"] = sbc.to_dict(arrays=True)
             md += ["```", sbc.table(), "```", "", f"![SBC](sbc_{src.name}.png)", ""]
@@ -133,7 +135,8 @@ def run(args) -> int:
             rep["bias"] = [b.row() for b in bias_rows if b.name.startswith(src.name + " /")]
         if "curves" in studies:
             cur = C.relative_uncertainty_curves(emus, prior, weights=weights)
-            fig = C.plot_relative_uncertainty(cur, out / f"curves_{src.name}.png", title=src.name)
+            fig = plot_relative_uncertainty(cur, title=src.name)
+            fig.savefig(out / f"curves_{src.name}.png", dpi=110)
             plt.close(fig)
             rep["curves"] = cur
             md += [f"![relative uncertainty](curves_{src.name}.png)", ""]

@@ -147,7 +147,15 @@ def _validate(emu_path, sims, args) -> int:
     from ..emulator import load_emulator, validate_emulator
 
     emu = load_emulator(emu_path)
-    val = validate_emulator(emu, sims, n_bins=args.bins, figure=args.figure)
+    val = validate_emulator(emu, sims, n_bins=args.bins)
+    if args.figure is not None:
+        import matplotlib.pyplot as plt
+
+        from ..plots.emulator import plot_pit
+
+        fig = plot_pit(val, title=f"{emu.source} / {emu.lens_model}")
+        fig.savefig(args.figure, dpi=110)
+        plt.close(fig)
     ok = val.passed(tol_dex=args.tolerance)
     if args.json:
         d = val.to_dict()

@@ -211,7 +211,7 @@ def _expand_sources(items) -> list:
 
 def run_campaign_cmd(args) -> int:
     """Execute ``hilens campaign``."""
-    from ..campaign import run_campaign
+    from ..simulate import run_campaign
     from ..lens.registry import expand_lens_specs
 
     args.lens = expand_lens_specs(args.lens)

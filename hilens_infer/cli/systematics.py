@@ -54,7 +54,7 @@ def register(sub) -> None:
                    help="weights from each model's reproduction of one common image set (auto: the cluster's "
                         "default set; a catalogue path; none: skip)")
     p.add_argument("--fast-grids", action="store_true",
-                   help="relaxed thin-disk ray-tracer rule (calibration.FAST_GRID_SETTINGS)")
+                   help="relaxed thin-disk ray-tracer rule (raytrace.FAST_GRID_SETTINGS)")
     p.add_argument("--direct", action="store_true",
                    help="trace Lenstool / multi-plane models ray by ray instead of through their cached deflection "
                         "table (the default; lens/tabulated.py)")
@@ -75,9 +75,8 @@ def run(args) -> int:
     args.lens = expand_lens_specs(args.lens)
     cfg = None
     if args.fast_grids or args.direct:
-        from ..calibration import FAST_GRID_SETTINGS
         from ..lens.tabulated import LensTabulation
-        from ..raytrace import GridSettings
+        from ..raytrace import FAST_GRID_SETTINGS, GridSettings
 
         cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
                                settings=FAST_GRID_SETTINGS if args.fast_grids else GridSettings(),

@@ -34,7 +34,8 @@ Submodules, lower layers first (each imports only those above it): :mod:`.priors
 :mod:`.inputs` (:class:`SourceInput` and its checks), :mod:`.model` (the NumPyro models and flux tables type),
 :mod:`.summary` (diagnostics, summaries, I/O), :mod:`.stack` (stacking inputs, building flux tables),
 :mod:`.sampler` (NUTS runners and lanes, compiled-runner caches), :mod:`.reconstruction` (:func:`reconstruct`,
-:func:`reconstruct_many`, InferenceData assembly), :mod:`.grid` (:func:`grid_posterior`). This ``__init__``
+:func:`reconstruct_many`, InferenceData assembly), :mod:`.grid` (:func:`grid_posterior`), :mod:`.quadrature`
+(:func:`quadrature_posteriors`, the same posterior by numerical integration). This ``__init__``
 only re-exports the public names.
 """
 from __future__ import annotations
@@ -43,11 +44,13 @@ from .grid import GridPosterior, grid_posterior
 from .inputs import SourceInput
 from .model import FluxTables, ModelData, hi_mass_model, hi_mass_model_flux
 from .priors import LogUniformPrior, MstarPrior, parse_prior
+from .quadrature import QuadraturePosteriors, quadrature_posteriors
 from .reconstruction import pointwise_log_likelihood, reconstruct, reconstruct_many
 from .summary import ConvergenceWarning, check_convergence, corner_plot, load_posterior, save_posterior, summarize
 
 __all__ = [
     "ConvergenceWarning", "LogUniformPrior", "MstarPrior", "parse_prior", "SourceInput",
     "hi_mass_model", "hi_mass_model_flux", "ModelData", "FluxTables", "reconstruct", "reconstruct_many", "pointwise_log_likelihood", "summarize", "save_posterior", "load_posterior",
-    "check_convergence", "grid_posterior", "GridPosterior", "corner_plot",
+    "check_convergence", "grid_posterior", "GridPosterior", "corner_plot", "QuadraturePosteriors",
+    "quadrature_posteriors",
 ]

@@ -11,8 +11,8 @@ from typing import Sequence
 
 import numpy as np
 
-from ..emulator import Emulator, EmulatorWarning, check_emulator_redshift
-from ..errors import InputError
+from ..emulator import Emulator, check_emulator_redshift
+from ..errors import EmulatorWarning, InputError
 from ..validate import finite
 from .priors import LogUniformPrior, MstarPrior
 

@@ -15,8 +15,8 @@ import numpy as np
 
 from .. import __version__
 from ..cosmology import Cosmology
-from ..emulator import Emulator, EmulatorWarning
-from ..errors import InputError
+from ..emulator import Emulator
+from ..errors import EmulatorWarning, InputError
 from .inputs import SourceInput
 from .priors import parse_prior
 from .sampler import _init_unconstrained, _prior_runner, _run_lanes, _to_source_axis

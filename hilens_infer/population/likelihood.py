@@ -20,7 +20,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..calibration.quadrature import _flux_grid, _mixture_on_grid, _quad_kernel
+from ..emulator import mixture_on_grid
+from ..infer.quadrature import flux_grid, quadrature_kernel
 from ..calibration.util import _log_c, _weights
 from ..cosmology import Cosmology, default_cosmology
 from jax.scipy.special import logsumexp
@@ -99,7 +100,7 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
     per = {}
     for key, idx in groups.items():
         j0 = idx[0]
-        lw, m, s = _mixture_on_grid(list(emulators[j0]), _weights(weights[j0], len(emulators[j0])), xg)
+        lw, m, s = mixture_on_grid(list(emulators[j0]), _weights(weights[j0], len(emulators[j0])), xg)
         k_max = max(k_max, lw.shape[-1])
         per[key] = (idx, lw, m, s)
     n_e = int(n_log) + int(n_lin)
@@ -116,15 +117,15 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
         live = lw > -25.0
         ymin = float(np.min(np.where(live, m - 8 * s, np.inf)))
         ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
-        eg, llw = _flux_grid(f[idx], sg[idx], up[idx], lo + ymin - c, hi + ymax - c, int(n_log), int(n_lin))
-        lp = np.asarray(_quad_kernel(16)(jnp.asarray(xg), zero, jnp.asarray(lw), jnp.asarray(m), jnp.asarray(s), c,
+        eg, llw = flux_grid(f[idx], sg[idx], up[idx], lo + ymin - c, hi + ymax - c, int(n_log), int(n_lin))
+        lp = np.asarray(quadrature_kernel(16)(jnp.asarray(xg), zero, jnp.asarray(lw), jnp.asarray(m), jnp.asarray(s), c,
                                          jnp.asarray(eg), jnp.asarray(llw)))
         if not np.all(np.isfinite(lp)):
             j = int(idx[np.flatnonzero(~np.all(np.isfinite(lp), axis=1))[0]])
             raise InputError(f"source {j}: flux {f[j]:g} +- {sg[j]:g} Jy Hz gives a non-finite likelihood on the "
                              f"log M_HI grid [{lo}, {hi}]")
         log_l[idx] = lp - lp.max(axis=1, keepdims=True)
-        # _flux_grid's Gaussian omits its normalisation: put it back so that log_l + offset = log p(S0 | x)
+        # flux_grid's Gaussian omits its normalisation: put it back so that log_l + offset = log p(S0 | x)
         offset[idx] = lp.max(axis=1) - np.where(up[idx], 0.0, np.log(sg[idx] * np.sqrt(2.0 * np.pi)))
         e_grid[idx], log_lw[idx], log_c[idx] = eg, llw, c
         kk = lw.shape[-1]

@@ -197,7 +197,9 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
     import json
     import time
 
-    from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
+    from ..calibration import prepare_emulator
+    from ..raytrace import FAST_GRID_SETTINGS
+    from ..simulate import ForwardModel, fresh_key
     from ..calibration.util import to_jsonable
     from ..outputs import check_output_dir, write_text_atomic
     from ..simulate import SimulationConfig, load_lens_cached

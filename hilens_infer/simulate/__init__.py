@@ -14,7 +14,7 @@ Submodules, lowest layer first:
 
 * :mod:`.priors`: ``NuisancePriors``, ``MassPrior``, ``LN_RC_MEAN``, ``LN_RC_SD``, ``LOG_MHI_LIMITS``;
 * :mod:`.config`: ``SimulationConfig``, ``ChunkSpec``, ``chunk_plan``, ``realisation_indices``;
-* :mod:`.lenses`: ``lens_label``, ``lens_tag``, ``load_lens_cached`` (per-process cache), ``resolve_realisations``;
+* :mod:`.lenses`: ``lens_label``, ``realisation_label``, ``lens_tag``, ``load_lens_cached`` (per-process cache), ``resolve_realisations``;
 * :mod:`.draws`: ``draw_parameters``, ``chunk_rng``;
 * :mod:`.gridstore`: the disk store of traced level grids (read by a later process instead of tracing again);
 * :mod:`.grids`: one grid per pixel level, the grid cache, ``magnify_draws``, ``source_q_min``;
@@ -23,6 +23,10 @@ Submodules, lowest layer first:
 * :mod:`.files`: chunk files on disk (``chunk_path``, atomic ``write_chunk``, ``chunk_is_valid``,
   ``find_chunks``, ``open_ensemble``);
 * :mod:`.driver`: ``simulate`` (in memory), ``simulate_to_dir`` (files, resumable), ``SimulateResult``;
+* :mod:`.campaign`: many sources x many lens models as independent Dask tasks (``plan_campaign``,
+  ``run_campaign``, ``run_tasks``, ``CampaignTask``, ...);
+* :mod:`.forward`: ``ForwardModel`` (fresh ray-traced mocks of the calibration studies), ``fresh_key``,
+  ``FRESH_KEY_TAG``;
 * :mod:`.summary`: ``mu_mhi_bands``, ``flux_distribution``, ``correlation_mu_mhi``, ``summarize_simset``,
   ``mean_lensed_image``, ``write_mean_image``, ``source_plane_products``, ``mu_versus_pa``.
 
@@ -30,13 +34,16 @@ This package's ``__init__`` only re-exports; submodules never import from it.
 """
 from __future__ import annotations
 
+from .campaign import (WORKER_ENV, WORKER_MALLOC_ENV, CampaignReport, CampaignTask, TaskResult, local_cluster,
+                       plan_campaign, run_campaign, run_task, run_tasks, task_is_done)
 from .chunk import config_hash, simulate_chunk
 from .config import ChunkSpec, SimulationConfig, chunk_plan, realisation_indices
 from .draws import chunk_rng, draw_parameters
 from .driver import SimulateResult, simulate, simulate_to_dir
+from .forward import FRESH_KEY_TAG, ForwardModel, fresh_key
 from .files import chunk_is_valid, chunk_path, find_chunks, open_ensemble, write_chunk
 from .grids import magnify_draws, source_q_min
-from .lenses import lens_label, lens_tag, load_lens_cached, resolve_realisations
+from .lenses import lens_label, lens_tag, load_lens_cached, realisation_label, resolve_realisations
 from .magnifier import Magnifier
 from .priors import LN_RC_MEAN, LN_RC_SD, LOG_MHI_LIMITS, MassPrior, NuisancePriors
 from .summary import (correlation_mu_mhi, flux_distribution, mean_lensed_image, mu_mhi_bands, mu_versus_pa,
@@ -48,8 +55,10 @@ __all__ = [
     "magnify_draws",
     "source_q_min", "Magnifier",
     "simulate_chunk", "simulate",
-    "simulate_to_dir", "SimulateResult", "lens_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
+    "simulate_to_dir", "SimulateResult", "lens_label", "realisation_label", "lens_tag", "chunk_path", "config_hash", "write_chunk",
     "chunk_is_valid", "find_chunks", "open_ensemble", "load_lens_cached",
     "mu_mhi_bands", "flux_distribution", "correlation_mu_mhi", "summarize_simset", "mean_lensed_image",
     "write_mean_image", "source_plane_products", "mu_versus_pa",
+    "CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run_task", "task_is_done", "run_campaign",
+    "run_tasks", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV", "ForwardModel", "fresh_key", "FRESH_KEY_TAG",
 ]

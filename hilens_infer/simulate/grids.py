@@ -45,7 +45,7 @@ from ..validate import env_grid_threads
 from ..hi.disk import Q_MIN, solve_rd_kpc_numpy
 from ..jaxcache import compile_stats
 from ..lens.tabulated import LensTabulation, should_tabulate, table_digest, tabulated_for_source
-from ..raytrace import GridSettings, RayTable, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec, warm_up
+from ..raytrace import GridSettings, build_source_plane_grid, hi_disk_params, hi_disk_radius_arcsec, warm_up
 from ..raytrace.tracer import TRACE_CHUNK, Tracer, chunked, shooter
 from ..sources import Source
 from . import gridstore

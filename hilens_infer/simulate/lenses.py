@@ -1,6 +1,6 @@
 """Lens models as a simulation sees them: readable labels, file-name tags, and the per-process cache.
 
-:func:`lens_label`, :func:`lens_tag`, :func:`load_lens_cached` (``_LENS_CACHE``, LRU of 16 models:
+:func:`lens_label`, :func:`realisation_label`, :func:`lens_tag`, :func:`load_lens_cached` (``_LENS_CACHE``, LRU of 16 models:
 a campaign's workers reuse their models) and :func:`resolve_realisations`.
 """
 from __future__ import annotations
@@ -27,6 +27,13 @@ def lens_label(spec: str) -> str:
                                                         for p in parts)):
         return "/".join(Path(parts[0]).resolve().parts[-3:])
     return s
+
+
+def realisation_label(spec: str) -> str:
+    """:func:`lens_label` of a spec with its ``#K`` realisation suffix kept (``abell370/cats_v4/best.par#3``): the
+    name of one model of a comparison."""
+    s = str(spec).strip()
+    return lens_label(s) + ("#" + s.split("#", 1)[1].strip() if "#" in s else "")
 
 
 def lens_tag(spec: str) -> str:

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__
-from ..campaign import CampaignTask, run_tasks
+from ..simulate import CampaignTask, run_tasks
 from ..catalog import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
 from ..cosmology import NU_HI_MHZ, default_cosmology
 from ..errors import FileFormatError, FootprintError, HilensError, InputError
@@ -455,7 +455,7 @@ def run_survey(inputs, cfg: SurveyConfig, out_dir, *, scheduler: str | None = No
                progress: bool = True, log=print, figures: bool = True) -> SurveyResult:
     """Run a survey (module docstring) of ``inputs`` (:class:`ClusterInput`, one per cluster) into ``out_dir``.
 
-    ``scheduler``: as :func:`hilens_infer.campaign.run_tasks` (None: a local Dask cluster of ``n_workers``
+    ``scheduler``: as :func:`hilens_infer.simulate.run_tasks` (None: a local Dask cluster of ``n_workers``
     processes; "sync": in this process). A run into a folder with a matching ``survey.json`` resumes (finished
     ensembles are kept). ``log``: where progress lines go. Returns a :class:`SurveyResult`.
     """

@@ -28,9 +28,16 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..calibration import prepare_emulator
+from ..emulator import mu_of_mhi_bands
 from ..errors import InputError
+from ..infer import LogUniformPrior, parse_prior, quadrature_posteriors, reconstruct, summarize
+from ..lens.registry import lens_descriptor_record
+from ..simulate import ForwardModel, SimulationConfig, fresh_key, load_lens_cached, realisation_label
+from ..sources import check_in_footprint, load_source, trace_to_source_plane
 from .figure import plot_mu_mhi_models
 from .spread import TABLE_MASSES, cross_model_spread, mass_key, mu_at_masses
+from .weights import normalise_weights
 
 __all__ = ["ModelComparison", "compare_lens_models"]
 
@@ -112,22 +119,12 @@ def _mixture_shift(posteriors: dict) -> dict:
             for name, p in posteriors.items() if name.startswith("mixture")}
 
 
-def _label(spec: str) -> str:
-    from ..simulate import lens_label
-
-    s = str(spec).strip()
-    return lens_label(s) + ("#" + s.split("#", 1)[1].strip() if "#" in s else "")
-
-
 def _slug(label: str) -> str:
     return re.sub(r"[^A-Za-z0-9._#-]+", "-", label.replace("/", "-")).strip("-") or "lens"
 
 
 def _model_record(label: str, spec: str, lens, src, cfg) -> dict:
     """Name, team, method and the source position through this model (images traced, rms) [arcsec, deg]."""
-    from ..lens.registry import lens_descriptor_record
-    from ..sources import check_in_footprint, trace_to_source_plane
-
     rec = lens_descriptor_record(lens) or {}
     out = {"name": label, "spec": spec, "team": rec.get("team"), "method": rec.get("method"),
            "version": rec.get("version"), "reference": rec.get("reference"), "cluster": rec.get("cluster"),
@@ -168,7 +165,7 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     S0 ~ Normal(S_HI, sigma_S) [Jy Hz] with sigma_S = ``sigma_frac`` S_HI. Its posterior is computed with each model
     alone and with the mixture under equal weights, ``image_weights`` ({label: weight}, e.g.
     :func:`hilens_infer.systematics.weights.weights_from_images`) and user ``weights`` (one per model), by quadrature
-    (:func:`hilens_infer.calibration.quadrature_posteriors`, exact up to its grid; model probabilities from the
+    (:func:`hilens_infer.infer.quadrature_posteriors`, exact up to its grid; model probabilities from the
     single-model evidences), and with Dirichlet(1)-inferred weights: ``inferred="exact"`` (default) uses that for one
     source this posterior of M_HI is the equal-weight one and E[w_k | S0] = (1 + P_k) / (K + 1); ``"nuts"`` samples it
     (``nuts`` overrides :func:`infer.reconstruct`'s settings), as a check of the sampler. ``out_dir``: chunk files (resumable),
@@ -176,17 +173,10 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
     """
     import jax
 
-    from ..calibration import ForwardModel, fresh_key, prepare_emulator, quadrature_posteriors
-    from ..emulator import mu_of_mhi_bands
-    from ..infer import LogUniformPrior, parse_prior, reconstruct, summarize
-    from ..simulate import SimulationConfig, load_lens_cached
-    from ..sources import load_source
-    from .weights import normalise_weights
-
     specs = [str(s).strip() for s in lens_specs]
     if len(specs) < 2:
         raise InputError(f"compare_lens_models needs at least two lens models, got {len(specs)}")
-    labels = [str(v) for v in labels] if labels is not None else [_label(s) for s in specs]
+    labels = [str(v) for v in labels] if labels is not None else [realisation_label(s) for s in specs]
     if len(labels) != len(specs):
         raise InputError(f"labels: {len(labels)} given for {len(specs)} lens models")
     if len(set(labels)) != len(labels):
@@ -287,7 +277,7 @@ def compare_lens_models(source, lens_specs: Sequence[str], labels: Sequence[str]
         weightings["user"] = user_w
     posts = {}
     t0 = time.perf_counter()
-    # every fixed-weight posterior by quadrature (exact up to its grid: calibration.quadrature_posteriors), the
+    # every fixed-weight posterior by quadrature (exact up to its grid: infer.quadrature_posteriors), the
     # model probabilities from the single-model evidences: P(k | S0) = w_k Z_k / sum_j w_j Z_j
     log_z = []
     for lab, e in zip(labels, emus):

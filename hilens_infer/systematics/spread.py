@@ -9,8 +9,6 @@ Pure functions of fitted emulators (p(log10 mu | log10 M_HI), :mod:`hilens_infer
   deviation of log10 mu, dex) and the models whose median lies outside the 68 % band of the others (the
   equal-weight mixture of the other models' p(log mu | log M_HI), the band a user who dropped that model would
   quote).
-
-Imports the emulator only.
 """
 from __future__ import annotations
 
@@ -18,6 +16,8 @@ from typing import Mapping, Sequence
 
 import jax.numpy as jnp
 import numpy as np
+
+from ..emulator import mixture_on_grid, mixture_quantile
 
 #: log10 M_HI [Msun] at which comparisons quote mu_HI (keys "8.5" ... "10.5" in comparison.json)
 TABLE_MASSES = (8.5, 9.0, 9.5, 10.0, 10.5)
@@ -55,17 +55,14 @@ def mixture_quantiles(emulators: Sequence, log_mhi: float, q: Sequence[float], w
     """Quantiles ``q`` of log10 mu under the mixture sum_k w_k p_k(log10 mu | log10 M_HI) (METHOD.md "Inference").
 
     The emulators' components are pooled into one Gaussian mixture with log weights log w_k + log pi_kj (the
-    quadrature engine's ``_mixture_on_grid``) and inverted by :func:`hilens_infer.emulator.mixture_quantile`.
+    quadrature engine's :func:`~hilens_infer.emulator.mixture_on_grid`) and inverted by :func:`hilens_infer.emulator.mixture_quantile`.
     ``weights``: default equal.
     """
     from jax.scipy.special import ndtri
 
-    from ..calibration.quadrature import _mixture_on_grid
-    from ..emulator import mixture_quantile
-
     emus = list(emulators)
     w = np.full(len(emus), 1.0 / len(emus)) if weights is None else np.asarray(weights, float) / np.sum(weights)
-    lw, m, s = (a[0] for a in _mixture_on_grid(emus, w, np.array([float(log_mhi)])))
+    lw, m, s = (a[0] for a in mixture_on_grid(emus, w, np.array([float(log_mhi)])))
     qa = np.atleast_1d(np.asarray(q, float))
     shape = (qa.size, lw.size)
     out = mixture_quantile(*(jnp.broadcast_to(jnp.asarray(v), shape) for v in (lw, m, s)), ndtri(jnp.asarray(qa)),

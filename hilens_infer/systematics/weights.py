@@ -10,8 +10,6 @@ The weightings a user chooses among:
   learnt only from several sources sharing them (``reconstruct_many(..., share_weights=True)``);
 * ``images``: from each model's reproduction of one common image set of the cluster
   (:mod:`hilens_infer.images.scoring`, weights defined there).
-
-Imports errors only.
 """
 from __future__ import annotations
 
@@ -20,6 +18,10 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import InputError
+from ..images.scoring import DEFAULT_IMAGE_SETS, image_weights, score_models
+from ..lens.registry import lens_catalogue
+from ..simulate import realisation_label
+from ..sources import load_source
 
 
 def normalise_weights(weights: Sequence[float], labels: Sequence[str], what: str = "weights") -> list[float]:
@@ -44,13 +46,8 @@ def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, sour
     (default inverse-variance in each model's image-plane rms, images not reproduced counted at the match radius).
     The score table is printed through ``progress`` when given.
     """
-    from ..images.scoring import DEFAULT_IMAGE_SETS, image_weights, score_models
-    from ..lens.registry import lens_catalogue
-    from ..sources import load_source
-    from .compare import _label
-
     say = progress or (lambda m: None)
-    labs = list(labels) if labels is not None else [_label(s) for s in specs]
+    labs = list(labels) if labels is not None else [realisation_label(s) for s in specs]
     cluster = None
     if images is None:
         by_name = {d.name: d.cluster for d in lens_catalogue()}

@@ -25,10 +25,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Sequence
 
-from .errors import InputError
-from .simulate import (SimulationConfig, chunk_is_valid, chunk_path, chunk_plan, config_hash, lens_label,
-                       simulate_to_dir, resolve_realisations)
-from .sources import Source, load_source
+from ..errors import InputError
+from ..sources import Source, load_source
+from .chunk import config_hash
+from .config import SimulationConfig, chunk_plan
+from .driver import simulate_to_dir
+from .files import chunk_is_valid, chunk_path
+from .lenses import lens_label, resolve_realisations
 
 __all__ = ["CampaignTask", "TaskResult", "CampaignReport", "plan_campaign", "run_task", "task_is_done",
            "run_campaign", "run_tasks", "local_cluster", "WORKER_ENV", "WORKER_MALLOC_ENV"]

@@ -7,8 +7,7 @@ emulator error shows up as miscalibration (METHOD.md "Forward model"). A mock is
    ray traced on the cached source-plane grid (:func:`hilens_infer.simulate.magnify_draws`) -> mu_HI;
 3. S_HI = mu_HI M_HI / (49.7 D_L^2) [Jy Hz] (METHOD.md "Forward model") and S0 ~ Normal(S_HI, sigma_S).
 
-Holds :class:`ForwardModel` (steps 2-3), :func:`fresh_key` with its :data:`FRESH_KEY_TAG`, and the ray-tracer
-settings :data:`FAST_GRID_SETTINGS`. Imports raytrace, simulate, sources and calibration.util only.
+Holds :class:`ForwardModel` (steps 2-3) and :func:`fresh_key` with its :data:`FRESH_KEY_TAG`.
 """
 from __future__ import annotations
 
@@ -17,23 +16,15 @@ from dataclasses import dataclass, field
 import jax
 import numpy as np
 
-from ..raytrace import GridSettings
-from ..simulate import SimulationConfig, draw_parameters, load_lens_cached, magnify_draws, source_q_min
 from ..sources import Source, load_source
-from .util import _log_c
+from .config import SimulationConfig
+from .draws import draw_parameters
+from .grids import magnify_draws, source_q_min
+from .lenses import lens_label, load_lens_cached
 
 #: folded into the study seed so that fresh draws never reuse a simulation chunk's random numbers (chunks use
 #: NumPy's ``SeedSequence(seed, spawn_key=(k,))``; fresh draws seed NumPy from this JAX key's data instead)
 FRESH_KEY_TAG = 0x5BC0FFEE & 0x7FFFFFFF
-#: ray-tracer settings of the demo, the notebooks' quick mode and the calibration tests: the default
-#: GridSettings except that nearly edge-on disks need only 1/8 of a pixel across their projected scale
-#: length cos(i) r_d instead of 1/2 (``min_pixels_per_thickness``), so draws with cos i < 1/4 are traced on
-#: pixels up to 4x coarser than the default. Calibration studies are unaffected because the simulations and
-#: the fresh mocks share the settings. Measured against the default for the demo source at i = 85-89 deg
-#: (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %; next to a caustic cusp of the SIE + shear test lens at
-#: i = 80-90 deg (log M_HI 9) it reaches 1.4 % (session 3), and 3.3 % for an SIS's image at i = 86.5 deg
-#: (tests/test_calibration.py, session 6), so it is not the default.
-FAST_GRID_SETTINGS = GridSettings(min_pixels_per_thickness=0.125)
 
 
 @dataclass
@@ -59,7 +50,7 @@ class ForwardModel:
         self.lens = load_lens_cached(self.lens_spec, self.z_lens, None)
         self.cosmo = self.config.cosmo
         self.centre = self.source.source_offsets(self.lens, self.cosmo, self.config.position)
-        self.log_c = _log_c(self.source.z, self.cosmo)
+        self.log_c = self.cosmo.log_flux_constant(self.source.z)
 
     @property
     def z_source(self) -> float:
@@ -69,8 +60,6 @@ class ForwardModel:
     @property
     def name(self) -> str:
         """``source / lens label`` for tables."""
-        from ..simulate import lens_label
-
         return f"{self.source.name} / {lens_label(self.lens_spec)}"
 
     def flux_jyhz(self, log_mhi, mu) -> np.ndarray:

@@ -4,8 +4,10 @@
 
 c = log10(49.7 D_L^2), by direct numerical integration on a grid (:func:`quadrature_posteriors`, vectorised over
 mocks with JAX): exact up to the grid, thousands of reconstructions per minute, and the reference that the NUTS
-engine (:mod:`.nuts`) is checked against (:func:`hilens_infer.calibration.compare_engines`). Holds
-:class:`QuadraturePosteriors` and the jitted kernel. Imports cosmology, emulator, errors and calibration.util only.
+engine of :mod:`hilens_infer.calibration` is checked against (:func:`hilens_infer.calibration.compare_engines`).
+Holds :class:`QuadraturePosteriors`, the jitted kernel (:func:`quadrature_kernel`) and the per-mock flux grid
+(:func:`flux_grid`) that the population likelihood shares, and the prior helpers of the reconstructions
+(:func:`reconstruction_prior`, :func:`prior_support`).
 """
 from __future__ import annotations
 
@@ -20,9 +22,32 @@ import numpy as np
 from jax.scipy.special import logsumexp
 
 from ..cosmology import Cosmology, default_cosmology
-from ..emulator import Emulator, EmulatorWarning, mixture_log_prob
-from ..errors import InputError
-from .util import _as_list, _log_c, _parse_prior, _prior_support, _weights
+from ..emulator import Emulator, mixture_log_prob, mixture_on_grid
+from ..errors import EmulatorWarning, InputError
+from ..validate import mixture_weights
+from .priors import LogUniformPrior, MstarPrior, parse_prior
+
+
+def _as_list(x) -> list:
+    return list(x) if isinstance(x, (list, tuple)) else [x]
+
+
+def reconstruction_prior(prior):
+    """The prior on log10 M_HI of a reconstruction: a :class:`LogUniformPrior` or :class:`MstarPrior` as given, or
+    parsed from a :func:`parse_prior` string; anything else is an :class:`InputError`."""
+    if isinstance(prior, str):
+        prior = parse_prior(prior)
+    if not isinstance(prior, (LogUniformPrior, MstarPrior)):
+        raise InputError(f"prior must be an infer.LogUniformPrior, MstarPrior or a parse_prior string, got "
+                         f"{type(prior).__name__}")
+    return prior
+
+
+def prior_support(prior) -> tuple[float, float]:
+    """(lo, hi) [log10 Msun] of the log10 M_HI grid of ``prior``: its support, for an M*-based prior the range
+    holding all but 1e-6 of it."""
+    lo, hi = prior.support(1e-6) if getattr(prior, "kind", "") == "mstar" else prior.support()
+    return float(lo), float(hi)
 
 
 @dataclass
@@ -84,8 +109,9 @@ class QuadraturePosteriors:
 
 
 @functools.lru_cache(maxsize=8)
-def _quad_kernel(batch: int):
-    """jit(lax.map over mocks) of log p(x) + log ∫ p(y = e + c - x | x) L(10^e) de on (n_x) x (n_e) points."""
+def quadrature_kernel(batch: int):
+    """jit(lax.map over mocks, ``batch`` at a time) of log p(x) + log ∫ p(y = e + c - x | x) L(10^e) de on (n_x) x
+    (n_e) points (x = log10 M_HI, y = log10 mu, e = log10 S_HI [dex], c = log10(49.7 D_L^2))."""
 
     def run(xg, log_px, lw, m, s, c, e_grid, log_lw):
         def one(args):
@@ -99,18 +125,7 @@ def _quad_kernel(batch: int):
     return jax.jit(run)
 
 
-def _mixture_on_grid(emulators, weights, xg):
-    """Lens-model mixture sum_k w_k p_k(y | x) as one Gaussian mixture per grid mass: (n_x, sum K) arrays."""
-    lws, ms, ss = [], [], []
-    for w, e in zip(weights, emulators):
-        lw, m, s = (np.asarray(a, float) for a in e.components(jnp.asarray(xg)))
-        lws.append(lw + (math.log(w) if w > 0 else -1e3))
-        ms.append(m)
-        ss.append(s)
-    return np.concatenate(lws, -1), np.concatenate(ms, -1), np.concatenate(ss, -1)
-
-
-def _flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
+def flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
     """Per-mock grid e = log10 S_HI [dex] and log(L(S0 | 10^e) x trapezoid weight) on it, shapes (n, n_log + n_lin).
 
     ``n_log`` points uniform in e over [``e_lo``, min(S0 + 8 sigma_S, 10^``e_hi``)] merged with ``n_lin`` points
@@ -159,8 +174,8 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     emus = _as_list(emulators)
     if not emus or not all(isinstance(e, Emulator) for e in emus):
         raise InputError("emulators must be one or more hilens_infer.emulator.Emulator")
-    w = _weights(weights, len(emus))
-    prior = _parse_prior(prior)
+    w = mixture_weights(weights, len(emus))
+    prior = reconstruction_prior(prior)
     cosmo = cosmology or default_cosmology()
     z = float(z_source if z_source is not None else emus[0].z_source)
     if not (z > 0 and math.isfinite(z)):
@@ -170,7 +185,7 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     up = np.broadcast_to(np.asarray(upper_limit, bool), f.shape).copy()
     if not (np.all(np.isfinite(f)) and np.all(np.isfinite(sg)) and np.all(sg > 0)):
         raise InputError("flux_jyhz must be finite and sigma_jyhz finite and > 0 (Jy Hz)")
-    lo, hi = _prior_support(prior)
+    lo, hi = prior_support(prior)
     for e in emus:
         elo, ehi = e.mhi_range
         if lo < elo - 1e-6 or hi > ehi + 1e-6:
@@ -180,14 +195,14 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     xg = np.linspace(lo, hi, int(n_x))
     log_px = np.asarray(prior.log_prob(jnp.asarray(xg)), float)
     log_px = np.where(np.isfinite(log_px), log_px, -1e300)
-    lw, m, s = _mixture_on_grid(emus, w, xg)
+    lw, m, s = mixture_on_grid(emus, w, xg)
     live = lw > -25.0
     ymin = float(np.min(np.where(live, m - 8 * s, np.inf)))
     ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
-    c = _log_c(z, cosmo)
+    c = cosmo.log_flux_constant(z)
     e_lo, e_hi = lo + ymin - c, hi + ymax - c
-    eg, log_lw = _flux_grid(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
-    lp = np.asarray(_quad_kernel(int(batch))(jnp.asarray(xg), jnp.asarray(log_px), jnp.asarray(lw), jnp.asarray(m),
+    eg, log_lw = flux_grid(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
+    lp = np.asarray(quadrature_kernel(int(batch))(jnp.asarray(xg), jnp.asarray(log_px), jnp.asarray(lw), jnp.asarray(m),
                                              jnp.asarray(s), c, jnp.asarray(eg), jnp.asarray(log_lw)))
     mx = lp.max(axis=1, keepdims=True)
     if not np.all(np.isfinite(mx)):
