@@ -2,7 +2,10 @@
 JSON) and :func:`validate_emulator_file` (an emulator JSON against SimulationSet chunks)."""
 from __future__ import annotations
 
+import matplotlib.pyplot as plt
+
 from ..emulator import Emulator, EmulatorConfig, EmulatorValidation, fit_emulator, load_emulator, validate_emulator
+from ..plots.emulator import plot_pit
 
 __all__ = ["fit_emulator_file", "validate_emulator_file"]
 
@@ -25,4 +28,9 @@ def validate_emulator_file(emulator_path, sims, *, n_bins: int = 5, figure=None)
     (:func:`hilens_infer.emulator.validate_emulator`: PIT KS p-values, 16/50/84 % quantile differences [dex]);
     ``figure``: a PNG path for the PIT histograms. Returns the emulator and its validation."""
     emu = load_emulator(emulator_path)
-    return emu, validate_emulator(emu, sims, n_bins=n_bins, figure=figure)
+    val = validate_emulator(emu, sims, n_bins=n_bins)
+    if figure is not None:
+        fig = plot_pit(val, title=f"{emu.source} / {emu.lens_model}")
+        fig.savefig(figure, dpi=110)
+        plt.close(fig)
+    return emu, val

@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..campaign import CampaignReport, run_campaign
+from ..simulate import CampaignReport, run_campaign
 from ..errors import InputError
 from ..lens.registry import expand_lens_specs
 from ..lens.tabulated import LensTabulation
@@ -102,7 +102,7 @@ def _expand_sources(items) -> list:
 
 def campaign_from_specs(sources: Sequence, lens_specs: Sequence[str], config: SimulationConfig, out_dir,
                         **kw) -> CampaignReport:
-    """:func:`hilens_infer.campaign.run_campaign` over ``sources`` (names, TOML files, or folders of TOML files)
+    """:func:`hilens_infer.simulate.run_campaign` over ``sources`` (names, TOML files, or folders of TOML files)
     and ``lens_specs`` (``@CLUSTER`` expanded); ``kw`` as for ``run_campaign``."""
     return run_campaign(_expand_sources(sources), expand_lens_specs(lens_specs), config, out_dir, **kw)
 
