@@ -19,16 +19,9 @@ import numpy as np
 from astropy import cosmology as _acosmo
 from astropy import units as u
 
+from .constants import ARCSEC_PER_RAD, C_KMS, HI_MASS_CONST
+from .errors import InputError
 from .validate import finite, in_range
-
-#: arcsec per radian
-ARCSEC_PER_RAD = 180.0 / np.pi * 3600.0
-#: speed of light, km/s
-C_KMS = 299792.458
-#: rest frequency of the HI 21-cm line, MHz
-NU_HI_MHZ = 1420.405751
-#: constant of the optically thin HI flux-mass relation (Meyer et al. 2017, PASA 34, 52, Eq. 50)
-HI_MASS_CONST = 49.7
 
 
 # astropy >= 8 takes (z1, z2) in angular_diameter_distance and deprecates the _z1z2 method
@@ -38,7 +31,7 @@ _ADD_TAKES_TWO = len(inspect.signature(_acosmo.FLRW.angular_diameter_distance).p
 def _check_z(name: str, z):
     z = np.asarray(z, dtype=float)
     if not np.all(np.isfinite(z)) or np.any(z < 0):
-        raise ValueError(f"{name} must be finite and >= 0, got {z!r}")
+        raise InputError(f"{name} must be finite and >= 0, got {z!r}")
     return z
 
 
@@ -144,21 +137,36 @@ class Cosmology:
         return np.asarray(length_kpc, dtype=float) / self.kpc_per_arcsec(z)
 
     # ---- HI flux <-> mass --------------------------------------------------------------
+    def hi_mass_per_flux(self, z):
+        """The HI flux constant 49.7 D_L(z)^2 [Msun per Jy Hz, D_L in Mpc]: M_HI = 49.7 D_L^2 S_HI / mu
+        (METHOD.md "Forward model"; Meyer et al. 2017 Eq. 50, :data:`~hilens_infer.constants.HI_MASS_CONST`).
+
+        A float64 scalar for a scalar ``z``, an array for an array. Every flux <-> mass conversion of the
+        package goes through this method or :meth:`log_flux_constant`.
+        """
+        dl = self.luminosity_distance_mpc(z)
+        return HI_MASS_CONST * dl**2
+
+    def log_flux_constant(self, z):
+        """c(z) = log10(49.7 D_L(z)^2 / Mpc^2), so that S_HI = 10^(log M_HI + log mu - c) [Jy Hz] (METHOD.md
+        "Forward model"); the log10 of :meth:`hi_mass_per_flux`. A float for a scalar ``z``, an array for an
+        array."""
+        c = np.log10(self.hi_mass_per_flux(z))
+        return float(c) if np.ndim(c) == 0 else c
+
     def hi_flux_jyhz(self, log_mhi, mu, z) -> np.ndarray:
         """Lensed HI flux S_HI [Jy Hz] = mu M_HI / (49.7 D_L^2) (METHOD.md; Meyer et al. 2017 Eq. 50).
 
         ``log_mhi`` is log10 of the intrinsic HI mass in Msun, ``mu`` the HI magnification.
         """
-        dl = self.luminosity_distance_mpc(z)
-        return np.asarray(mu, dtype=float) * 10.0 ** np.asarray(log_mhi, dtype=float) / (HI_MASS_CONST * dl**2)
+        return np.asarray(mu, dtype=float) * 10.0 ** np.asarray(log_mhi, dtype=float) / self.hi_mass_per_flux(z)
 
     def hi_log_mass(self, flux_jyhz, mu, z) -> np.ndarray:
         """Intrinsic log10 M_HI [Msun] from a lensed flux [Jy Hz] and magnification (inverse of :meth:`hi_flux_jyhz`)."""
         f = np.asarray(flux_jyhz, dtype=float)
         if np.any(f <= 0):
-            raise ValueError("flux_jyhz must be > 0 to convert to a mass")
-        dl = self.luminosity_distance_mpc(z)
-        return np.log10(f * HI_MASS_CONST * dl**2 / np.asarray(mu, dtype=float))
+            raise InputError("flux_jyhz must be > 0 to convert to a mass")
+        return np.log10(f * self.hi_mass_per_flux(z) / np.asarray(mu, dtype=float))
 
     def table(self, z_max: float = 12.0, n: int = 4096) -> "DistanceTable":
         """A :class:`DistanceTable` for use inside jitted code, tabulated on 0 <= z <= z_max."""

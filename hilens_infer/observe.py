@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from .cosmology import C_KMS, NU_HI_MHZ
+from .constants import C_KMS, C_MS, NU_HI_MHZ
 from .errors import InputError
 from .validate import finite, finite_array, in_range
 
@@ -109,7 +109,7 @@ def meerkat_sefd_model_jy(nu_mhz, t_atm_k: float = 2.0):
         raise InputError(f"nu_mhz must be finite and > 0, got {nu_mhz!r}")
     t_rcv = np.where(nu_ghz < 1.02, 11.0 - 4.5 * (nu_ghz - 0.58), 7.5 + 6.8 * np.abs(nu_ghz - 1.65) ** 1.5)
     t_sys = t_rcv + 4.0 + 2.73 + 17.1 * (0.408 / nu_ghz) ** 2.75 + float(t_atm_k)
-    lam_m = 299792458.0 / (nu_ghz * 1e9)
+    lam_m = C_MS / (nu_ghz * 1e9)
     d_m = 13.97
     eta_f = 0.8 - np.abs(0.04 * np.log10(nu_ghz))
     delta_m = 2.0 * math.sqrt(0.89 * 480e-6**2 + 0.98 * 265e-6**2)

@@ -16,8 +16,8 @@ import jax.numpy as jnp
 import numpy as np
 from astropy.wcs import WCS
 
-from .cosmology import ARCSEC_PER_RAD
-from .errors import FileFormatError
+from .constants import ARCSEC_PER_RAD
+from .errors import FileFormatError, InputError
 from .validate import in_range
 
 
@@ -51,7 +51,7 @@ class SkyFrame:
         dra = ra - ra0
         cosc = np.sin(dec0) * xp.sin(dec) + np.cos(dec0) * xp.cos(dec) * xp.cos(dra)
         if xp is np and np.any(cosc <= 0):
-            raise ValueError("position more than 90 deg from the frame's reference point")
+            raise InputError("position more than 90 deg from the frame's reference point")
         xi = xp.cos(dec) * xp.sin(dra) / cosc
         eta = (np.cos(dec0) * xp.sin(dec) - np.sin(dec0) * xp.cos(dec) * xp.cos(dra)) / cosc
         return xi * ARCSEC_PER_RAD, eta * ARCSEC_PER_RAD

@@ -8,7 +8,7 @@ Accepted (any astropy unit of the same physical type, with SI/metric prefixes):
 * an energy flux: W m^-2 (1 Jy Hz = 1e-26 W m^-2 exactly, the definition of the jansky), erg s^-1 cm^-2, ...;
 * a frequency-integrated flux density: Jy Hz, mJy MHz, ...;
 * a velocity-integrated flux density: Jy km/s, mJy km/s, ... This needs the source redshift z and a velocity
-  convention. The line is at nu_obs = nu_HI / (1 + z) (nu_HI = :data:`~hilens_infer.cosmology.NU_HI_MHZ`), and
+  convention. The line is at nu_obs = nu_HI / (1 + z) (nu_HI = :data:`~hilens_infer.constants.NU_HI_MHZ`), and
   an interval dV of the quoted velocity maps onto the observed-frequency interval dnu (Meyer et al. 2017, PASA
   34, e052, Sects. 2-5, which set out the frequency and velocity forms of the HI mass; c in km/s):
 
@@ -26,7 +26,7 @@ Accepted (any astropy unit of the same physical type, with SI/metric prefixes):
   The equations above are derived here from the definitions of each velocity; Meyer et al. (2017) give the
   same forms but their equation numbers were not re-checked against the paper for this module.
 
-Imports astropy.units (lazily), cosmology constants and errors only.
+Imports astropy.units (lazily), constants and errors only.
 """
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ import math
 
 import numpy as np
 
-from .cosmology import C_KMS, NU_HI_MHZ
+from .constants import C_KMS, NU_HI_MHZ
 from .errors import InputError
 
 #: velocity conventions of a velocity-integrated flux (module docstring)

@@ -4,7 +4,8 @@ import pytest
 from astropy import cosmology as ac
 from astropy import units as u
 
-from hilens_infer.cosmology import HI_MASS_CONST, PLANCK15, Cosmology
+from hilens_infer.constants import HI_MASS_CONST
+from hilens_infer.cosmology import PLANCK15, Cosmology
 
 
 def test_default_is_planck15():

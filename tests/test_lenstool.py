@@ -21,7 +21,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS, Cosmology
+from hilens_infer.constants import ARCSEC_PER_RAD, C_KMS
+from hilens_infer.cosmology import Cosmology
 from hilens_infer.errors import FileFormatError, InputError
 from hilens_infer.lens import lenstool as L
 from hilens_infer.lens.lenstool.frame import _internal_to_lt, _lt_to_internal

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS
+from hilens_infer.constants import ARCSEC_PER_RAD, C_KMS
 from hilens_infer.lens import profiles as P
 
 RNG = np.random.default_rng(20240607)

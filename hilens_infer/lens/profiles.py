@@ -32,7 +32,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..cosmology import ARCSEC_PER_RAD, C_KMS
+from ..constants import ARCSEC_PER_RAD, C_KMS
 
 __all__ = [
     "DPIE_CIRCULAR_EPS",

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import stats
 
-from ..cosmology import NU_HI_MHZ
+from ..constants import NU_HI_MHZ
 from ..errors import InputError
 from ..observe import BANDS, observing_time_hours
 from ..simulate.priors import LOG_MHI_LIMITS

@@ -29,7 +29,8 @@ import numpy as np
 from .. import __version__
 from ..campaign import CampaignTask, run_tasks
 from ..catalog import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
-from ..cosmology import NU_HI_MHZ, default_cosmology
+from ..constants import NU_HI_MHZ
+from ..cosmology import default_cosmology
 from ..errors import FileFormatError, FootprintError, HilensError, InputError
 from ..hi.scaling import relation_by_name
 from ..lens.tabulated import LensTabulation

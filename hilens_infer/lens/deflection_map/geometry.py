@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from astropy.wcs import WCS
 
-from ...cosmology import ARCSEC_PER_RAD
+from ...constants import ARCSEC_PER_RAD
 from ...errors import FileFormatError, InputError
 from ...sky import SkyFrame
 

@@ -36,7 +36,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from ...cosmology import ARCSEC_PER_RAD, Cosmology
+from ...constants import ARCSEC_PER_RAD
+from ...cosmology import Cosmology
 from ...errors import FileFormatError
 from .par import ParFile, _fmt_loc, _value
 
