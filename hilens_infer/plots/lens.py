@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .cosmology import Cosmology
+from ..cosmology import Cosmology
 
 
 def inverse_magnification_grid(lens, z_source: float, x_arcsec: np.ndarray, y_arcsec: np.ndarray,
