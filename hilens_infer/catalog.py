@@ -427,8 +427,8 @@ def select_candidates(cand: Candidates, lens, criteria: SelectionCriteria, clust
     mhi_mean = np.asarray(criteria.relation(np.nan_to_num(log_ms_int, nan=0.0))[0], float)
     flux = np.full(n, np.nan)
     if rows.size:
-        dl = np.asarray(cosmo.luminosity_distance_mpc(z[rows]), float)
-        flux[rows] = mu[rows] * 10.0 ** mhi_mean[rows] / (49.7 * dl**2)  # S = mu M_HI / (49.7 D_L^2), METHOD.md
+        # S = mu M_HI / (49.7 D_L^2), METHOD.md
+        flux[rows] = mu[rows] * 10.0 ** mhi_mean[rows] / cosmo.hi_mass_per_flux(np.asarray(z[rows], float))
     flux[~np.isfinite(log_ms_int)] = np.nan  # no stellar mass: no prediction, never kept by (vii)
 
     # source-plane positions and merging of multiple images (friends of friends)

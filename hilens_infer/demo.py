@@ -151,7 +151,8 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     Returns the summary dict also written to ``out_dir/summary.json``.
     """
     from .emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, plot_pit, validate_emulator
-    from .infer import corner_plot, load_posterior, parse_prior, reconstruct, save_posterior, summarize
+    from .infer import load_posterior, parse_prior, reconstruct, save_posterior, summarize
+    from .plots.infer import plot_corner
     from .observe import galaxy_area_arcsec2, observing_time_hours
     from .simulate import (SimulationConfig, chunk_path, config_hash, flux_distribution, mu_mhi_bands,
                            open_ensemble, simulate_to_dir)
@@ -253,7 +254,11 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
             idata = reconstruct(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], prior, num_chains=int(cfg.num_chains),
                                 num_warmup=int(cfg.num_warmup), num_samples=int(cfg.num_samples), seed=int(cfg.seed))
         save_posterior(idata, out / "posterior.nc")
-        corner_plot(idata, out / "figures" / "corner.png")
+        import matplotlib.pyplot as plt
+
+        fig = plot_corner(idata)
+        fig.savefig(out / "figures" / "corner.png", dpi=100)
+        plt.close(fig)
         extra = {"warnings": sorted({" ".join(str(w.message).split())[:400] for w in caught})}
         if mstar_spec:
             q = quadrature_posteriors(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], mstar_spec)

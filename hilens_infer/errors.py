@@ -26,6 +26,19 @@ class FootprintError(HilensError, ValueError):
     """Rays fall outside the region where a lens model (e.g. a deflection map) is defined."""
 
 
+class HilensWarning(UserWarning):
+    """Base class for all hilens-infer warnings (``warnings.simplefilter("error", HilensWarning)`` turns them all
+    into errors)."""
+
+
+class ConvergenceWarning(HilensWarning):
+    """NUTS did not converge well enough to trust the posterior (r_hat, ESS or divergences)."""
+
+
+class FootprintWarning(HilensWarning):
+    """The lens model's field cannot hold the largest disks of the prior: the prior was cut (see the message)."""
+
+
 def read_text_lines(path) -> list[str]:
     """The lines of a text file (undecodable bytes replaced), or a FileFormatError naming the file."""
     p = str(path)

@@ -44,6 +44,34 @@ def finite_array(name: str, arr) -> np.ndarray:
     return a
 
 
+def mixture_weights(weights, n: int, normalise: bool = False, what: str = "weights", labels=None) -> np.ndarray:
+    """Lens-model weights w_k of an ``n``-model mixture p(log mu | log M) = sum_k w_k p_k(log mu | log M)
+    (METHOD.md "Inference") as a float array (n,): the one weight check of the package.
+
+    ``None`` gives equal weights 1/n. Otherwise ``n`` finite numbers >= 0 that sum to 1 (within 1e-6); with
+    ``normalise`` they need only be not all 0 and are divided by their sum. A wrong input is an
+    :class:`~hilens_infer.errors.InputError` naming ``what`` (and the models' ``labels`` when given).
+    """
+    if weights is None:
+        return np.full(n, 1.0 / n)
+    if normalise:
+        w = np.asarray([float(v) for v in weights], float)
+        if w.shape != (n,):
+            models = f"{n} lens models" + (f" ({', '.join(labels)})" if labels is not None else "")
+            raise InputError(f"{what}: {w.size} given for {models}")
+        if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
+            raise InputError(f"{what} must be finite, >= 0 and not all 0, got {list(weights)}")
+        return w / w.sum()
+    w = np.asarray(weights, dtype=float).ravel()
+    if w.size != n:
+        raise InputError(f"{what}: {w.size} value(s) given for {n} lens model(s)")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise InputError(f"{what} must be finite and >= 0, got {w.tolist()}")
+    if abs(w.sum() - 1.0) > 1e-6:
+        raise InputError(f"{what} must sum to 1, got sum {w.sum():.8g} ({w.tolist()})")
+    return w
+
+
 #: the largest source redshift accepted (as in a source TOML): an HI disk farther away is no known galaxy, and
 #: its angular size (D_A falls beyond z ~ 1.6) makes the image search fail with a message about the search box
 Z_SOURCE_MAX = 20.0

@@ -325,7 +325,7 @@ def case_reconstruct_one_chain(tmp, shared, capsys):
             g = 3
             keys = jnp.zeros((g, c, 2))
             gargs = (jnp.arange(g * 4.0).reshape(g, 4),)             # one row per source (group)
-            out = S._run_lanes(("m", 1, 1, 0.8, 4, True), keys, {"x": jnp.zeros((g, c))}, gargs, block_lanes=c)
+            out = S.run_lanes(("m", 1, 1, 0.8, 4, True), keys, {"x": jnp.zeros((g, c))}, gargs, block_lanes=c)
             assert out[0].shape == (g, c, 4), (c, out[0].shape)
             assert np.array_equal(out[0][:, 0], np.asarray(gargs[0])), c
     finally:

@@ -18,10 +18,11 @@ from scipy import stats
 
 import hilens_infer  # noqa: F401
 from hilens_infer import infer as I
-from hilens_infer.infer.stack import _prepare
+from hilens_infer.infer.stack import prepare
 from hilens_infer.cosmology import default_cosmology
 from hilens_infer.emulator import EmulatorWarning, fit_emulator
-from hilens_infer.errors import InputError
+from hilens_infer.errors import ConvergenceWarning, InputError
+from hilens_infer.plots.infer import plot_corner
 from hilens_infer.simset import SyntheticMuModel, synthetic_simset
 
 FAST = dict(num_chains=4, num_warmup=300, num_samples=500, num_prior_samples=1000)
@@ -50,7 +51,7 @@ def emus(sims):
 def detection(emus):
     s0 = flux_of(9.4, 0.45)
     with warnings.catch_warnings():
-        warnings.simplefilter("error", I.ConvergenceWarning)
+        warnings.simplefilter("error", ConvergenceWarning)
         idata = I.reconstruct(emus, s0, s0 / 8.0, PRIOR, seed=3, **FAST)
     return s0, idata
 
@@ -144,7 +145,7 @@ def test_bad_inputs_are_named_errors(emus):
 def test_prior_beyond_emulator_range_warns_with_distance(emus):
     src = I.SourceInput(emus, flux_of(9.4, 0.45), 2.0, I.LogUniformPrior(7.5, 11.2))
     with pytest.warns(EmulatorWarning, match=r"0\.500 dex below and 0\.200 dex above"):
-        _prepare([src], None)
+        prepare([src], None)
 
 
 # ---- one fast NUTS run -------------------------------------------------------------------------------
@@ -176,8 +177,10 @@ def test_inference_data_layout(detection, tmp_path):
     back = I.load_posterior(path)
     np.testing.assert_array_equal(back.posterior["log_mhi"].values, post["log_mhi"].values)
     assert back.attrs["sampler"] == "NUTS"
-    fig = I.corner_plot(idata, tmp_path / "corner.png")
-    assert fig.stat().st_size > 1000
+    fig = plot_corner(idata)
+    assert len(fig.axes) == 9
+    fig.savefig(tmp_path / "corner.png", dpi=100)
+    assert (tmp_path / "corner.png").stat().st_size > 1000
 
 
 def test_summary_and_convergence(detection, sims):
@@ -221,7 +224,7 @@ def test_arviz_loo_compare_and_ppc(detection, emus, tmp_path):
     back = I.load_posterior(I.save_posterior(idata, tmp_path / "post.nc"))
     assert az.loo(back).elpd_loo == pytest.approx(loo.elpd_loo, rel=1e-12)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", I.ConvergenceWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
         narrow = I.reconstruct(emus, s0, sig, I.LogUniformPrior(8.9, 10.8), seed=4, **FAST)
     cmp = az.compare({"wide": idata, "narrow": narrow})
     assert set(cmp.index) == {"wide", "narrow"} and np.all(np.isfinite(cmp["elpd_loo"]))
@@ -253,7 +256,7 @@ def test_uninformative_flux_returns_the_prior(emus):
     warning is tolerated in this one test; exactness is what is checked.
     """
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", I.ConvergenceWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
         idata = I.reconstruct(emus, 10.0, 1e5, PRIOR, seed=1, parametrisation="flux", **FAST)
     assert int(idata.constant_data["flux_parametrisation"].values[0]) == 1
     x = idata.posterior["log_mhi"].values[..., 0][:, ::4].ravel()
@@ -272,7 +275,7 @@ def test_convergence_warning_on_bad_chains():
     fake = az.from_dict(posterior={"log_mhi": x, "log_mu": x}, sample_stats={"diverging": np.zeros((4, 100, 1), bool)},
                         coords={"source": ["g1"]}, dims={"log_mhi": ["source"], "log_mu": ["source"],
                                                          "diverging": ["source"]})
-    with pytest.warns(I.ConvergenceWarning, match="r_hat"):
+    with pytest.warns(ConvergenceWarning, match="r_hat"):
         out = I.check_convergence(fake)
     assert out["ok"] == [False]
 
@@ -452,7 +455,7 @@ def test_nuts_matches_grid_detection(big, snr, log_m):
     sims_, emus_ = big
     s0 = flux_of(log_m, 0.5)
     with warnings.catch_warnings():
-        warnings.simplefilter("error", I.ConvergenceWarning)
+        warnings.simplefilter("error", ConvergenceWarning)
         idata = I.reconstruct(emus_, s0, s0 / snr, PRIOR, seed=5, **SLOW)
     nuts = I.summarize(idata)[0]
     grid = I.grid_posterior(list(sims_), s0, s0 / snr, PRIOR).summary()
@@ -466,7 +469,7 @@ def test_nuts_matches_grid_upper_limit(big, parametrisation):
     sims_, emus_ = big
     sig = flux_of(9.0, 0.5) / 3.0
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", I.ConvergenceWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
         # "mass" puts most of the posterior against the prior's lower edge here: 1 divergence in 10000 transitions
         # happens on some CPUs even at target_accept_prob 0.95 (floating point differs between machines), so
         # the sampler facts are asserted below with tolerances instead of turning any warning into an error
@@ -490,7 +493,7 @@ def test_nuts_matches_grid_mstar_prior_and_weights(big):
     prior = I.MstarPrior(10.4, 0.1, 0.4, 0.08, relation=rel)
     s0 = flux_of(9.1, 0.5)
     with warnings.catch_warnings():
-        warnings.simplefilter("error", I.ConvergenceWarning)
+        warnings.simplefilter("error", ConvergenceWarning)
         idata = I.reconstruct(emus_, s0, s0 / 6, prior, weights=[0.7, 0.3], seed=7, **SLOW)
     nuts = I.summarize(idata)[0]
     grid = I.grid_posterior(list(sims_), s0, s0 / 6, prior, weights=[0.7, 0.3]).summary()
@@ -514,7 +517,7 @@ def test_batch_and_shared_weights(big):
         assert abs(s["log_mhi_median"] - grid["log_mhi_median"]) < 0.02
     # shared inferred weights: one joint NUTS over the plate
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", I.ConvergenceWarning)
+        warnings.simplefilter("ignore", ConvergenceWarning)
         # structure of the joint plate only (its numbers are not compared): a short run
         joint = I.reconstruct_many(srcs, infer_weights=True, seed=9, num_chains=2, num_warmup=300, num_samples=300)
     assert joint.posterior["model_weights"].dims == ("chain", "draw", "lens_model")

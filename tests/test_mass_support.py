@@ -44,8 +44,9 @@ def test_a_small_field_cuts_the_prior_openly(small_maps):
     """uniform:8,11 on a 90" field: drawn over log M_HI <= the supported maximum, with a warning and the attributes
     that say so; the largest disks of that range fit (the simulation runs); a 60" field cannot hold 9.5-11."""
     from hilens_infer.calibration import FAST_GRID_SETTINGS
+    from hilens_infer.errors import FootprintWarning
     from hilens_infer.simulate import MassPrior, SimulationConfig, simulate
-    from hilens_infer.simulate.support import FootprintWarning, mass_support
+    from hilens_infer.simulate.support import mass_support
     from hilens_infer.sources import load_source
 
     src = load_source("demo-source")

@@ -180,7 +180,7 @@ def test_population_log_likelihood_is_the_absolute_marginal():
     """The log_likelihood group of a population fit is log p(S0_j | alpha, beta, sigma), absolutely normalised
     (the constant the tables drop is restored): checked against a brute-force double integral over log M_HI and
     log mu (Gaussian emulator, 2-D trapezoid) for a detection and an upper limit, to 2e-3 in log."""
-    from hilens_infer.population.fit import _pointwise, population_data
+    from hilens_infer.population.fit import pointwise_terms, population_data
     from scipy import stats
 
     s = _sample(2, seed=4)
@@ -190,7 +190,7 @@ def test_population_log_likelihood_is_the_absolute_marginal():
     tab = P.tables_for(s)
     data = population_data(s, tab)
     post = {"alpha": np.array([[9.3, 9.6]]), "beta": np.array([[0.8, 0.5]]), "sigma": np.array([[0.25, 0.4]])}
-    ll, rep = _pointwise(jax.random.PRNGKey(0), data, tab, post, s.sigma_jyhz)
+    ll, rep = pointwise_terms(jax.random.PRNGKey(0), data, tab, post, s.sigma_jyhz)
     assert ll.shape == rep.shape == (1, 2, 2)
     m, sdm = s.mstar_prior()
     for d in range(2):

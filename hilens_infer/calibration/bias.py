@@ -14,10 +14,11 @@ import jax
 import numpy as np
 
 from ..errors import InputError
+from ..validate import mixture_weights
 from .common import _reconstruct
 from .forward import fresh_key
 from .stats import interval_coverage
-from .util import _as_list, _parse_prior, _weights
+from .util import _as_list, _parse_prior
 
 
 @dataclass
@@ -89,7 +90,7 @@ def bias_experiment(forward, emulators, log_mhi_true: float, prior, n: int = 100
     emus = _as_list(emulators)
     fwd = _as_list(forward)
     prior = _parse_prior(prior)
-    w = _weights(weights, len(emus))
+    w = mixture_weights(weights, len(emus))
     x0 = float(log_mhi_true)
     k_mu, k_noise, k_post = jax.random.split(fresh_key(seed, 1), 3)
     if mu_mode == "median":

@@ -11,15 +11,16 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..validate import mixture_weights
 from .nuts import nuts_posteriors
 from .quadrature import quadrature_posteriors
-from .util import _as_list, _parse_prior, _weights
+from .util import _as_list, _parse_prior
 
 
 def median_mu(emulators, log_mhi, weights=None) -> np.ndarray:
     """Median of the emulated lens-model mixture p(mu | M_HI) at ``log_mhi`` [log10 Msun] (bisection on its CDF)."""
     emus = _as_list(emulators)
-    w = _weights(weights, len(emus))
+    w = mixture_weights(weights, len(emus))
     x = np.atleast_1d(np.asarray(log_mhi, float))
     if len(emus) == 1:
         return 10.0 ** np.asarray(emus[0].quantiles(jnp.asarray(x), jnp.asarray([0.5])), float)[:, 0]

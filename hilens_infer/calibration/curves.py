@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
+from ..validate import mixture_weights
 from .common import median_mu
 from .quadrature import quadrature_posteriors
-from .util import _as_list, _parse_prior, _prior_support, _weights
+from .util import _as_list, _parse_prior, _prior_support
 
 
 def relative_uncertainty_curves(emulators, prior, log_mhi=None, *, snr: float = 5.0, noiseless_snr: float = 1e4,
@@ -30,7 +31,7 @@ def relative_uncertainty_curves(emulators, prior, log_mhi=None, *, snr: float = 
     """
     emus = _as_list(emulators)
     prior = _parse_prior(prior)
-    w = _weights(weights, len(emus))
+    w = mixture_weights(weights, len(emus))
     cosmo = cosmology or default_cosmology()
     z = float(z_source if z_source is not None else emus[0].z_source)
     if log_mhi is None:

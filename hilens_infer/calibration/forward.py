@@ -20,7 +20,6 @@ import numpy as np
 from ..raytrace import GridSettings
 from ..simulate import SimulationConfig, draw_parameters, load_lens_cached, magnify_draws, source_q_min
 from ..sources import Source, load_source
-from .util import _log_c
 
 #: folded into the study seed so that fresh draws never reuse a simulation chunk's random numbers (chunks use
 #: NumPy's ``SeedSequence(seed, spawn_key=(k,))``; fresh draws seed NumPy from this JAX key's data instead)
@@ -59,7 +58,7 @@ class ForwardModel:
         self.lens = load_lens_cached(self.lens_spec, self.z_lens, None)
         self.cosmo = self.config.cosmo
         self.centre = self.source.source_offsets(self.lens, self.cosmo, self.config.position)
-        self.log_c = _log_c(self.source.z, self.cosmo)
+        self.log_c = self.cosmo.log_flux_constant(self.source.z)
 
     @property
     def z_source(self) -> float:

@@ -22,7 +22,8 @@ from jax.scipy.special import logsumexp
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, EmulatorWarning, mixture_log_prob
 from ..errors import InputError
-from .util import _as_list, _log_c, _parse_prior, _prior_support, _weights
+from ..validate import mixture_weights
+from .util import _as_list, _parse_prior, _prior_support
 
 
 @dataclass
@@ -159,7 +160,7 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     emus = _as_list(emulators)
     if not emus or not all(isinstance(e, Emulator) for e in emus):
         raise InputError("emulators must be one or more hilens_infer.emulator.Emulator")
-    w = _weights(weights, len(emus))
+    w = mixture_weights(weights, len(emus))
     prior = _parse_prior(prior)
     cosmo = cosmology or default_cosmology()
     z = float(z_source if z_source is not None else emus[0].z_source)
@@ -184,7 +185,7 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     live = lw > -25.0
     ymin = float(np.min(np.where(live, m - 8 * s, np.inf)))
     ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
-    c = _log_c(z, cosmo)
+    c = cosmo.log_flux_constant(z)
     e_lo, e_hi = lo + ymin - c, hi + ymax - c
     eg, log_lw = _flux_grid(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
     lp = np.asarray(_quad_kernel(int(batch))(jnp.asarray(xg), jnp.asarray(log_px), jnp.asarray(lw), jnp.asarray(m),

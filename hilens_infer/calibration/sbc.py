@@ -25,12 +25,13 @@ import numpy as np
 
 from ..cosmology import default_cosmology
 from ..errors import InputError
+from ..validate import mixture_weights
 from .common import _reconstruct, default_sigma_jyhz
 from .forward import fresh_key
 from .nuts import nuts_posteriors
 from .quadrature import quadrature_posteriors
 from .stats import interval_coverage, rank_uniformity, sbc_ranks
-from .util import _as_list, _parse_prior, _weights
+from .util import _as_list, _parse_prior
 
 
 @dataclass
@@ -134,7 +135,7 @@ def run_sbc(forward, emulators, prior, n: int = 1000, *, weights=None, sigma_jyh
         if len(fwd) != len(emus):
             raise InputError(f"{len(fwd)} forward model(s) for {len(emus)} emulator(s): give one per lens model")
         z, cosmo = fwd[0].z_source, fwd[0].cosmo
-    w = _weights(weights, len(emus))
+    w = mixture_weights(weights, len(emus))
     prior = _parse_prior(prior)
     n = int(n)
     if n < 1:

@@ -1,7 +1,7 @@
-"""Helpers of the calibration package that every other submodule shares: the flux constant c = log10(49.7 D_L^2)
-(:func:`_log_c`), argument normalisation (one-or-many emulators, lens-model weights, the reconstruction prior and
-its support) and :func:`to_jsonable` for the JSON reports. The lowest layer: imports only cosmology, errors and
-(lazily) infer, never another calibration submodule.
+"""Helpers of the calibration package that every other submodule shares: argument normalisation (one-or-many
+emulators, the reconstruction prior and its support) and :func:`to_jsonable` for the JSON reports. The flux
+constant is :meth:`hilens_infer.cosmology.Cosmology.log_flux_constant`, the lens-model weight check
+:func:`hilens_infer.validate.mixture_weights`.
 """
 from __future__ import annotations
 
@@ -9,26 +9,11 @@ import math
 
 import numpy as np
 
-from ..cosmology import HI_MASS_CONST, Cosmology
 from ..errors import InputError
-
-
-def _log_c(z: float, cosmo: Cosmology) -> float:
-    """log10(49.7 D_L^2 / Mpc^2): S_HI = 10^(log M_HI + log mu - c) (METHOD.md "Forward model")."""
-    return float(np.log10(HI_MASS_CONST * float(cosmo.luminosity_distance_mpc(z)) ** 2))
 
 
 def _as_list(x) -> list:
     return list(x) if isinstance(x, (list, tuple)) else [x]
-
-
-def _weights(weights, n: int) -> np.ndarray:
-    if weights is None:
-        return np.full(n, 1.0 / n)
-    w = np.asarray(weights, float).ravel()
-    if w.size != n or np.any(~np.isfinite(w)) or np.any(w < 0) or abs(w.sum() - 1.0) > 1e-6:
-        raise InputError(f"weights must be {n} finite numbers >= 0 summing to 1, got {w.tolist()}")
-    return w
 
 
 def _parse_prior(prior):

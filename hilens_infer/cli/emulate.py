@@ -232,7 +232,13 @@ def _reconstruct(args) -> int:
     if built is not None:
         out["emulators"] = [str(p) for _, _, p in built]
     if args.corner:
-        infer.corner_plot(idata, args.corner)
+        import matplotlib.pyplot as plt
+
+        from ..plots.infer import plot_corner
+
+        fig = plot_corner(idata)
+        fig.savefig(args.corner, dpi=100)
+        plt.close(fig)
         out["corner"] = str(args.corner)
     if args.json:
         print(json.dumps(out, indent=1))

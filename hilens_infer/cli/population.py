@@ -128,8 +128,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 def run_fit(args) -> int:
     """``hilens population fit``."""
     from ..infer.summary import save_posterior
-    from ..population import (corner_plot, fit_population, parse_hyperpriors, population_json, read_population_table,
-                              relation_plot)
+    from ..population import fit_population, parse_hyperpriors, population_json, read_population_table
 
     sample = read_population_table(args.table)
     hyper = parse_hyperpriors(args.hyperpriors)
@@ -140,8 +139,13 @@ def run_fit(args) -> int:
     if args.plots:
         from pathlib import Path
 
-        corner_plot(idata, Path(args.plots) / "corner.png")
-        relation_plot(idata, Path(args.plots) / "relation.png")
+        import matplotlib.pyplot as plt
+
+        from ..plots.population import plot_population_corner, plot_relation
+
+        for name, fig in (("corner.png", plot_population_corner(idata)), ("relation.png", plot_relation(idata))):
+            fig.savefig(Path(args.plots) / name, dpi=110)
+            plt.close(fig)
     j = population_json(idata)
     if args.json:
         print(json.dumps(j, indent=1))
@@ -176,7 +180,8 @@ def run_forecast(args) -> int:
     from ..calibration.util import to_jsonable
     from ..outputs import write_text_atomic
     from ..population import read_population_table
-    from ..population.forecast import forecast, plot_forecast
+    from ..plots.population import plot_forecast
+    from ..population.forecast import forecast
 
     t = read_population_table(args.targets)
     hours = args.hours
@@ -185,7 +190,11 @@ def run_forecast(args) -> int:
                  limit_nsigma=args.limit_nsigma, seed=args.seed)
     out = Path(args.out)
     write_text_atomic(out / "forecast.json", json.dumps(to_jsonable(r), indent=1))
-    plot_forecast(r, out / "forecast.png")
+    import matplotlib.pyplot as plt
+
+    fig = plot_forecast(r)
+    fig.savefig(out / "forecast.png", dpi=110)
+    plt.close(fig)
     print("n_targets hours  h/target  det.frac  w68(alpha) w68(beta) w68(sigma)")
     for row in r["rows"]:
         print(f"{row['n_targets']:9d} {row['hours_total']:6.1f} {row['hours_per_target']:8.2f}  "

@@ -12,7 +12,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import InputError
+from ..errors import FileFormatError, InputError, read_text_lines
 from ..validate import finite, in_range
 
 # ---- Wang et al. 2016 (MNRAS 460, 2143) HI size-mass relation ----------------------------------------
@@ -214,8 +214,6 @@ class TabulatedRelation:
 
 
 def _read_columns(path, ncol: int) -> list:
-    from ..errors import FileFormatError, read_text_lines
-
     rows = []
     for lineno, raw in enumerate(read_text_lines(path), start=1):
         s = raw.strip()

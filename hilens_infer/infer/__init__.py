@@ -30,7 +30,7 @@ step size and dense mass matrix), vectorised with ``jax.vmap`` and run block by 
 This package never ray traces; :func:`grid_posterior` is the direct numerical cross-check from
 raw SimulationSet draws.
 
-Submodules, lower layers first (each imports only those above it): :mod:`.priors` (priors on log10 M_HI),
+Submodules, lower layers first: :mod:`.priors` (priors on log10 M_HI),
 :mod:`.inputs` (:class:`SourceInput` and its checks), :mod:`.model` (the NumPyro models and flux tables type),
 :mod:`.summary` (diagnostics, summaries, I/O), :mod:`.stack` (stacking inputs, building flux tables),
 :mod:`.sampler` (NUTS runners and lanes, compiled-runner caches), :mod:`.reconstruction` (:func:`reconstruct`,
@@ -44,10 +44,10 @@ from .inputs import SourceInput
 from .model import FluxTables, ModelData, hi_mass_model, hi_mass_model_flux
 from .priors import LogUniformPrior, MstarPrior, parse_prior
 from .reconstruction import pointwise_log_likelihood, reconstruct, reconstruct_many
-from .summary import ConvergenceWarning, check_convergence, corner_plot, load_posterior, save_posterior, summarize
+from .summary import check_convergence, load_posterior, save_posterior, summarize
 
 __all__ = [
-    "ConvergenceWarning", "LogUniformPrior", "MstarPrior", "parse_prior", "SourceInput",
+    "LogUniformPrior", "MstarPrior", "parse_prior", "SourceInput",
     "hi_mass_model", "hi_mass_model_flux", "ModelData", "FluxTables", "reconstruct", "reconstruct_many", "pointwise_log_likelihood", "summarize", "save_posterior", "load_posterior",
-    "check_convergence", "grid_posterior", "GridPosterior", "corner_plot",
+    "check_convergence", "grid_posterior", "GridPosterior",
 ]

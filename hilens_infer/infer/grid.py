@@ -1,6 +1,5 @@
 """The direct numerical posterior from raw SimulationSet draws (the cross-check of the NUTS posteriors, no
-emulator, no MCMC): :class:`GridPosterior` and :func:`grid_posterior`. May import :mod:`.priors`,
-:mod:`.inputs` (the weight check), cosmology, errors, validate and (lazily) simset.
+emulator, no MCMC): :class:`GridPosterior` and :func:`grid_posterior`.
 """
 from __future__ import annotations
 
@@ -9,10 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..cosmology import HI_MASS_CONST, Cosmology, default_cosmology
+from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
-from ..validate import finite
-from .inputs import _check_weights
+from ..simset import open_simsets
+from ..units import flux_to_jyhz
+from ..validate import finite, mixture_weights
 from .priors import LogUniformPrior, MstarPrior, parse_prior
 
 
@@ -72,8 +72,6 @@ def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weigh
     """
     from scipy.special import log_ndtr as _log_ndtr
 
-    from ..simset import open_simsets
-
     if isinstance(prior, str):
         prior = parse_prior(prior)
     if not isinstance(prior, (LogUniformPrior, MstarPrior)):
@@ -91,16 +89,14 @@ def grid_posterior(simsets, flux_jyhz: float, sigma_jyhz: float, prior, *, weigh
     if np.ptp(zs) > 1e-6:
         raise InputError(f"grid_posterior: SimulationSets disagree on z_source: {zs.tolist()}")
     z = float(zs[0]) if z_source is None else finite("z_source", z_source)
-    from ..units import flux_to_jyhz
-
     flux = finite("flux_jyhz (Jy Hz)", flux_to_jyhz(flux_jyhz, z, convention=velocity_convention, what="flux_jyhz"))
     sigma = finite("sigma_jyhz (Jy Hz)", flux_to_jyhz(sigma_jyhz, z, convention=velocity_convention,
                                                       what="sigma_jyhz"))
     if sigma <= 0:
         raise InputError(f"sigma_jyhz must be > 0 Jy Hz, got {sigma}")
-    w = _check_weights(weights, len(dss))
+    w = mixture_weights(weights, len(dss))
     cosmo = cosmology or default_cosmology()
-    log_c = float(np.log10(HI_MASS_CONST * float(cosmo.luminosity_distance_mpc(z)) ** 2))
+    log_c = cosmo.log_flux_constant(z)
     lo = max(float(d["log_mhi"].min()) for d in dss)
     hi = min(float(d["log_mhi"].max()) for d in dss)
     if grid is None:

@@ -1,6 +1,5 @@
 """Inputs of a reconstruction and their checks: :class:`SourceInput` (one source's flux, noise, prior and
-emulators), lens-model weight checks and the per-source validation (prior range against emulator range). May
-import :mod:`.priors`, the emulator, errors and validate.
+emulators) and the per-source validation (lens-model weights, prior range against emulator range).
 """
 from __future__ import annotations
 
@@ -13,7 +12,8 @@ import numpy as np
 
 from ..emulator import Emulator, EmulatorWarning, check_emulator_redshift
 from ..errors import InputError
-from ..validate import finite
+from ..units import describe_flux, flux_to_jyhz, is_plain
+from ..validate import finite, mixture_weights
 from .priors import LogUniformPrior, MstarPrior
 
 log = logging.getLogger(__name__)
@@ -46,8 +46,6 @@ class SourceInput:
     flux_input: str | None = None
 
     def __post_init__(self):
-        from ..units import describe_flux, flux_to_jyhz, is_plain
-
         if is_plain(self.flux_jyhz) and is_plain(self.sigma_jyhz):
             return
         z = self.z_source
@@ -62,20 +60,7 @@ class SourceInput:
         object.__setattr__(self, "flux_input", f"{given} (velocity convention {conv})")
 
 
-def _check_weights(weights, n_models: int) -> np.ndarray:
-    if weights is None:
-        return np.full(n_models, 1.0 / n_models)
-    w = np.asarray(weights, dtype=float).ravel()
-    if w.size != n_models:
-        raise InputError(f"weights: {w.size} value(s) given for {n_models} lens model(s)")
-    if not np.all(np.isfinite(w)) or np.any(w < 0):
-        raise InputError(f"weights must be finite and >= 0, got {w.tolist()}")
-    if abs(w.sum() - 1.0) > 1e-6:
-        raise InputError(f"weights must sum to 1, got sum {w.sum():.8g} ({w.tolist()})")
-    return w
-
-
-def _check_source(src: SourceInput, index: int):
+def check_source(src: SourceInput, index: int):
     """Validate one source; returns (name, z_source, weights, lens-model names)."""
     where = f"source {index}" + (f" ({src.name})" if src.name else "")
     emus = list(src.emulators) if not isinstance(src.emulators, Emulator) else [src.emulators]
@@ -103,7 +88,7 @@ def _check_source(src: SourceInput, index: int):
     if not isinstance(src.prior, (LogUniformPrior, MstarPrior)):
         raise InputError(f"{where}: prior must be LogUniformPrior or MstarPrior (see parse_prior), "
                          f"got {type(src.prior).__name__}")
-    w = _check_weights(src.weights, len(emus))
+    w = mixture_weights(src.weights, len(emus))
     name = src.name if src.name is not None else (emus[0].source or f"source{index}")
     if src.name is not None and emus[0].source and src.name != emus[0].source:
         raise InputError(f"{where}: name {src.name!r} differs from the emulators' source {emus[0].source!r}")

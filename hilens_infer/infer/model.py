@@ -1,7 +1,7 @@
 """The NumPyro models and their parametrisations: :class:`ModelData` (a group of sources as arrays), the
 generative "mass" model :func:`hi_mass_model`, and the "flux" reparametrisation :func:`hi_mass_model_flux` with
 its conditional quantile tables :class:`FluxTables` and their inversion (see the package docstring for why).
-Pure functions of arrays; may import only the emulator's JAX kernels (no other module of this package).
+Pure functions of arrays.
 """
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ def _weights_site(data: ModelData, infer_weights: bool, dirichlet_alpha: float):
     return data.log_weights
 
 
-def _log_prior(data: ModelData, prior_kind: str, x):
+def log_prior(data: ModelData, prior_kind: str, x):
     """log p(log10 M_HI) per source (log-uniform: METHOD.md "Inference"; M*: the quadrature mixture)."""
     if prior_kind == "loguniform":
         inside = (x >= data.prior_lo) & (x <= data.prior_hi)
@@ -217,6 +217,6 @@ def hi_mass_model_flux(data: ModelData, tab: FluxTables, *, prior_kind: str, inf
         lw, m, s = mixture_components(data.emu, log_mhi[:, None], knots, degree)
         lp_j = mixture_log_prob(lw, m, s, log_mu[:, None])  # (S, J)
         lp_mix = logsumexp(log_wm + lp_j, axis=-1)
-        numpyro.factor("prior_and_jacobian", _log_prior(data, prior_kind, log_mhi) + lp_mix + log_dtdu + log_dedv)
+        numpyro.factor("prior_and_jacobian", log_prior(data, prior_kind, log_mhi) + lp_mix + log_dtdu + log_dedv)
         numpyro.deterministic("model_resp", jax.nn.softmax(log_wm + lp_j, axis=-1))
         _observe(data, flux_model, False, has_upper)

@@ -1,6 +1,5 @@
 """Priors on log10 M_HI: :class:`LogUniformPrior`, the stellar-mass prior :class:`MstarPrior` (METHOD.md "HI
-mass prior from the stellar mass") and :func:`parse_prior` (the CLI spelling). May import only the emulator's
-pure mixture kernels, errors, validate and (lazily) hi.scaling; nothing else of this package.
+mass prior from the stellar mass") and :func:`parse_prior` (the CLI spelling).
 """
 from __future__ import annotations
 
@@ -14,6 +13,7 @@ import numpy as np
 
 from ..emulator import mixture_log_prob
 from ..errors import InputError
+from ..hi.scaling import maddox_log_mhi
 from ..validate import finite
 
 
@@ -57,15 +57,6 @@ class LogUniformPrior:
     def describe(self) -> str:
         """The CLI spelling, ``loguniform:LO,HI``."""
         return f"loguniform:{self.lo:g},{self.hi:g}"
-
-
-def _default_relation():
-    try:
-        from ..hi.scaling import maddox_log_mhi  # lazy: written elsewhere in the package
-    except ImportError as exc:
-        raise InputError("MstarPrior: no relation given and hilens_infer.hi.scaling.maddox_log_mhi cannot be "
-                         f"imported ({exc}); pass relation=callable(log_mstar) -> (mean, scatter)") from None
-    return maddox_log_mhi
 
 
 @dataclass(frozen=True)
@@ -112,7 +103,7 @@ class MstarPrior:
         return float(math.hypot(float(self.err_log_mstar_im), float(self.err_log_mu_im)))
 
     def _compute_components(self):
-        rel = self.relation or _default_relation()
+        rel = self.relation or maddox_log_mhi
         t, wq = np.polynomial.hermite.hermgauss(int(self.n_quad))
         wq = wq / math.sqrt(math.pi)
         keep = wq > 1e-14

@@ -1,7 +1,6 @@
 """The reconstruction entry points: :func:`reconstruct` (one source) and :func:`reconstruct_many` (NUTS over
 many sources, with the "auto" parametrisation's reruns), and the assembly of their ArviZ InferenceData (merged
-draws and sample stats, constant data, the emulator-range check). May import every other submodule of this
-package except :mod:`.grid`, plus the emulator, cosmology and errors.
+draws and sample stats, constant data, the emulator-range check).
 """
 from __future__ import annotations
 
@@ -19,8 +18,8 @@ from ..emulator import Emulator, EmulatorWarning
 from ..errors import InputError
 from .inputs import SourceInput
 from .priors import parse_prior
-from .sampler import _init_unconstrained, _prior_runner, _run_lanes, _to_source_axis
-from .stack import _Prepared, _flux_tables, _group, _prepare, _prior_dominated, _subset
+from .sampler import init_unconstrained, prior_runner, run_lanes, to_source_axis
+from .stack import Prepared, flux_tables, group_axis, prepare, prior_dominated, subset
 from .summary import check_convergence
 
 log = logging.getLogger(__name__)
@@ -64,13 +63,13 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     prior): then one joint NUTS runs over the plate of sources. ``parametrisation``: ``"flux"``
     (:func:`hi_mass_model_flux`; ``table_shape`` = (n_e, n_y) of its tables), ``"mass"``
     (:func:`hi_mass_model`, latents log M_HI and the local quantile deviate) or ``"auto"`` (default:
-    flux unless the likelihood hardly narrows the prior, see :func:`_prior_dominated`; sources whose chains
+    flux unless the likelihood hardly narrows the prior, see :func:`prior_dominated`; sources whose chains
     diverge are rerun in the other parametrisation and the run with fewer divergences is kept; then sources
     that still miss the r_hat / ESS / divergence thresholds are rerun once with twice the warmup and
     ``target_accept_prob`` >= 0.95, keeping the better run: ``constant_data.convergence_rerun`` marks them). ``block_lanes``: chains
     stepped together (vectorised; default ``num_chains``, i.e. one source's chains); blocks run in
     sequence, split over the local XLA devices. NUTS runs ``num_chains`` x ``num_samples`` draws after ``num_warmup`` adaptation steps. ``check``:
-    warn (:class:`ConvergenceWarning`) on r_hat > 1.01, bulk/tail ESS < 400 or divergences.
+    warn (:class:`~hilens_infer.errors.ConvergenceWarning`) on r_hat > 1.01, bulk/tail ESS < 400 or divergences.
 
     Groups: ``posterior`` (log_mhi [log10 Msun], log_mu, mu_hi, flux_model [Jy Hz], model_resp and
     model_weights when inferred), ``sample_stats``, ``observed_data`` (flux_obs), ``constant_data``
@@ -90,7 +89,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     if parametrisation not in ("auto", "flux", "mass"):
         raise InputError(f"parametrisation must be 'auto', 'flux' or 'mass', got {parametrisation!r}")
     sources = [sources] if isinstance(sources, SourceInput) else list(sources)
-    prep = _prepare(sources, cosmology)
+    prep = prepare(sources, cosmology)
     n_src = len(prep.names)
     n_mod = prep.weights.shape[1]
     infer_weights = bool(infer_weights)
@@ -100,9 +99,9 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
         mode = "joint"
     else:
         mode = "independent"
-    tables = _flux_tables(prep, n_e=int(table_shape[0]), n_y=int(table_shape[1]))
+    tables = flux_tables(prep, n_e=int(table_shape[0]), n_y=int(table_shape[1]))
     if parametrisation == "auto":
-        use_flux = ~_prior_dominated(prep, tables)
+        use_flux = ~prior_dominated(prep, tables)
         if mode == "joint":
             use_flux[:] = bool(use_flux.any())  # one model for the whole plate
     else:
@@ -118,15 +117,15 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
         """NUTS for sources ``idx`` in one parametrisation: (idx, posterior sites, stats, divergences per group)."""
         mkey = (param, prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
                 int(quantile_iter), has_upper)
-        args = (_subset(prep.data, idx), _subset(tables, idx)) if param == "flux" else (_subset(prep.data, idx),)
-        gargs = _group(args, mode)
+        args = (subset(prep.data, idx), subset(tables, idx)) if param == "flux" else (subset(prep.data, idx),)
+        gargs = group_axis(args, mode)
         n_groups = gargs[0].flux.shape[0]
-        init = _init_unconstrained(param, prep, idx, jax.random.fold_in(k_init, gi), n_c, mode, infer_weights, tables)
+        init = init_unconstrained(param, prep, idx, jax.random.fold_in(k_init, gi), n_c, mode, infer_weights, tables)
         keys = jax.random.split(jax.random.fold_in(k_run, gi), n_groups * n_c).reshape(n_groups, n_c, -1)
-        sites, stats = _run_lanes((mkey,) + rargs, keys, init, gargs, n_c if block_lanes is None else block_lanes)
+        sites, stats = run_lanes((mkey,) + rargs, keys, init, gargs, n_c if block_lanes is None else block_lanes)
         sites = {k: v for k, v in sites.items() if k in _POSTERIOR_VARS}
         n_div = np.asarray(stats[2]).sum(axis=(1, 2))  # (G,): per source (independent) or the plate (joint)
-        return [idx, _to_source_axis(sites, mode), stats, n_div]
+        return [idx, to_source_axis(sites, mode), stats, n_div]
 
     parts = []
     for gi, (param, idx) in enumerate((("flux", np.flatnonzero(use_flux)), ("mass", np.flatnonzero(~use_flux)))):
@@ -194,9 +193,9 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     # prior and prior predictive from the generative model
     pkey = ("mass", prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
             int(quantile_iter), True, True)
-    gargs = _group((prep.data,), mode)
-    pr = _prior_runner(pkey, int(num_prior_samples))(jax.random.split(k_prior, gargs[0].flux.shape[0]), gargs)
-    pr = _to_source_axis({k: np.asarray(v)[:, None] for k, v in pr.items()}, mode)
+    gargs = group_axis((prep.data,), mode)
+    pr = prior_runner(pkey, int(num_prior_samples))(jax.random.split(k_prior, gargs[0].flux.shape[0]), gargs)
+    pr = to_source_axis({k: np.asarray(v)[:, None] for k, v in pr.items()}, mode)
     prior_pred = {"flux_obs": pr.pop("flux_obs")}
     prior_s = {k: v for k, v in pr.items() if k in _POSTERIOR_VARS}
     src_coord = _unique(prep.names)
@@ -341,7 +340,7 @@ def _unique(names):
     return out
 
 
-def _constant_data(prep: _Prepared) -> dict:
+def _constant_data(prep: Prepared) -> dict:
     d = prep.data
     out = {
         "flux_jyhz": np.asarray(d.flux), "sigma_jyhz": np.asarray(d.sigma),
@@ -358,7 +357,7 @@ def _constant_data(prep: _Prepared) -> dict:
     return out
 
 
-def _check_posterior_range(idata, prep: _Prepared):
+def _check_posterior_range(idata, prep: Prepared):
     x = np.asarray(idata.posterior["log_mhi"].values)  # (C, N, S)
     lo = np.asarray(prep.data.emu.lo).max(axis=1)
     hi = np.asarray(prep.data.emu.hi).min(axis=1)

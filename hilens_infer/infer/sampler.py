@@ -1,7 +1,6 @@
 """NUTS runners and lanes: the model for a configuration key, compiled NUTS and prior-predictive runners
 (lru_cache'd per configuration, each defined only here), running (group, chain) lanes in blocks over the local
-XLA devices, starting points in unconstrained space, and reshaping draws to the source axis. May import
-:mod:`.model`, :mod:`.stack` and the emulator.
+XLA devices, starting points in unconstrained space, and reshaping draws to the source axis.
 """
 from __future__ import annotations
 
@@ -13,7 +12,7 @@ import numpy as np
 
 from ..emulator import mixture_components, mixture_quantile
 from .model import FluxTables, hi_mass_model, hi_mass_model_flux
-from .stack import _Prepared, _subset
+from .stack import Prepared, subset
 
 
 def _make_model(param: str, prior_kind: str, infer_weights: bool, knots: tuple, degree: int, alpha: float,
@@ -73,7 +72,7 @@ def _nuts_runner(model_key: tuple, num_warmup: int, num_samples: int, target_acc
     return jax.jit(blocks) if n_devices == 1 else jax.pmap(blocks)
 
 
-def _run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
+def run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
     """Run NUTS on the (G, C) lanes in blocks of ``block_lanes`` (split over the local XLA devices when
     there are several, e.g. after ``numpyro.set_host_device_count``); outputs reshaped to (G, C, ...)."""
     g, c = keys.shape[:2]
@@ -102,7 +101,9 @@ def _run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
 
 
 @lru_cache(maxsize=16)
-def _prior_runner(model_key: tuple, n: int):
+def prior_runner(model_key: tuple, n: int):
+    """jit(vmap) of ``n`` prior-predictive draws of the model of configuration ``model_key`` (the arguments of
+    :func:`_make_model`), one PRNG key and argument tuple per group."""
     from numpyro.infer import Predictive
 
     model = _make_model(*model_key)
@@ -113,15 +114,15 @@ def _prior_runner(model_key: tuple, n: int):
     return jax.jit(jax.vmap(one))
 
 
-def _init_unconstrained(param: str, prep: _Prepared, idx, key, n_chains: int, mode: str, infer_weights: bool,
+def init_unconstrained(param: str, prep: Prepared, idx, key, n_chains: int, mode: str, infer_weights: bool,
                         tables: FluxTables | None = None):
     """Starting points (G, C, S_g) in the bulk of the posterior, jittered per chain, in unconstrained space."""
-    d = _subset(prep.data, idx)
+    d = subset(prep.data, idx)
     n_src = len(idx)
     k1, k2 = jax.random.split(key)
     jz = 0.3 * np.asarray(jax.random.normal(k2, (n_chains, n_src)))
     if param == "flux":
-        tab = _subset(tables, idx)
+        tab = subset(tables, idx)
         eg = np.asarray(tab.e_grid)
         sflux = np.asarray(tab.s_ref)[:, None] * 10.0 ** eg
         f, sg = np.asarray(d.flux)[:, None], np.asarray(d.sigma)[:, None]
@@ -170,7 +171,7 @@ def _init_unconstrained(param: str, prep: _Prepared, idx, key, n_chains: int, mo
     return {k: jnp.asarray(v) for k, v in init.items()}
 
 
-def _to_source_axis(samples: dict, mode: str) -> dict:
+def to_source_axis(samples: dict, mode: str) -> dict:
     """(G, C, N, S_g, ...) -> (C, N, S, ...); shared weights (1, C, N, J) -> (C, N, J)."""
     out = {}
     for k, v in samples.items():

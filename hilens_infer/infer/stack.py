@@ -1,8 +1,7 @@
-"""Stacking inputs for the samplers: checked :class:`~.inputs.SourceInput` records into one :class:`_Prepared`
+"""Stacking inputs for the samplers: checked :class:`~.inputs.SourceInput` records into one :class:`Prepared`
 (padded, stacked emulator arrays and priors as :class:`~.model.ModelData`), the flux tables of the "flux"
-parametrisation (:func:`_flux_tables`, its jitted kernel cached per configuration), the prior-dominated test of
-``parametrisation="auto"``, and subset/group helpers. May import :mod:`.inputs`, :mod:`.model`, cosmology, the
-emulator and errors.
+parametrisation (:func:`flux_tables`, its jitted kernel cached per configuration), the prior-dominated test of
+``parametrisation="auto"``, and subset/group helpers.
 """
 from __future__ import annotations
 
@@ -15,11 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 
-from ..cosmology import HI_MASS_CONST, Cosmology, default_cosmology
+from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, EmulatorArrays, mixture_components, mixture_log_prob
 from ..errors import InputError
-from .inputs import SourceInput, _check_source
-from .model import FluxTables, ModelData, _log_prior
+from .inputs import SourceInput, check_source
+from .model import FluxTables, ModelData, log_prior
 
 
 def _pad_emulator(e: Emulator, k: int) -> EmulatorArrays:
@@ -32,7 +31,12 @@ def _pad_emulator(e: Emulator, k: int) -> EmulatorArrays:
 
 
 @dataclass
-class _Prepared:
+class Prepared:
+    """The checked, stacked sources of one call (:func:`prepare`): ``data`` (:class:`~.model.ModelData`), source
+    ``names``, ``lens_models`` names per source, ``z_source``, luminosity distances ``d_l`` [Mpc], lens-model
+    ``weights`` (S, J), ``priors``, the emulators' spline ``knots`` [log10 Msun] and ``degree``, ``prior_kind``
+    and the ``emulators`` themselves."""
+
     data: ModelData
     names: list
     lens_models: list
@@ -46,13 +50,17 @@ class _Prepared:
     emulators: list
 
 
-def _prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> _Prepared:
+def prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> Prepared:
+    """Check every source (:func:`~.inputs.check_source`) and stack them into one :class:`Prepared`: emulators
+    padded to a common number of components, fluxes and sigmas [Jy Hz], c = log10(49.7 D_L^2) per source
+    (:meth:`~hilens_infer.cosmology.Cosmology.log_flux_constant`, default cosmology Planck 2015) and the prior
+    arrays [log10 Msun]. All sources need the same prior kind, number of lens models and spline knots."""
     if isinstance(sources, SourceInput):
         sources = [sources]
     sources = list(sources)
     if not sources:
         raise InputError("no source given")
-    checked = [_check_source(s, i) for i, s in enumerate(sources)]
+    checked = [check_source(s, i) for i, s in enumerate(sources)]
     kinds = {s.prior.kind for s in sources}
     if len(kinds) > 1:
         raise InputError(f"all sources of one call need the same prior kind, got {sorted(kinds)}")
@@ -74,7 +82,7 @@ def _prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> _Pr
     cosmo = cosmology or default_cosmology()
     zs = np.array([c[1] for c in checked])
     dl = np.asarray(cosmo.luminosity_distance_mpc(zs), dtype=float).reshape(-1)
-    log_c = np.log10(HI_MASS_CONST * dl**2)
+    log_c = cosmo.log_flux_constant(zs)
     w = np.stack([c[2] for c in checked])
     n_src = len(sources)
     if prior_kind == "loguniform":
@@ -97,11 +105,12 @@ def _prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> _Pr
                      upper=jnp.asarray([bool(s.upper_limit) for s in sources]), log_c=jnp.asarray(log_c),
                      prior_lo=jnp.asarray(lo), prior_hi=jnp.asarray(hi), prior_logw=jnp.asarray(plw),
                      prior_mean=jnp.asarray(pm), prior_sd=jnp.asarray(psd))
-    return _Prepared(data, [c[0] for c in checked], [c[3] for c in checked], zs, dl, w,
+    return Prepared(data, [c[0] for c in checked], [c[3] for c in checked], zs, dl, w,
                      [s.prior for s in sources], np.asarray(e0.knots), int(e0.degree), prior_kind, emus_all)
 
 
-def _subset(tree, idx):
+def subset(tree, idx):
+    """The sources ``idx`` (leading axis) of every array of a pytree (:class:`~.model.ModelData`, FluxTables)."""
     idx = np.asarray(idx)
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], tree)
 
@@ -119,13 +128,13 @@ def _table_kernel(knots: tuple, degree: int, kind: str):
         lw_ = lw_ + dd1.log_weights[:, :, None]
         lp = mixture_log_prob(lw_.reshape(lw_.shape[0], 1, -1), m_.reshape(m_.shape[0], 1, -1),
                               s_.reshape(s_.shape[0], 1, -1), y.reshape(-1, 1))
-        lp = lp + _log_prior(dd1, kind, xf)
+        lp = lp + log_prior(dd1, kind, xf)
         return lp.reshape(x.shape)
 
     return jax.jit(lambda a: jax.lax.map(one, a))
 
 
-def _flux_tables(prep: _Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 8.0) -> FluxTables:
+def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 8.0) -> FluxTables:
     """Build :class:`FluxTables` for every source (e range: where prior support and likelihood overlap).
 
     The e range is the part of [prior support + plausible log mu] that lies within ``n_sigma`` of
@@ -190,7 +199,7 @@ def _flux_tables(prep: _Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float 
                       jnp.asarray(dens / tot), jnp.asarray(cdf / tot), jnp.asarray(log_z))
 
 
-def _prior_dominated(prep: _Prepared, tab: FluxTables, ratio: float = 0.6) -> np.ndarray:
+def prior_dominated(prep: Prepared, tab: FluxTables, ratio: float = 0.6) -> np.ndarray:
     """True where the likelihood hardly constrains log S_HI (posterior sd > ``ratio`` x prior sd on the
     table's e grid): there the posterior is close to the prior, whose hard mass edges the mass
     parametrisation handles smoothly, while in flux coordinates they become steep walls."""
@@ -211,7 +220,7 @@ def _prior_dominated(prep: _Prepared, tab: FluxTables, ratio: float = 0.6) -> np
     return sd(log_z + log_l) > ratio * sd(log_z)
 
 
-def _group(tree, mode: str):
+def group_axis(tree, mode: str):
     """Add a leading group axis: (S, ...) -> (S, 1, ...) for independent sources, (1, S, ...) joint."""
     if mode == "independent":
         return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[:, None], tree)

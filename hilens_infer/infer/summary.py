@@ -1,7 +1,7 @@
-"""Diagnostics, summaries and I/O of posteriors: :class:`ConvergenceWarning` and :func:`check_convergence`
-(r_hat, ESS, divergences), :func:`summarize` (medians, intervals, lens-model probabilities), netCDF
-:func:`save_posterior` / :func:`load_posterior` and :func:`corner_plot`. Works on ArviZ InferenceData only; may
-import no other module of this package but ``outputs`` (the path check).
+"""Diagnostics, summaries and I/O of posteriors: :func:`check_convergence` (r_hat, ESS, divergences; a
+:class:`~hilens_infer.errors.ConvergenceWarning`), :func:`summarize` (medians, intervals, lens-model
+probabilities) and netCDF :func:`save_posterior` / :func:`load_posterior`. Works on ArviZ InferenceData only; the
+corner plot is :func:`hilens_infer.plots.infer.plot_corner`.
 """
 from __future__ import annotations
 
@@ -13,11 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ConvergenceWarning
+from ..outputs import check_output_file
+
 log = logging.getLogger(__name__)
-
-
-class ConvergenceWarning(UserWarning):
-    """NUTS did not converge well enough to trust the posterior (r_hat, ESS or divergences)."""
 
 
 def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var_names=("log_mhi", "log_mu")) -> dict:
@@ -104,8 +103,6 @@ def _nc_engine() -> str:
 def save_posterior(idata, path) -> Path:
     """Write the InferenceData (all groups) to the netCDF-4 file ``path`` (atomically: temp file + rename;
     the folder is created if needed). Read it back with :func:`load_posterior` or ``az.from_netcdf(path)``."""
-    from ..outputs import check_output_file
-
     path = check_output_file(path, "posterior path")
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
@@ -123,20 +120,3 @@ def load_posterior(path):
 
     return az.from_netcdf(str(path), engine=_nc_engine())
 
-
-def corner_plot(idata, path, source: int = 0) -> Path:
-    """Corner plot (``corner`` package) of log10 M_HI, log10 mu and the model flux [Jy Hz] for one source."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import corner
-    import matplotlib.pyplot as plt
-
-    post = idata.posterior
-    cols = [np.asarray(post[v].values)[..., source].ravel() for v in ("log_mhi", "log_mu", "flux_model")]
-    fig = corner.corner(np.column_stack(cols), labels=[r"$\log_{10} M_{\rm HI}$", r"$\log_{10}\mu_{\rm HI}$",
-                                                       r"$S_{\rm HI}$ [Jy Hz]"],
-                        quantiles=[0.16, 0.5, 0.84], show_titles=True)
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path

@@ -1,21 +1,20 @@
 """Fitting the population model: :func:`fit_population` (NUTS -> ArviZ InferenceData), :func:`summarize`
 (population parameters and every source's shrunk log M_HI and log mu), :func:`population_json` (the CLI's
-``--json`` numbers), and the figures :func:`corner_plot` (alpha, beta, sigma) and :func:`relation_plot`.
-Imports :mod:`.model`, :mod:`.likelihood`, :mod:`.table` and infer.summary (netCDF I/O) only.
+``--json`` numbers). Its figures are in :mod:`hilens_infer.plots.population`.
 """
 from __future__ import annotations
 
 import time
 from functools import lru_cache, partial
-from pathlib import Path
 
 import jax
 import numpy as np
 
 from ..errors import InputError
-from .likelihood import (LOG_MHI_GRID, LikelihoodTables, _draw_log_mhi, draw_log_mu, likelihood_tables,
+from .likelihood import (LOG_MHI_GRID, LikelihoodTables, draw_log_mhi, draw_log_mu, likelihood_tables,
                          marginal_log_l, replicate_fluxes)
-from .model import LOG_MSTAR_PIVOT, Hyperpriors, PopulationData, population_model, population_model_marginal
+from .model import (LOG_MSTAR_PIVOT, Hyperpriors, PopulationData, population_model, population_model_marginal,
+                    relation_mean_sd)
 from .table import PopulationSample
 
 POP_PARAMS = ("alpha", "beta", "sigma")
@@ -139,7 +138,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
     ``log_mu`` (drawn from p(log mu | log M_HI, S0) per posterior draw, :func:`~.likelihood.draw_log_mu`);
     sample_stats ``diverging``; constant_data with the inputs; observed_data ``flux_obs`` [Jy Hz] with, per
     posterior draw and source, ``log_likelihood`` (log p(S0_j | population parameters)) and ``posterior_predictive``
-    (a new source's flux) of the same name (:func:`_pointwise`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
+    (a new source's flux) of the same name (:func:`pointwise_terms`; for ``az.loo``, ``az.compare``, ``az.plot_ppc``,
     docs/inference-files.md; ``pointwise=False`` leaves these two groups out, which saves ~4 s per 1000 draws at
     N = 500); attrs with the hyperpriors and timings [s].
     ``parametrisation``: ``"marginal"`` (default; per-source latents integrated out, then drawn exactly per
@@ -180,7 +179,7 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
              "mstar_prior_sd": sd}
     groups = {}
     if pointwise:
-        log_lik, flux_rep = _pointwise(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
+        log_lik, flux_rep = pointwise_terms(jax.random.fold_in(jax.random.PRNGKey(int(seed)), 3), data, tab, post,
                                        sample.sigma_jyhz)
         groups = {"log_likelihood": {"flux_obs": log_lik}, "posterior_predictive": {"flux_obs": flux_rep}}
     t4 = time.perf_counter()
@@ -205,13 +204,11 @@ def fit_population(sample: PopulationSample, hyper: Hyperpriors | None = None, *
 def _marginal_block(data: PopulationData, params):
     """log ∫ L_j(x) Normal(x | mean_j, tau_j) dx (:func:`~.likelihood.marginal_log_l`) for a block of draws,
     ``params`` (B, 4) = (alpha, beta, sigma, gamma) -> (B, N); jitted (eager, it is ~6x slower)."""
-    from .model import relation_mean_sd
-
     m, sd = relation_mean_sd(data, *(params[:, i][:, None] for i in range(4)))
     return marginal_log_l(data.x_lo, data.dx, data.log_l, m, sd)
 
 
-def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sigma_jyhz, max_cells: int = 2 ** 24):
+def pointwise_terms(key, data: PopulationData, tab: LikelihoodTables, post: dict, sigma_jyhz, max_cells: int = 2 ** 24):
     """ArviZ's ``log_likelihood`` and ``posterior_predictive`` of a population fit, each (C, D, N).
 
     log_likelihood: per source and posterior draw, log p(S0_j | alpha, beta, sigma[, gamma]) =
@@ -222,8 +219,6 @@ def _pointwise(key, data: PopulationData, tab: LikelihoodTables, post: dict, sig
     at most ``max_cells`` (draws x sources x grid nodes) so that N = 500 stays within memory.
     """
     import jax.numpy as jnp
-
-    from .model import relation_mean_sd
 
     a = np.asarray(post["alpha"], float)
     shape = a.shape  # (C, D)
@@ -258,7 +253,7 @@ def _draw_sources(key, data: PopulationData, post: dict):
     mean = a[None] + b[None] * (m_ - LOG_MSTAR_PIVOT) + g[None] * lz  # (N, CD)
     sd = jnp.sqrt(b[None] ** 2 * s_ ** 2 + sg[None] ** 2)
     k1, k2 = jax.random.split(key)
-    x = _draw_log_mhi(k1, data.x_lo, data.dx, data.log_l, mean, sd)
+    x = draw_log_mhi(k1, data.x_lo, data.dx, data.log_l, mean, sd)
     cm = m_ + b[None] * s_ ** 2 * (x - mean) / sd ** 2
     cs = s_ * sg[None] / sd
     ms = cm + cs * jax.random.normal(k2, cm.shape)
@@ -309,59 +304,3 @@ def population_json(idata) -> dict:
     out["n_divergent"] = s["n_divergent"]
     return out
 
-
-def corner_plot(idata, path, truth: dict | None = None) -> Path:
-    """Corner plot (``corner`` package) of alpha, beta, sigma; ``truth`` {name: value} marks true values."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import corner
-    import matplotlib.pyplot as plt
-
-    post = idata.posterior
-    names = [k for k in ("alpha", "beta", "sigma", "gamma") if k in post]
-    arr = np.stack([np.asarray(post[k].values).ravel() for k in names], axis=1)
-    fig = corner.corner(arr, labels=[rf"$\{k}$" for k in names], quantiles=[0.16, 0.5, 0.84], show_titles=True,
-                        truths=[truth.get(k) for k in names] if truth else None)
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def relation_plot(idata, path, truth: dict | None = None) -> Path:
-    """log M_HI vs log M*: the posterior band (68/95 %) of alpha + beta (log M* - 10) and every source's posterior
-    (median and 68 % intervals of log M* and log M_HI; open markers for upper limits); ``truth`` {alpha, beta}."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    post = idata.posterior
-    a = np.asarray(post["alpha"].values).ravel()
-    b = np.asarray(post["beta"].values).ravel()
-    xs = np.asarray(post["log_mstar"].values).reshape(-1, post.sizes["source"])
-    ys = np.asarray(post["log_mhi"].values).reshape(-1, post.sizes["source"])
-    up = np.asarray(idata.constant_data["upper_limit"].values).astype(bool)
-    lo_m, hi_m = np.percentile(xs, 1), np.percentile(xs, 99)
-    grid = np.linspace(lo_m - 0.2, hi_m + 0.2, 60)
-    lines = a[:, None] + b[:, None] * (grid[None] - LOG_MSTAR_PIVOT)
-    fig, ax = plt.subplots(figsize=(6.0, 4.6))
-    for lo, hi, al in ((2.5, 97.5, 0.18), (16, 84, 0.35)):
-        ax.fill_between(grid, np.percentile(lines, lo, 0), np.percentile(lines, hi, 0), color="C0", alpha=al, lw=0)
-    ax.plot(grid, np.median(lines, 0), color="C0", label="relation (posterior median, 68/95 %)")
-    qx = np.percentile(xs, [16, 50, 84], axis=0)
-    qy = np.percentile(ys, [16, 50, 84], axis=0)
-    for sel, mk, lab in ((~up, "o", "detections / forced"), (up, "v", "upper limits")):
-        if sel.any():
-            ax.errorbar(qx[1, sel], qy[1, sel], xerr=[qx[1, sel] - qx[0, sel], qx[2, sel] - qx[1, sel]],
-                        yerr=[qy[1, sel] - qy[0, sel], qy[2, sel] - qy[1, sel]], fmt=mk, ms=3.5, color="k",
-                        mfc="k" if mk == "o" else "none", elinewidth=0.6, alpha=0.7, label=f"sources: {lab}")
-    if truth and "alpha" in truth and "beta" in truth:
-        ax.plot(grid, truth["alpha"] + truth["beta"] * (grid - LOG_MSTAR_PIVOT), "r--", lw=1, label="truth")
-    ax.set_xlabel(r"$\log_{10} M_*/M_\odot$")
-    ax.set_ylabel(r"$\log_{10} M_{\rm HI}/M_\odot$ (shrunk posteriors)")
-    ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

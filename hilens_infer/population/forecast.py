@@ -7,7 +7,6 @@ simulated from an assumed relation (default: the hyperprior means) through the m
 (:func:`~.simulate.mock_sample`, magnifications from the targets' emulators), fitted, and the 68 % widths of
 alpha, beta and sigma are averaged over ``n_repeats`` mock realisations; the same for the first N targets of the
 list (``target_counts``). Non-detections below ``limit_nsigma`` are published as limits.
-Imports :mod:`.fit`, :mod:`.simulate`, :mod:`.table`, :mod:`.model`.
 """
 from __future__ import annotations
 
@@ -67,25 +66,3 @@ def forecast(targets: PopulationSample, hours, *, target_counts=None, relation=N
             rows.append(row)
     return {"rows": rows, "relation": rel, "band": band, "time_s": time.perf_counter() - t0}
 
-
-def plot_forecast(result: dict, path):
-    """68 % widths of alpha and beta versus total hours, one line per number of targets."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = result["rows"]
-    fig, axes = plt.subplots(1, 2, figsize=(8.0, 3.4))
-    for ax, k in zip(axes, ("alpha", "beta")):
-        for n in sorted({r["n_targets"] for r in rows}):
-            sel = sorted((r for r in rows if r["n_targets"] == n), key=lambda r: r["hours_total"])
-            ax.errorbar([r["hours_total"] for r in sel], [r[f"{k}_width68"] for r in sel],
-                        yerr=[r[f"{k}_width68_sd"] for r in sel], marker="o", ms=3, label=f"{n} targets")
-        ax.set_xscale("log")
-        ax.set_xlabel("total hours")
-        ax.set_ylabel(f"expected 68 % width of {k}")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path

@@ -10,7 +10,6 @@ and jitted kernel, reused), so that the hierarchical NUTS only interpolates log 
 slopes beyond the grid). The likelihood of a detection is Normal(S0 | S_HI, sigma_S); of an upper limit
 P(S0 < S_lim | S_HI) = Phi((S_lim - S_HI) / sigma_S) (the one-sided, censored likelihood of infer.hi_mass_model).
 Outside an emulator's fitted mass range p(y | x) is held at its edge value (the emulator's own rule).
-Imports emulator, cosmology, errors and calibration.quadrature only.
 """
 from __future__ import annotations
 
@@ -21,12 +20,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..calibration.quadrature import _flux_grid, _mixture_on_grid, _quad_kernel
-from ..calibration.util import _log_c, _weights
 from ..cosmology import Cosmology, default_cosmology
 from jax.scipy.special import logsumexp
 
 from ..emulator import mixture_log_prob
 from ..errors import InputError
+from ..validate import mixture_weights
 
 #: default log10 M_HI grid [log10 Msun] of the tables: spacing 0.02 dex. The marginal model's node sum is exact to
 #: < 6e-5 for Gaussians wider than 0.014 dex (tau_j >= |beta| err(log M*) ~ 0.05 in practice), and L_j of an
@@ -92,14 +91,14 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
     xg = np.linspace(lo, hi, n_x)
     groups: dict = {}
     for j in range(n):
-        w = _weights(weights[j], len(emulators[j]))
+        w = mixture_weights(weights[j], len(emulators[j]))
         key = (tuple(id(e) for e in emulators[j]), tuple(np.round(w, 12)), float(zs[j]))
         groups.setdefault(key, []).append(j)
     k_max = 0
     per = {}
     for key, idx in groups.items():
         j0 = idx[0]
-        lw, m, s = _mixture_on_grid(list(emulators[j0]), _weights(weights[j0], len(emulators[j0])), xg)
+        lw, m, s = _mixture_on_grid(list(emulators[j0]), mixture_weights(weights[j0], len(emulators[j0])), xg)
         k_max = max(k_max, lw.shape[-1])
         per[key] = (idx, lw, m, s)
     n_e = int(n_log) + int(n_lin)
@@ -112,7 +111,7 @@ def likelihood_tables(emulators, weights, flux_jyhz, sigma_jyhz, upper_limit, z_
     zero = jnp.zeros(n_x)
     for key, (idx, lw, m, s) in per.items():
         idx = np.asarray(idx)
-        c = _log_c(key[2], cosmo)
+        c = cosmo.log_flux_constant(key[2])
         live = lw > -25.0
         ymin = float(np.min(np.where(live, m - 8 * s, np.inf)))
         ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
@@ -224,7 +223,7 @@ def replicate_fluxes(key, tables: LikelihoodTables, mean, sd, sigma_jyhz) -> np.
 
 
 @jax.jit
-def _draw_log_mhi(key, x_lo, dx, log_l, mean, sd):
+def draw_log_mhi(key, x_lo, dx, log_l, mean, sd):
     """One log10 M_HI per (source, draw) from L_j(x) Normal(x | mean, sd) on the grid nodes (categorical over nodes,
     then uniform within +-dx/2 of the node); ``mean``, ``sd`` (N, D). Returns (N, D)."""
     n_x = log_l.shape[-1]

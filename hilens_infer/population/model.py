@@ -26,7 +26,6 @@ Status of those numbers: as quoted in other public code (a Julia scaling-relatio
 M_HI(1e8 Msun) = 2.04e8, consistent with them); not checked against the paper's table here. The default widths
 (alpha 1 dex, beta 0.5, sigma half-normal scale 0.5 dex) let the data, not the z = 0 relation, set the answer
 at z ~ 1 (the default scatter scale covers the ~0.3 dex of local relations, e.g. Maddox et al. 2015).
-Imports numpyro, jax and :mod:`.likelihood` (hi.scaling lazily, for :func:`hyperpriors_from_relation`).
 """
 from __future__ import annotations
 
@@ -39,6 +38,7 @@ import numpyro
 import numpyro.distributions as dist
 
 from ..errors import InputError
+from ..hi.scaling import relation_by_name
 from .likelihood import interp_log_l, marginal_log_l
 
 #: Papastergis et al. 2012 mean relation (module docstring): log M_HI = PAPASTERGIS2012_SLOPE log M* + ..._INTERCEPT
@@ -121,8 +121,6 @@ def hyperpriors_from_relation(relation, *, log_mstar_range=(9.0, 11.0), alpha_sd
     dropped); ``alpha_sd`` [dex] and ``beta_sd`` keep the fit close to that line (default 0.1 each);
     ``sigma_scale`` [dex] of the HalfNormal on the scatter defaults to the relation's mean scatter over the range.
     """
-    from ..hi.scaling import relation_by_name
-
     rel = relation_by_name(relation, data_dir=data_dir)
     lo, hi = (float(v) for v in log_mstar_range)
     if not (math.isfinite(lo) and math.isfinite(hi) and hi > lo):

@@ -3,7 +3,7 @@ draws (alpha, beta, sigma) from the hyperpriors, one mock population per draw (:
 the model's own generative story, magnifications from the emulators), fits every population, and returns
 ranks, 68/95 % coverage (binomial errors, calibration.stats), bias and interval widths, and the same bias for
 the naive route (:func:`naive_fit`: a straight line fitted by least squares to per-source posterior medians
-under a flat log M_HI prior, non-detections dropped). Imports calibration.stats, :mod:`.fit`, :mod:`.simulate`.
+under a flat log M_HI prior, non-detections dropped).
 """
 from __future__ import annotations
 

@@ -16,7 +16,6 @@ The generative story (that of :mod:`.model`, so that the model is exactly right 
    fixed before the truth is drawn (from the observing time, or S_ref,j / snr with S_ref,j the flux the
    hyperprior-mean relation predicts at m_j and the median mu: so the noise carries no information on the truth);
    with ``limit_nsigma`` = n, S0_j < n sigma_j is published as the upper limit S_lim = n sigma_j.
-Imports emulator, cosmology, observe, errors, :mod:`.table` and :mod:`.model`; simulate/raytrace lazily.
 """
 from __future__ import annotations
 
@@ -25,12 +24,17 @@ import math
 import jax
 import numpy as np
 
-from ..calibration.util import _log_c
+from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
+from ..calibration.util import to_jsonable
 from ..cosmology import Cosmology, default_cosmology
-from ..emulator import Emulator, clamped_knots
+from ..emulator import Emulator, clamped_knots, min_simulated_draws
 from ..errors import InputError
+from ..observe import observing_time_hours
+from ..outputs import check_output_dir, write_text_atomic
+from ..simulate import SimulationConfig, load_lens_cached
+from ..sources import Source
 from .model import LOG_MSTAR_PIVOT, Hyperpriors, check_relation
-from .table import PopulationSample
+from .table import PopulationSample, write_population_table
 
 
 def gaussian_emulator(mean_log_mu: float, sd_log_mu: float, *, slope_per_dex: float = 0.0,
@@ -63,8 +67,6 @@ def noise_for_hours(hours, z, band: str = "uhf", width_kms: float = 200.0) -> np
     From :func:`hilens_infer.observe.observing_time_hours`: tau ∝ (R / S)^2, so the time tau_1 for R = 1 at any
     flux S gives sigma_int = S sqrt(tau_1 / hours) (METHOD.md "Observing time (MeerKAT)").
     """
-    from ..observe import observing_time_hours
-
     h, zz = np.broadcast_arrays(np.atleast_1d(np.asarray(hours, float)), np.atleast_1d(np.asarray(z, float)))
     if np.any(~(h > 0)):
         raise InputError(f"hours must be > 0, got {h.tolist()}")
@@ -143,7 +145,7 @@ def mock_sample(key, emulators, z, relation, *, weights=None, names=None, hyper:
         y = _sample_emulators(k[3], emulators, weights, x)
     else:
         y = np.log10(np.asarray(mu_sampler(k[3], x), float).reshape(-1))
-    log_c = np.array([_log_c(float(zi), cosmo) for zi in z])
+    log_c = np.array([cosmo.log_flux_constant(float(zi)) for zi in z])
     flux = 10.0 ** (x + y - log_c)  # S = mu M_HI / (49.7 D_L^2)
     if sigma_jyhz is not None:
         sg = np.broadcast_to(np.asarray(sigma_jyhz, float), (n,)).copy()
@@ -196,15 +198,6 @@ def simulate_population(lens_spec: str, n_sources: int, relation, out_dir, *, z:
     """
     import json
     import time
-
-    from ..calibration import FAST_GRID_SETTINGS, ForwardModel, fresh_key, prepare_emulator
-    from ..calibration.util import to_jsonable
-    from ..outputs import check_output_dir, write_text_atomic
-    from ..simulate import SimulationConfig, load_lens_cached
-    from ..sources import Source
-    from .table import write_population_table
-
-    from ..emulator import min_simulated_draws
 
     say = progress or (lambda m: None)
     # every argument checked before the output folder is touched or anything traced

@@ -14,7 +14,7 @@ magnification and its error), ``z`` (must be the ``z_source`` the row's emulator
 at the row's ``z`` (the in-memory sample and the written table are always Jy Hz). One row per
 source: a source name given twice is an error (a repeated row would count one source twice). An upper limit's
 ``flux_jyhz`` is the limit itself and must be > 0. The file is UTF-8 (a byte-order mark, as spreadsheets write
-it, is skipped) or UTF-16 with its byte-order mark. Imports emulator, schema and errors only.
+it, is skipped) or UTF-16 with its byte-order mark.
 """
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ import numpy as np
 
 from ..emulator import Emulator, check_emulator_redshift
 from ..errors import FileFormatError, InputError, read_text
+from ..outputs import write_text_atomic
 from ..schema import nearest_key_hint
+from ..units import check_convention, flux_to_jyhz, parse_flux
 
 REQUIRED = ("source", "emulators", "flux_jyhz", "sigma_jyhz", "upper_limit", "log_mstar_im", "err_log_mstar_im",
             "mu_im", "err_mu_im", "z")
@@ -127,15 +129,11 @@ def _num(path, line, col, text) -> float:
 @functools.lru_cache(maxsize=32)
 def _unit_quantity(unit: str):
     """1 of ``unit`` as an astropy Quantity (parsed once per unit string: tables repeat one unit on every row)."""
-    from ..units import parse_flux
-
     return parse_flux(f"1 {unit}", what="column 'flux_unit'")
 
 
 def _row_to_jyhz(path, line, r, nums) -> tuple:
     """A row's flux and sigma in Jy Hz from its ``flux_unit`` / ``velocity_convention`` (module docstring)."""
-    from ..units import check_convention, flux_to_jyhz
-
     conv = r.get("velocity_convention") or "rest"
     unit = r.get("flux_unit") or ""
     try:
@@ -250,8 +248,6 @@ def write_population_table(sample: PopulationSample, path, emulator_paths=None) 
     if paths is None:
         raise InputError("write_population_table needs emulator_paths (the sample's emulators are in memory only)")
     import io
-
-    from ..outputs import write_text_atomic
 
     fh = io.StringIO(newline="")
     # formed in memory and written atomically: an interrupted run leaves the old table or none, never half of one

@@ -87,7 +87,7 @@ def magnify_hi_disk(lens, source_x_arcsec: float, source_y_arcsec: float, z_sour
     radius = hi_disk_radius_arcsec(float(p["r_d_arcsec"]), st.tail_fraction)
     grid = build_source_plane_grid(lens, z_source, (source_x_arcsec, source_y_arcsec), radius, st, cosmo)
     mu = float(grid.magnification(HI_DISK, p))
-    fpm = 1.0 / (49.7 * float(cosmo.luminosity_distance_mpc(z_source)) ** 2)
+    fpm = 1.0 / float(cosmo.hi_mass_per_flux(z_source))
     kpa = float(cosmo.kpc_per_arcsec(z_source))
     return MagnifyResult(mu=mu, flux_jyhz=mu * 10**log_mhi * fpm, log_mhi=float(log_mhi), z=float(z_source),
                          r_d_kpc=float(p["r_d_arcsec"]) * kpa, source_x_arcsec=float(source_x_arcsec),

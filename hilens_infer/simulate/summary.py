@@ -129,7 +129,7 @@ def mean_lensed_image(ds: xr.Dataset, lens, n_max: int = 64, settings: GridSetti
     grid = _image_grid(lens, z, centre, sub, settings, cosmo)
     p = hi_disk_params(sub["log_mhi"].values, sub["r_c"].values, sub["inc_deg"].values, sub["pa_deg"].values,
                        centre[0], centre[1], z, cosmo)
-    fpm = 1.0 / (49.7 * float(cosmo.luminosity_distance_mpc(z)) ** 2)  # Jy Hz per Msun (METHOD.md)
+    fpm = 1.0 / float(cosmo.hi_mass_per_flux(z))  # Jy Hz per Msun (METHOD.md)
     n = sub.sizes[DRAW_DIM]
 
     @jax.jit

@@ -31,7 +31,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 from ..cosmology import Cosmology
-from ..errors import FootprintError
+from ..errors import FootprintError, FootprintWarning
 from ..raytrace import GridSettings, hi_disk_radius_arcsec
 from ..raytrace.reach import REACH_MARGIN, footprint_reach_arcsec
 from .grids import _ln_rc_bounds, _rd_range_kpc
@@ -39,10 +39,6 @@ from .priors import MassPrior, NuisancePriors
 
 #: a model supporting less than this much of the prior's log M_HI range [dex] is refused
 MIN_SUPPORTED_DEX = 0.1
-
-
-class FootprintWarning(UserWarning):
-    """The lens model's field cannot hold the largest disks of the prior: the prior was cut (see the message)."""
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,7 @@ from ..campaign import CampaignTask, run_tasks
 from ..catalog import CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, model_magnification, select_candidates
 from ..constants import NU_HI_MHZ
 from ..cosmology import default_cosmology
-from ..errors import FileFormatError, FootprintError, HilensError, InputError
+from ..errors import FileFormatError, FootprintError, FootprintWarning, HilensError, InputError
 from ..hi.scaling import relation_by_name
 from ..lens.tabulated import LensTabulation
 from ..outputs import check_output_dir, write_text_atomic
@@ -39,7 +39,7 @@ from ..raytrace import GridSettings
 from ..simset import parse_prior_attr
 from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
 from ..simulate.priors import MassPrior
-from ..simulate.support import FootprintWarning, mass_support
+from ..simulate.support import mass_support
 from ..sources import Source, write_source
 from .pagul import (PagulCriteria, cluster_key, PagulMagnifications, check_pair, pagul_candidates,
                     read_pagul_magnifications, read_pagul_photometry)

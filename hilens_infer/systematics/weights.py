@@ -10,26 +10,18 @@ The weightings a user chooses among:
   learnt only from several sources sharing them (``reconstruct_many(..., share_weights=True)``);
 * ``images``: from each model's reproduction of one common image set of the cluster
   (:mod:`hilens_infer.images.scoring`, weights defined there).
-
-Imports errors only.
 """
 from __future__ import annotations
 
 from typing import Sequence
 
-import numpy as np
-
-from ..errors import InputError
+from ..validate import mixture_weights
 
 
 def normalise_weights(weights: Sequence[float], labels: Sequence[str], what: str = "weights") -> list[float]:
-    """``weights`` (one per label, >= 0, not all 0) divided by their sum; an :class:`InputError` names ``what``."""
-    w = np.asarray([float(v) for v in weights], float)
-    if w.shape != (len(labels),):
-        raise InputError(f"{what}: {w.size} given for {len(labels)} lens models ({', '.join(labels)})")
-    if not (np.all(np.isfinite(w)) and np.all(w >= 0) and w.sum() > 0):
-        raise InputError(f"{what} must be finite, >= 0 and not all 0, got {list(weights)}")
-    return [float(v) for v in w / w.sum()]
+    """``weights`` (one per label, >= 0, not all 0) divided by their sum; an :class:`InputError` names ``what``
+    (:func:`hilens_infer.validate.mixture_weights`)."""
+    return [float(v) for v in mixture_weights(weights, len(labels), normalise=True, what=what, labels=labels)]
 
 
 def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, source=None, images=None,
