@@ -27,11 +27,20 @@ class FootprintError(HilensError, ValueError):
 
 
 class HilensWarning(UserWarning):
-    """Base of every warning hilens-infer emits."""
+    """Base class for all hilens-infer warnings (``warnings.simplefilter("error", HilensWarning)`` turns them all
+    into errors)."""
 
 
 class EmulatorWarning(HilensWarning):
     """The emulator is used or fitted in a way that may bias it (outside its range, odd design)."""
+
+
+class ConvergenceWarning(HilensWarning):
+    """NUTS did not converge well enough to trust the posterior (r_hat, ESS or divergences)."""
+
+
+class FootprintWarning(HilensWarning):
+    """The lens model's field cannot hold the largest disks of the prior: the prior was cut (see the message)."""
 
 
 def read_text_lines(path) -> list[str]:

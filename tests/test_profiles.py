@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hilens_infer import random as hrandom
-from hilens_infer.cosmology import ARCSEC_PER_RAD, C_KMS
+from hilens_infer.constants import ARCSEC_PER_RAD, C_KMS
 from hilens_infer.lens import profiles as P
 
 RNG = hrandom.rng(20240607)

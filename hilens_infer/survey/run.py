@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from .._version import __version__
-from ..simulate import CampaignTask, run_tasks
-from ..cosmology import NU_HI_MHZ, default_cosmology
-from ..errors import FileFormatError, FootprintError, HilensError, InputError
+from ..constants import NU_HI_MHZ
+from ..cosmology import default_cosmology
 from ..emulator import fit_emulator, load_emulator
+from ..errors import FileFormatError, FootprintError, FootprintWarning, HilensError, InputError
 from ..hi.scaling import relation_by_name
 from ..lens.registry import builtin_lenses, lens_catalogue
 from ..lens.tabulated import LensTabulation
@@ -39,7 +39,7 @@ from ..raytrace import GridSettings
 from ..simset import parse_prior_attr
 from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
 from ..simulate.priors import MassPrior
-from ..simulate.support import FootprintWarning, mass_support
+from ..simulate.support import mass_support
 from ..sources import (CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, Source, model_magnification,
                        select_candidates, write_source)
 from .pagul import (PagulCriteria, cluster_key, PagulMagnifications, check_pair, pagul_candidates,

@@ -43,11 +43,12 @@ import numpy as np
 from .._version import __version__
 from ..calibration import bias_experiment, run_sbc, to_jsonable
 from ..emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, validate_emulator
-from ..infer import corner_plot, load_posterior, parse_prior, quadrature_posteriors, reconstruct, save_posterior, summarize
+from ..infer import load_posterior, parse_prior, quadrature_posteriors, reconstruct, save_posterior, summarize
 from ..observe import galaxy_area_arcsec2, observing_time_hours
 from ..plots import plot_lensed_image, plot_mu_mhi_emulator
 from ..plots.calibration import plot_sbc
 from ..plots.emulator import plot_pit
+from ..plots.infer import plot_corner
 from ..raytrace import FAST_GRID_SETTINGS, magnify_hi_disk
 from ..simulate import (ForwardModel, SimulationConfig, chunk_path, config_hash, flux_distribution, fresh_key,
                         mu_mhi_bands, open_ensemble, simulate_to_dir)
@@ -265,7 +266,11 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
             idata = reconstruct(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], prior, num_chains=int(cfg.num_chains),
                                 num_warmup=int(cfg.num_warmup), num_samples=int(cfg.num_samples), seed=int(cfg.seed))
         save_posterior(idata, out / "posterior.nc")
-        corner_plot(idata, out / "figures" / "corner.png")
+        import matplotlib.pyplot as plt
+
+        fig = plot_corner(idata)
+        fig.savefig(out / "figures" / "corner.png", dpi=100)
+        plt.close(fig)
         extra = {"warnings": sorted({" ".join(str(w.message).split())[:400] for w in caught})}
         if mstar_spec:
             q = quadrature_posteriors(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], mstar_spec)

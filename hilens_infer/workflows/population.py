@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import matplotlib.pyplot as plt
+
 from ..calibration.util import to_jsonable
 from ..infer.summary import save_posterior
 from ..outputs import write_text_atomic
-from ..population import (corner_plot, fit_population, parse_hyperpriors, population_json, read_population_table,
-                          relation_plot)
-from ..population.forecast import forecast, plot_forecast
+from ..plots.population import plot_forecast, plot_population_corner, plot_relation
+from ..population import fit_population, parse_hyperpriors, population_json, read_population_table
+from ..population.forecast import forecast
 
 __all__ = ["fit_population_file", "forecast_to_dir"]
 
@@ -29,8 +31,9 @@ def fit_population_file(table, out_path, *, hyperpriors: str | None = None, plot
                            num_chains=num_chains, seed=seed, parametrisation=parametrisation)
     save_posterior(idata, out_path)
     if plots_dir:
-        corner_plot(idata, Path(plots_dir) / "corner.png")
-        relation_plot(idata, Path(plots_dir) / "relation.png")
+        for name, fig in (("corner.png", plot_population_corner(idata)), ("relation.png", plot_relation(idata))):
+            fig.savefig(Path(plots_dir) / name, dpi=110)
+            plt.close(fig)
     return population_json(idata)
 
 
@@ -44,5 +47,7 @@ def forecast_to_dir(targets, hours, out_dir, *, target_counts=None, relation=Non
                  limit_nsigma=limit_nsigma, seed=seed)
     out = Path(out_dir)
     write_text_atomic(out / "forecast.json", json.dumps(to_jsonable(r), indent=1))
-    plot_forecast(r, out / "forecast.png")
+    fig = plot_forecast(r)
+    fig.savefig(out / "forecast.png", dpi=110)
+    plt.close(fig)
     return r

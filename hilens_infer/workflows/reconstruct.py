@@ -11,10 +11,13 @@ import warnings
 from pathlib import Path
 from typing import Callable, Sequence
 
+import matplotlib.pyplot as plt
+
 from ..calibration.prepare import emulators_for
 from ..emulator import load_emulator
 from ..errors import InputError
-from ..infer import corner_plot, parse_prior, reconstruct, save_posterior, summarize
+from ..infer import parse_prior, reconstruct, save_posterior, summarize
+from ..plots.infer import plot_corner
 from ..simulate.priors import LOG_MHI_LIMITS
 
 __all__ = ["reconstruct_to_file"]
@@ -77,6 +80,8 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     if built is not None:
         out["emulators"] = [str(p) for _, _, p in built]
     if corner:
-        corner_plot(idata, corner)
+        fig = plot_corner(idata)
+        fig.savefig(corner, dpi=100)
+        plt.close(fig)
         out["corner"] = str(corner)
     return out, list(caught)
