@@ -25,8 +25,6 @@ Accepted (any astropy unit of the same physical type, with SI/metric prefixes):
   widths are "rest". The default follows the issue that asked for this converter (S = S_v nu_obs / c).
   The equations above are derived here from the definitions of each velocity; Meyer et al. (2017) give the
   same forms but their equation numbers were not re-checked against the paper for this module.
-
-Imports astropy.units (lazily), constants and errors only.
 """
 from __future__ import annotations
 

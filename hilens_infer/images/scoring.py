@@ -44,7 +44,7 @@ from ..errors import InputError
 from ..lens.registry import expand_lens_specs, lens_descriptor_record, load_lens
 from ..raytrace.imagefinding import find_images, point_magnification, trace_points
 from ..lens import ImageCatalogue
-from ..lens.base import model_cosmology
+from ..lens.base import model_cosmology, model_footprint
 from .sets import DEFAULT_SIGMA_POS_ARCSEC, ImageSet, as_image_set
 from .weights import image_weights
 
@@ -191,7 +191,7 @@ def _inside(model, x, y) -> np.ndarray:
     fn = getattr(model, "inside", None)
     if callable(fn):
         return np.asarray(fn(x, y), dtype=bool)
-    fp = model.footprint() if hasattr(model, "footprint") else None
+    fp = model_footprint(model)
     if fp is None:
         return np.ones(np.shape(x), dtype=bool)
     return (x >= fp[0]) & (x <= fp[1]) & (y >= fp[2]) & (y <= fp[3])
@@ -267,7 +267,7 @@ def predicted_images(model, images, z: float, cosmology: Cosmology | None = None
     if region is None:
         pad = margin_arcsec
         reg = [x.min() - pad, x.max() + pad, y.min() - pad, y.max() + pad]
-        fp = model.footprint() if hasattr(model, "footprint") else None
+        fp = model_footprint(model)
         if fp is not None:    # a map's search stays inside it (outside, a traced map deflects by 0)
             eps = 1e-3
             reg = [max(reg[0], fp[0] + eps), min(reg[1], fp[1] - eps), max(reg[2], fp[2] + eps),

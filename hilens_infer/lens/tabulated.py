@@ -32,9 +32,6 @@ The jit-able :meth:`TabulatedLens.deflection_arcsec` (image finding, plots) fall
 
 Measured accuracy and cost: docs/architecture.md "Tabulated deflection of slow lens models" and
 ``tests/test_tabulated.py``.
-
-Imports ``lens.cache``, ``lens.deflection_map`` (kernels, padding), ``cosmology``, ``errors``; nothing of
-raytrace or simulate (simulate calls in through :func:`tabulated_for_source`).
 """
 from __future__ import annotations
 

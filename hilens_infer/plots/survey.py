@@ -16,6 +16,7 @@ import math
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ..lens.base import model_footprint
 from ..simulate import lens_label, load_lens_cached
 from .lens import critical_curves
 
@@ -77,7 +78,7 @@ def plot_targets_on_sky(rows, cluster: str, lens_spec: str, z_curve: float = 1.0
     x, y = (np.asarray(v, float) for v in lens.frame.to_offsets(np.array([d["ra"] for d in r]),
                                                                 np.array([d["dec"] for d in r])))
     h = half_size_arcsec or max(60.0, float(np.max(np.abs(np.concatenate([x, y]))) + 10.0) if r else 60.0)
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     reg = (-h, h, -h, h)
     if fp is not None:
         reg = (max(-h, fp[0]), min(h, fp[1]), max(-h, fp[2]), min(h, fp[3]))

@@ -20,6 +20,7 @@ import numpy as np
 
 from ..cosmology import Cosmology
 from .tracer import Tracer, coarse_footprints, search_lattice
+from ..lens.base import model_footprint
 
 #: fraction of the reach a caller should use (the cell boxes are approximate, see the module docstring)
 REACH_MARGIN = 0.95
@@ -34,7 +35,7 @@ def footprint_reach_arcsec(lens, z_source: float, centre_arcsec, coarse_pixel_ar
     model without a footprint (analytic, Lenstool). Raises :class:`FootprintError` if the centre itself is not
     inside the footprint by at least one cell.
     """
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     if fp is None:
         return math.inf
     xs, ys = (float(v) for v in centre_arcsec)

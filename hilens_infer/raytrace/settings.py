@@ -1,7 +1,6 @@
 """Accuracy settings of the ray tracer: :class:`GridSettings` (pixel, supersampling, search box, region
 growth, adaptive refinement, HI-disk tail and the pixel-level rules of simulations).
 
-Lowest layer of the package: every other submodule may import it.
 """
 from __future__ import annotations
 

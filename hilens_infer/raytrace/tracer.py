@@ -16,6 +16,7 @@ import numpy as np
 from ..cosmology import Cosmology
 from ..errors import FootprintError, InputError
 from ..jaxcache import persistent_cache_status, stored_kernel
+from ..lens.base import model_footprint
 from ..lens.cache import cosmology_fingerprint, model_hash_memo
 
 #: rays per jitted call of a tracer (bounds memory): every call is padded to whole chunks of this one shape, so a
@@ -139,7 +140,7 @@ def warm_up_tracer(lens, z_source: float, cosmology: Cosmology | None = None) ->
     once per process and lens, or per redshift for multi-plane lenses)."""
     t0 = time.perf_counter()
     tr = Tracer(lens, z_source, cosmology)
-    c = lens.footprint() if hasattr(lens, "footprint") else None  # trace inside a map's footprint
+    c = model_footprint(lens)  # trace inside a map's footprint
     x0, y0 = (0.5 * (c[0] + c[1]), 0.5 * (c[2] + c[3])) if c is not None else (0.0, 0.0)
     chunked(tr.fn, np.full(TRACE_CHUNK, x0), np.full(TRACE_CHUNK, y0))
     return time.perf_counter() - t0
@@ -192,7 +193,7 @@ def search_lattice(lens, xs: float, ys: float, cp: float, box=None):
     has one; None searches the whole footprint. Cell (I, J) spans x in [-(I + 1) cp, -I cp], y in [J cp, (J + 1) cp].
     Raises :class:`FootprintError` if the source (``xs``, ``ys``, arcsec) is not inside the footprint by a cell.
     """
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     bx0, bx1, by0, by1 = (None,) * 4 if box is None else box
     if fp is not None:
         fx0, fx1, fy0, fy1 = (float(v) for v in fp)

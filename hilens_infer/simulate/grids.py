@@ -41,6 +41,7 @@ import numpy as np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
+from ..lens.base import model_footprint
 from ..settings import grid_threads
 from ..hi.disk import Q_MIN, solve_rd_kpc_numpy
 from ..jaxcache import compile_stats
@@ -118,7 +119,7 @@ def search_settings(st: GridSettings, centre, radius: float, lens=None, z=None, 
     the configured box is enlarged to reach |centre| + 2 radius + 20".
     """
     if lens is not None:
-        fp = lens.footprint() if hasattr(lens, "footprint") else None
+        fp = model_footprint(lens)
         reach = radius + 150.0
         if fp is not None:  # stay inside a map's footprint when sampling the deflection
             reach = min(reach, max(10.0, min(abs(centre[0] - fp[0]), abs(fp[1] - centre[0]),
@@ -239,7 +240,7 @@ def compile_ahead(lens, z: float, cosmology: Cosmology | None = None, tabulation
     tkey = ("tracer", id(tr.fn) if tr is not None else None)
     if tr is not None and tkey not in _AHEAD:
         _AHEAD.add(tkey)
-        fp = lens.footprint() if hasattr(lens, "footprint") else None
+        fp = model_footprint(lens)
         x0, y0 = (0.5 * (fp[0] + fp[1]), 0.5 * (fp[2] + fp[3])) if fp is not None else (0.0, 0.0)
         jobs.append(lambda: chunked(tr.fn, np.full(TRACE_CHUNK, x0), np.full(TRACE_CHUNK, y0)))
     if "eval32" not in _AHEAD:

@@ -16,7 +16,7 @@ from ..cosmology import Cosmology, default_cosmology
 from ..errors import FootprintError, InputError
 from ..lens import ImageCatalogue
 from ..lens.lenstool import read_image_catalogue
-from ..lens.base import check_source_behind
+from ..lens.base import check_source_behind, model_footprint
 from ..lens.registry import load_lens
 
 __all__ = ["check_in_footprint", "trace_to_source_plane", "DerivedPosition", "derive_source_position"]
@@ -24,7 +24,7 @@ __all__ = ["check_in_footprint", "trace_to_source_plane", "DerivedPosition", "de
 
 def check_in_footprint(lens, x_arcsec, y_arcsec, what: str = "position") -> None:
     """Raise :class:`FootprintError` if any (x, y) [arcsec, lens frame] lies outside ``lens.footprint()``."""
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     if fp is None:
         return
     xmin, xmax, ymin, ymax = (float(v) for v in fp)

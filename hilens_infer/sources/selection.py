@@ -44,6 +44,7 @@ from ..cosmology import Cosmology, default_cosmology
 from ..errors import FileFormatError, InputError, read_text_lines
 from ..hi.scaling import MADDOX2015, MaddoxRelation, TabulatedRelation
 from ..lens import ImageCatalogue
+from ..lens.base import model_footprint
 from ..lens.lenstool import read_image_catalogue
 from ..raytrace import point_magnification
 from .positions import trace_to_source_plane
@@ -395,7 +396,7 @@ def select_candidates(cand: Candidates, lens, criteria: SelectionCriteria, clust
     step(*masks["ii"])
     x, y = lens.frame.to_offsets(cand.ra_deg, cand.dec_deg)
     x, y = np.asarray(x, float), np.asarray(y, float)
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     if fp is None:
         h = float(criteria.field_half_size_arcsec)
         fp = (-h, h, -h, h)

@@ -14,6 +14,7 @@ import numpy as np
 
 from ..cosmology import default_cosmology
 from ..errors import InputError
+from ..lens.base import model_footprint
 from ..simulate import lens_label, load_lens_cached
 from ..sources import model_magnification
 from .pagul import PagulMagnifications
@@ -87,7 +88,7 @@ def compare_point_magnifications(mags: PagulMagnifications, lens_spec: str, colu
     lens = load_lens_cached(lens_spec)
     x, y = (np.asarray(v, float) for v in lens.frame.to_offsets(mags.ra_deg, mags.dec_deg))
     ok = np.isfinite(mu_cat)
-    fp = lens.footprint() if hasattr(lens, "footprint") else None
+    fp = model_footprint(lens)
     if fp is not None:
         m = 2.0  # arcsec: keep the finite-difference stencil inside the map
         ok &= (x > fp[0] + m) & (x < fp[1] - m) & (y > fp[2] + m) & (y < fp[3] - m)

@@ -32,6 +32,7 @@ from ..cosmology import default_cosmology
 from ..emulator import fit_emulator, load_emulator
 from ..errors import FileFormatError, FootprintError, FootprintWarning, HilensError, InputError
 from ..hi.scaling import relation_by_name
+from ..lens.base import model_footprint
 from ..lens.registry import builtin_lenses, lens_catalogue
 from ..lens.tabulated import LensTabulation
 from ..outputs import check_output_dir, write_text_atomic
@@ -276,7 +277,7 @@ def plan_cluster(ci: ClusterInput, cfg: SurveyConfig, ens_dir, resume: bool = Fa
         for spec, lens in lenses.items():
             try:
                 centre = src.source_offsets(lens, cosmo)
-                if hasattr(lens, "footprint") and lens.footprint() is not None:
+                if model_footprint(lens) is not None:
                     # a map too small for the smallest disks of the prior: the ensemble would refuse it (a
                     # narrowed range is fine: the chunks record it, and the prediction reads it from them)
                     with warnings.catch_warnings():

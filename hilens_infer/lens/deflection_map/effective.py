@@ -2,8 +2,7 @@
 
 Holds :class:`EffectiveDeflectionLens`, a ``LensModel`` wrapper whose deflection is the effective
 multi-plane deflection scaled to D_LS/D_S = 1 of the main plane, so that ``export.write_hff_maps``
-(``hilens lens export --z-source``) can write it. It imports ``lens.base``, ``cosmology``, ``errors``
-and ``validate``; nothing from this package.
+(``hilens lens export --z-source``) can write it.
 """
 from __future__ import annotations
 

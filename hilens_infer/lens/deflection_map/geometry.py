@@ -2,8 +2,7 @@
 
 Holds the numpy/astropy side of the pixel grid: the exact TAN homography or its least-squares fit and
 its check (``map_geometry`` -> ``_Geometry``), the pixel -> RA/Dec helper, the equatorial-WCS check, the
-default frames of a map (CRVAL or centre) and ``tuple33``. It imports numpy, astropy's WCS,
-``cosmology`` (a constant), ``errors`` and ``sky``; nothing from this package.
+default frames of a map (CRVAL or centre) and ``tuple33``.
 
 Positions -> fractional map pixels (the hot path, pure ``jnp``): a precomputed projective
 (homography) map p = H(x, y), 3 x 3, applied as p = (H00 x + H01 y + H02) / (H20 x + H21 y + H22).

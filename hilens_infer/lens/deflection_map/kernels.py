@@ -2,8 +2,7 @@
 
 Holds the frame -> pixel homography applied in ``jnp`` (``pixel_coords``), the bilinear / bicubic
 interpolation of the ghost-padded maps with its footprint mask (``interp``), the footprint tolerance
-``EDGE_TOL_PIX``, the tracer test ``is_tracer`` and Keys' ghost border of a map (``pad_keys``). It imports
-nothing from the package, so every other submodule may import it.
+``EDGE_TOL_PIX``, the tracer test ``is_tracer`` and Keys' ghost border of a map (``pad_keys``).
 
 Interpolation (JAX; differentiable, jit-able): ``"bilinear"`` (default) or ``"bicubic"`` (Keys
 1981, IEEE Trans. ASSP 29, 1153, cubic convolution, a = -1/2, i.e. Catmull-Rom, with Keys' boundary condition

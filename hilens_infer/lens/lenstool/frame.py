@@ -3,8 +3,7 @@
 Lenstool's relative coordinates <-> RA/Dec (NumPy) and <-> the internal TAN frame (JAX, exact);
 the reference point of a ``.par`` file (``runmode/reference``, ``par_reference``); its cosmology
 (:func:`lenstool_cosmology`, Lenstool's defaults without a ``cosmologie`` block) and the memoised
-kpc-per-arcsec of that cosmology (``kpc_function``). Imports ``par`` (blocks and values),
-``cosmology`` and ``errors``.
+kpc-per-arcsec of that cosmology (``kpc_function``).
 
 Conventions
 -----------

@@ -3,9 +3,8 @@
 :class:`LenstoolModel` (the potentials grouped into :class:`~hilens_infer.lens.lenstool.plane.LenstoolPlane`
 planes, traced with the multi-plane lens equation, as a ``LensModel`` in the internal frame, with
 evaluation in Lenstool coordinates and MCMC realisations), :func:`read_lenstool` and
-:func:`load_lens_model` (``best.par``, ``best.par#k``). Imports every lower submodule (``par``,
-``frame``, ``potentials``, ``plane``, ``potfile``, ``realisations``), ``lens/base`` and
-``lens/multiplane``. The conventions of the coordinates, potentials and cosmology are in the
+:func:`load_lens_model` (``best.par``, ``best.par#k``).
+The conventions of the coordinates, potentials and cosmology are in the
 docstrings of ``frame`` and ``potentials``.
 
 Conventions

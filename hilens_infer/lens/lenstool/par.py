@@ -3,7 +3,7 @@
 :func:`read_par` splits a Lenstool parameter file into blocks (:class:`ParFile`, :class:`ParBlock`,
 :class:`ParEntry`) without interpreting any value; ``entry_value`` converts one token to a number with an
 error naming the file, line and expectation; ``z_m_limits`` reads the ``z_m_limit`` lines of the
-image block. The lowest layer of the package: it imports only ``errors``.
+image block.
 """
 from __future__ import annotations
 

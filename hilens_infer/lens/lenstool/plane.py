@@ -3,7 +3,7 @@
 :class:`LenstoolPlane` (the potentials of one redshift as a ``LensModel``), the pure evaluation
 functions it compiles (``_plane_deflection`` and its chunking, the circular dPIE, the multi-plane
 ``_beta_all`` / Jacobian / internal-frame wrappers that :class:`~hilens_infer.lens.lenstool.LenstoolModel`
-calls). Imports ``frame``, ``potentials``, ``lens/profiles``, ``lens/base`` and ``lens/multiplane``.
+calls).
 
 Evaluation (``LenstoolPlane.deflection_lt``, used by every method): one jitted function per plane
 with the parameters as arguments (realisations reuse the compilation); points in chunks of

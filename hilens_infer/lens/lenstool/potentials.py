@@ -3,8 +3,7 @@
 :class:`LenstoolPotential` (one potential in Lenstool's units and frame), ``build_potential``
 (one ``potentiel`` block -> a potential, with the checks and unit conversions below), the
 supported and known profile numbers, the accepted keys, ``potential_fingerprint`` (cache keys)
-and the shared helpers ``pow10`` (scaling relations) and ``TOL_Z`` (plane grouping). Imports
-``par``, ``frame``, ``lens/profiles`` and ``errors``.
+and the shared helpers ``pow10`` (scaling relations) and ``TOL_Z`` (plane grouping).
 
 Conventions
 -----------

@@ -5,8 +5,7 @@
 potfile definitions of ``bestopt.par`` with their members among a model's potentials, which MCMC
 realisations rescale (``realisations``). A potfile member (a potential of ``best.par`` named after a
 catalogue id of that potfile, at its ``zlens``) scales as sigma = sigma* 10^(0.4 (mag0 - mag) / vdslope),
-rcut = rcut* 10^(0.4 (mag0 - mag) 2 / slope) (``set_potfile.c``, ``scale_pot``). Imports ``par``,
-``frame`` and ``potentials``.
+rcut = rcut* 10^(0.4 (mag0 - mag) 2 / slope) (``set_potfile.c``, ``scale_pot``).
 """
 from __future__ import annotations
 
