@@ -6,7 +6,7 @@ shared data (``HILENS_SHARED_DATA``). Run from the repository::
 
     python tools/profiled_targets.py [OUT_DIR]
 
-``tests/test_sources.py`` checks the shipped files against this derivation.
+``tests/sources/test_sources.py`` checks the shipped files against this derivation.
 """
 from __future__ import annotations
 

@@ -134,7 +134,7 @@ def sigma_hi_as_written_msun_per_kpc2(r_kpc, log_mhi, r_c, r_d_kpc):
 # ---- r_d solver ------------------------------------------------------------------------------------------
 # Written once for two array modules (``xp``): jax.numpy (solve_rd_kpc: jit-, vmap-, grad-able) and NumPy
 # (solve_rd_kpc_numpy: the per-draw set-up of simulations, no compile). Same steps, same iteration counts; the
-# two differ only by the libraries' exp/log rounding (relative 1e-13, tests/test_hi.py).
+# two differ only by the libraries' exp/log rounding (relative 1e-13, tests/hi/test_hi.py).
 def _ln_h(t, r_c, xp=jnp):
     """ln h(t) = 2 ln t - t - ln(1 + R_c e^{-1.6 t}); h = t^2 x shape(t), the size condition's left side."""
     return 2.0 * xp.log(t) - t - xp.log1p(r_c * xp.exp(-_H2_EXP * t))

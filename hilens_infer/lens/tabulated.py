@@ -31,7 +31,7 @@ directly. The fine box is the image region of the largest disk of the configurat
 The jit-able :meth:`TabulatedLens.deflection_arcsec` (image finding, plots) falls back per call (``lax.cond``).
 
 Measured accuracy and cost: docs/architecture.md "Tabulated deflection of slow lens models" and
-``tests/test_tabulated.py``.
+``tests/lens/test_tabulated.py``.
 """
 from __future__ import annotations
 

@@ -241,7 +241,7 @@ def shell_keys(bx: np.ndarray, by: np.ndarray, cx: float, cy: float) -> tuple[np
     place (|relative difference| <= 4 eps, eps = 2^-52). So the maximum is taken from the fast distances and
     re-evaluated with hypot on every ray within 1e-13 of it, and a key is re-evaluated with hypot wherever
     d / shell lies within 1e-13 (relative) of an integer, the only place where the truncation could differ:
-    the same keys and shell as hypot everywhere (tested against it in tests/test_raytrace.py)."""
+    the same keys and shell as hypot everywhere (tested against it in tests/raytrace/test_raytrace.py)."""
     n = int(bx.size)
     sl = [slice(a, min(a + _CHUNK, n)) for a in range(0, n, _CHUNK)]
     d = np.empty(n)

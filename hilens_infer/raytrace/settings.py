@@ -142,5 +142,5 @@ class GridSettings:
 #: the fresh mocks share the settings. Measured against the default for the demo source at i = 85-89 deg
 #: (log M_HI 8.2 and 9.8): |d mu| / mu <= 0.19 %; next to a caustic cusp of the SIE + shear test lens at
 #: i = 80-90 deg (log M_HI 9) it reaches 1.4 %, and 3.3 % for an SIS's image at i = 86.5 deg
-#: (tests/test_calibration.py), so it is not the default.
+#: (tests/calibration/test_calibration.py), so it is not the default.
 FAST_GRID_SETTINGS = GridSettings(min_pixels_per_thickness=0.125)

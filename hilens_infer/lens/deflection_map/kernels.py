@@ -9,7 +9,7 @@ Interpolation (JAX; differentiable, jit-able): ``"bilinear"`` (default) or ``"bi
 f_-1 = 3 f_0 - 3 f_1 + f_2). Both are exact at pixel centres. The bilinear error on a cell of
 sides h_x, h_y is bounded by (h_x^2/8) max|f_xx| + (h_y^2/8) max|f_yy| (tensor product of 1-D
 linear interpolation, error h^2/8 max|f''|); cubic convolution is third-order, O(h^3).
-Measured (tests/test_deflection_map.py) on a cored isothermal sphere (b = 10", core s = 2")
+Measured (tests/lens/test_deflection_map.py) on a cored isothermal sphere (b = 10", core s = 2")
 sampled at h = 0.5": bilinear max |error| 0.088" (at the core; the local bound above is 0.156"
 there and is never exceeded), bicubic 0.010"; both reproduce pixel-centre values to < 1e-10".
 """

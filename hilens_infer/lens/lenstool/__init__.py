@@ -14,7 +14,7 @@ What is here
 * ``potfile`` blocks of a model file (``bestopt.par``) are expanded into their clumps with the
   scaling relations of ``potfile``, so ``bestopt.par`` rebuilds ``best.par`` (to 1e-6" for Abell 370).
 
-Verification (``tests/test_lenstool.py``): Abell 370's per-system rmss / rmsi match
+Verification (``tests/lens/test_lenstool.py``): Abell 370's per-system rmss / rmsi match
 ``chires.dat`` to 1.8 % / 1.5 % (worst system), per-image offsets to 0.035"; the image-plane
 chi2 (sigma = 0.5") of all four shared CATS models matches the ``#Chi2pos`` of their
 ``best.par`` to 0.3 %; MCMC realisations reproduce ``bayes.dat``'s ``Chi2`` column (0.1-0.4 %
@@ -37,7 +37,7 @@ Layout (one concept per module; lower layers never import higher ones)
 
 Conventions (established from the classic Lenstool C source, files named in each submodule, as
 stored in the public Lenstool repositories; every one is checked against Lenstool's own
-``chires.dat`` for Abell 370 in ``tests/test_lenstool.py``): relative coordinates, the model in the
+``chires.dat`` for Abell 370 in ``tests/lens/test_lenstool.py``): relative coordinates, the model in the
 internal frame and the cosmology in ``frame``; ellipticity, orientation, radii, strength and
 external shear in ``potentials``; which cosmology traces rays and several lens planes in ``model``;
 the evaluation in ``plane``; potfile scaling in ``potfile``; bayes.dat columns in ``realisations``;

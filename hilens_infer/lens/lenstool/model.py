@@ -13,7 +13,7 @@ Conventions
   **model's** cosmology when ``cosmology`` is None, which reproduces Lenstool. The project's
   science layer (METHOD.md: Planck 2015) must pass ``Cosmology.planck15()`` explicitly; only the
   distance ratios (D_LS/D_S, and D_ij/D_j between planes) change then, the potentials stay as
-  fitted (in arcsec). The size of that change, measured in ``tests/test_lenstool.py``
+  fitted (in arcsec). The size of that change, measured in ``tests/lens/test_lenstool.py``
   (``test_planck15_versus_model_cosmology``) for Abell 370 (z_l = 0.375, model H0 = 70,
   Om = 0.3): D_LS/D_S drops by 0.24 % at z_s = 0.725, 0.23 % at 1.06, 0.19 % at 3 and 0.17 % at
   6; the point magnification of the five Great Arc images (system 2, z = 0.725) changes by

@@ -6,7 +6,7 @@ import pytest
 
 nbformat = pytest.importorskip("nbformat")
 
-NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+NB_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb", "04_lens_systematics.ipynb",
              "05_population.ipynb", "06_survey.ipynb"]
 

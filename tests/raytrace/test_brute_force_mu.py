@@ -14,7 +14,7 @@ The brute force shares with the package only the lens equation's inputs and the 
   source-plane image comes within 20 r_d of the disk centre (dilated by one cell; the mass beyond 20 r_d is
   4.8e-8), mu = sum Sigma(beta) p^2 / M_HI; its lattice is not aligned with the package's;
 * the profile: ``hi.disk.projected_surface_density`` with r_d from ``hi.disk.solve_rd_kpc`` (the profile is
-  the physics under test elsewhere, tests/test_hi.py; reusing it here tests the lensing integral only).
+  the physics under test elsewhere, tests/hi/test_hi.py; reusing it here tests the lensing integral only).
 
 The measured agreement and the brute force's own convergence are in docs/architecture.md "Tests and CI" and at
 ``TOL`` below. The tests print each case (``pytest -s``).

@@ -8,7 +8,7 @@ import pytest
 from hilens_infer.lens import profiles as P
 from hilens_infer.plots.lens import critical_curves, plot_critical_curves
 
-from test_raytrace import KernelLens
+from lens_doubles import KernelLens
 
 
 def test_sis_critical_curve_is_the_einstein_circle():

@@ -14,41 +14,7 @@ from hilens_infer.errors import InputError
 from hilens_infer.lens import profiles as P
 from hilens_infer.raytrace import (GAUSSIAN, HI_DISK, UNIFORM_DISK, GridSettings, build_source_plane_grid,
                                    find_images, hi_disk_params, magnify_hi_disk, point_magnification)
-from hilens_infer.sky import SkyFrame
-
-
-@dataclass(frozen=True)
-class KernelLens:
-    """A minimal LensModel around profile kernels, with D_LS/D_S fixed to 1 (the exact-solution tests)."""
-
-    kernels: tuple
-    name: str = "kernel-lens"
-    z_lens: float = 0.3
-    frame: SkyFrame = SkyFrame(39.97134, -1.58226)
-    efficiency: float = 1.0
-
-    def deflection_arcsec(self, x, y):
-        ax = jnp.zeros_like(jnp.asarray(x, dtype=float))
-        ay = jnp.zeros_like(ax)
-        for fn, kw in self.kernels:
-            dx, dy = fn(x, y, **kw)
-            ax, ay = ax + dx, ay + dy
-        return ax, ay
-
-    def source_positions(self, x, y, z_source, cosmology=None):
-        ax, ay = self.deflection_arcsec(x, y)
-        return jnp.asarray(x) - self.efficiency * ax, jnp.asarray(y) - self.efficiency * ay
-
-    def footprint(self):
-        return None
-
-
-@dataclass(frozen=True)
-class MemoKernelLens(KernelLens):
-    """The same lens, declaring the single-plane identity (one compiled deflection shared by every redshift)."""
-
-    def linear_efficiency(self, z_source, cosmology=None):
-        return self.efficiency
+from lens_doubles import KernelLens, MemoKernelLens  # noqa: F401  (tests/lens_doubles.py)
 
 
 THETA_E = 10.0

@@ -16,7 +16,7 @@ from hilens_infer.sources import (Source, SourceImage, derive_source_position, f
 
 def _profiled_targets_script():
     """tools/profiled_targets.py (a maintenance script, not part of the package), loaded as a module."""
-    path = Path(__file__).resolve().parents[1] / "tools" / "profiled_targets.py"
+    path = Path(__file__).resolve().parents[2] / "tools" / "profiled_targets.py"
     spec = importlib.util.spec_from_file_location("profiled_targets", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)

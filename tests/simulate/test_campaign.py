@@ -17,7 +17,7 @@ from hilens_infer.raytrace import GridSettings
 from hilens_infer.simulate import SimulationConfig, find_chunks, open_ensemble
 from hilens_infer.sources import Source, write_source
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 SIS_A = "sis:theta_e=20,ra=39.97134,dec=-1.58226,z=0.375"
 SIS_B = "sis:theta_e=15,ra=39.97134,dec=-1.58226,z=0.375"
 FAST = GridSettings(pixel_arcsec=0.4, search_half_size_arcsec=50, min_pixels_per_rd=0.5)
