@@ -30,11 +30,3 @@ class KernelLens:
 
     def footprint(self):
         return None
-
-
-@dataclass(frozen=True)
-class MemoKernelLens(KernelLens):
-    """The same lens, declaring the single-plane identity (one compiled deflection shared by every redshift)."""
-
-    def linear_efficiency(self, z_source, cosmology=None):
-        return self.efficiency

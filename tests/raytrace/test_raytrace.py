@@ -14,7 +14,7 @@ from hilens_infer.errors import InputError
 from hilens_infer.lens import profiles as P
 from hilens_infer.raytrace import (GAUSSIAN, HI_DISK, UNIFORM_DISK, GridSettings, build_source_plane_grid,
                                    find_images, hi_disk_params, magnify_hi_disk, point_magnification)
-from lens_doubles import KernelLens, MemoKernelLens  # noqa: F401  (tests/lens_doubles.py)
+from lens_doubles import KernelLens  # tests/lens_doubles.py
 
 
 THETA_E = 10.0
