@@ -88,9 +88,6 @@ def main(argv=None) -> int:
     ap.add_argument("--image-weights", default="auto", help="auto | none (see hilens systematics)")
     args = ap.parse_args(argv)
 
-    import matplotlib
-
-    matplotlib.use("Agg")
     from hilens_infer.lens.registry import expand_lens_specs
     from hilens_infer.workflows import run_systematics
 

@@ -10,10 +10,8 @@ figures (``sbc_<source>.png``, ``curves_<source>.png``) to DIR.
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from ..errors import InputError
 from ._paths import emulator_draws, output_dir
 
 
@@ -58,92 +56,16 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    """Run the requested studies and write the tables and figures."""
-    import matplotlib
+    """Run :func:`hilens_infer.workflows.run_calibration` and print its progress and where it wrote."""
+    from ..workflows import run_calibration
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from .. import calibration as C
-    from ..emulator import load_emulator
-    from ..infer import parse_prior
-    from ..plots.calibration import plot_relative_uncertainty, plot_sbc
-    from ..raytrace import FAST_GRID_SETTINGS, GridSettings
-    from ..simulate import ForwardModel, SimulationConfig, lens_tag
-    from ..sources import load_source
-
-    from ..lens.registry import expand_lens_specs
-
-    args.lens = expand_lens_specs(args.lens)
-    studies = {s.strip() for s in args.studies.split(",") if s.strip()}
-    bad = studies - {"sbc", "bias", "curves"}
-    if bad:
-        raise InputError(f"--studies: unknown {sorted(bad)} (use sbc, bias, curves)")
-    if args.emulator and len(args.sources) != 1:
-        raise InputError("--emulator needs exactly one SOURCE")
-    if args.emulator and len(args.emulator) != len(args.lens):
-        raise InputError(f"--emulator: {len(args.emulator)} file(s) for {len(args.lens)} --lens model(s)")
-    weights = [float(v) for v in args.weights.split(",")] if args.weights else None
-    prior = parse_prior(args.prior)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    settings = FAST_GRID_SETTINGS if args.fast_grids else GridSettings()
     say = lambda m: print(m, flush=True)  # noqa: E731
-    report = {"prior": prior.describe(), "studies": sorted(studies), "sources": {}}
-    md = ["# hilens calibrate", ""]
-    bias_rows = []
-    for sname in args.sources:
-        src = load_source(sname)
-        emus, fwds = [], []
-        val = {}
-        for j, lens in enumerate(args.lens):
-            cfg = SimulationConfig(n=int(args.n_sim), prior=args.sim_prior, chunk=min(int(args.n_sim), 1000),
-                                   seed=int(args.seed), settings=settings)
-            if args.emulator:
-                emu = load_emulator(args.emulator[j])
-                if emu.source and emu.source != src.name:
-                    raise InputError(f"emulator {args.emulator[j]} is for source {emu.source!r}, not {src.name!r}")
-            else:
-                say(f"[calibrate] {src.name} / {lens}: simulate {args.n_sim} draws and fit the emulator")
-                r = C.prepare_emulator(src, lens, config=cfg, z_lens=args.z_lens, out_dir=out / "simulations",
-                                       progress=lambda m: say("    " + m))
-                emu = r["emulator"]
-                emu.save(out / f"emulator_{src.name}__{lens_tag(lens)}.json")
-                val[lens] = {"max_abs_quantile_diff_dex": r["validation"].max_abs_diff,
-                             "ks_pvalue": r["validation"].ks_pvalue.tolist()}
-            emus.append(emu)
-            fwds.append(ForwardModel(src, lens, cfg, z_lens=args.z_lens))
-        rep: dict = {"emulator_validation": val}
-        md += [f"## {src.name}", ""]
-        if "sbc" in studies:
-            sbc = C.run_sbc(fwds, emus, prior, int(args.n_sbc), weights=weights, sigma_jyhz=args.sigma,
-                            snr_ref=args.snr_ref, engine=args.engine, seed=int(args.seed), progress=say)
-            fig = plot_sbc(sbc, title=f"{src.name}: SBC, {sbc.n} fresh mocks")
-            fig.savefig(out / f"sbc_{src.name}.png", dpi=110)
-            plt.close(fig)
-            rep["sbc"] = sbc.to_dict(arrays=True)
-            md += ["```", sbc.table(), "```", "", f"![SBC](sbc_{src.name}.png)", ""]
-        if "bias" in studies:
-            for j, lens in enumerate(args.lens):
-                for x0 in args.bias_log_mhi:
-                    b = C.bias_experiment(fwds[j], emus[j], float(x0), prior, int(args.n_bias), mu_mode=args.mu_mode,
-                                          engine=args.engine, seed=int(args.seed))
-                    bias_rows.append(b)
-                    say(f"[calibrate] bias {b.name} at {x0}: mean recovered {b.mean_recovered:.3f} "
-                        f"(bias {b.bias:+.3f} dex), in 68/95 %: {b.coverage['68']['fraction']:.3f}/"
-                        f"{b.coverage['95']['fraction']:.3f}")
-            rep["bias"] = [b.row() for b in bias_rows if b.name.startswith(src.name + " /")]
-        if "curves" in studies:
-            cur = C.relative_uncertainty_curves(emus, prior, weights=weights)
-            fig = plot_relative_uncertainty(cur, title=src.name)
-            fig.savefig(out / f"curves_{src.name}.png", dpi=110)
-            plt.close(fig)
-            rep["curves"] = cur
-            md += [f"![relative uncertainty](curves_{src.name}.png)", ""]
-        report["sources"][src.name] = rep
-    if bias_rows:
-        md += ["## Bias experiment", "", C.bias_table(bias_rows), ""]
-    (out / "calibration.json").write_text(json.dumps(C.to_jsonable(report), indent=1))
-    (out / "calibration.md").write_text("\n".join(md))
+    run_calibration(args.sources, args.lens, args.out, emulators=args.emulator,
+                    weights=[float(v) for v in args.weights.split(",")] if args.weights else None,
+                    studies=args.studies, prior=args.prior, n_sim=args.n_sim, sim_prior=args.sim_prior,
+                    n_sbc=args.n_sbc, engine=args.engine, sigma_jyhz=args.sigma, snr_ref=args.snr_ref,
+                    bias_log_mhi=args.bias_log_mhi, n_bias=args.n_bias, mu_mode=args.mu_mode,
+                    fast_grids=args.fast_grids, z_lens=args.z_lens, seed=args.seed, progress=say)
+    out = Path(args.out)
     say(f"[calibrate] wrote {out / 'calibration.md'} and {out / 'calibration.json'}")
     return 0

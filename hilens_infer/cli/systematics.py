@@ -64,36 +64,14 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    """Run the comparison and print its table."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from ..lens.registry import expand_lens_specs
-    from ..simulate import SimulationConfig
+    """Run :func:`hilens_infer.workflows.run_systematics` and print its table."""
     from ..workflows import run_systematics
 
-    args.lens = expand_lens_specs(args.lens)
-    cfg = None
-    if args.fast_grids or args.direct:
-        from ..lens.tabulated import LensTabulation
-        from ..raytrace import FAST_GRID_SETTINGS, GridSettings
-
-        cfg = SimulationConfig(n=args.n, prior=args.prior, chunk=min(args.n, 1000), seed=args.seed,
-                               settings=FAST_GRID_SETTINGS if args.fast_grids else GridSettings(),
-                               tabulation=LensTabulation(mode="direct" if args.direct else "auto"))
-    image_w = image_scores = None
-    if str(args.image_weights).lower() != "none":
-        from ..systematics.weights import weights_from_images
-
-        got = weights_from_images(args.lens, args.labels, args.source,
-                                  None if args.image_weights == "auto" else args.image_weights, progress=print)
-        image_w, image_scores = got if got is not None else (None, None)
-    res = run_systematics(args.source, args.lens, args.labels, n=args.n, prior=args.prior,
-                              weights=args.weights, image_weights=image_w, image_scores=image_scores,
-                              inferred=args.inferred,
-                              recon_prior=args.recon_prior, z_lens=args.z_lens, out_dir=args.out, config=cfg,
-                              mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,
-                              sigma_frac=args.sigma_frac, seed=args.seed, progress=print)
+    res = run_systematics(args.source, args.lens, args.labels, out_dir=args.out, image_set=args.image_weights,
+                          fast_grids=args.fast_grids, direct=args.direct, n=args.n, prior=args.prior,
+                          weights=args.weights, inferred=args.inferred, recon_prior=args.recon_prior,
+                          z_lens=args.z_lens, mock_log_mhi=args.mock_log_mhi, mock_model=args.mock_model,
+                          sigma_frac=args.sigma_frac, seed=args.seed, progress=print)
     print(json.dumps(res.to_dict(), indent=1, default=float) if args.json else res.table())
     print(f"figure: {res.figure}")
     return 0
