@@ -214,7 +214,7 @@ def test_cli_commands_with_several_lenses_expand_at_cluster(monkeypatch, tmp_pat
             raise Stop
         return f
 
-    monkeypatch.setattr(simulate, "run_campaign", stub("campaign"))
+    monkeypatch.setattr(campaign, "run_campaign", stub("campaign"))
     monkeypatch.setattr(systematics, "compare_lens_models", stub("systematics"))
     for argv in (["campaign", "demo-source", "--lens", "@abell370", "--out", str(tmp_path / "o1")],
                  ["systematics", "demo-source", "--lens", "@abell370", "demo-cluster", "--image-weights", "none",
