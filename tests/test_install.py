@@ -4,7 +4,8 @@ The repository's package files are copied to a temporary folder and installed fr
 (``pip install --no-deps --no-build-isolation --target``, no network; where the environment has no wheel
 builder, setuptools' ``build_py`` writes the same package files and package data a wheel holds). The installed
 copy then runs, from a folder outside the repository with HOME and HILENS_CACHE in temporary folders,
-``python -m hilens_infer lens list`` and ``python -m hilens_infer demo --quick``.
+``python -m hilens_infer lens list`` and ``python -m hilens_infer demo --quick`` (with the test session's
+compilation cache and grid store).
 """
 import importlib.util
 import os
@@ -14,6 +15,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from hilens_infer.settings import jax_cache_dir
+from hilens_infer.simulate.gridstore import grid_store_dir
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -62,6 +66,11 @@ def test_non_editable_install_lists_the_lenses_and_runs_the_demo(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("HILENS_") and k != "PYTHONPATH"}
     env.update(PYTHONPATH=str(site), HOME=str(tmp_path / "home"), HILENS_CACHE=str(tmp_path / "cache"),
                MPLBACKEND="Agg")
+    # the test session's compiled kernels and level grids (content-keyed: the installed copy's code is the
+    # same), so the demo costs what a second run costs; what is checked here is the installed package's data
+    env.update(HILENS_JAX_CACHE_DIR=str(jax_cache_dir()))
+    if grid_store_dir() is not None:
+        env.update(HILENS_GRID_CACHE_DIR=str(grid_store_dir()))
 
     def hilens(*args):
         res = subprocess.run([sys.executable, "-m", "hilens_infer", *args], cwd=run_dir, env=env,
