@@ -38,7 +38,8 @@ from ..lens.tabulated import LensTabulation
 from ..outputs import check_output_dir, write_text_atomic
 from ..raytrace import GridSettings
 from ..simset import parse_prior_attr
-from ..simulate import SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble
+from ..simulate import (CampaignTask, SimulationConfig, find_chunks, lens_label, lens_tag, load_lens_cached, open_ensemble,
+                        run_tasks)
 from ..simulate.priors import MassPrior
 from ..simulate.support import mass_support
 from ..sources import (CLUSTER_REDSHIFTS, SelectionCriteria, SelectionResult, Source, model_magnification,
