@@ -48,7 +48,7 @@ import numpy as np
 from ..cosmology import Cosmology, default_cosmology
 from ..errors import InputError
 from ..settings import cache_root
-from .base import canonical_form, cosmology_fingerprint, model_fingerprint
+from .base import canonical_form, cosmology_fingerprint, model_cosmology, model_fingerprint
 
 __all__ = ["CACHE_FORMAT", "EVALUATION_VERSION", "cosmology_fingerprint",
            "model_fingerprint", "model_hash", "grid_cache_key", "cached_deflection_grid", "evaluate_deflection_grid",
@@ -114,7 +114,7 @@ def _axis(name, v) -> np.ndarray:
 
 
 def _effective_cosmology(model, cosmology):
-    return cosmology or getattr(model, "cosmology", None) or default_cosmology()
+    return cosmology or model_cosmology(model, fallback=default_cosmology())   # the model's own, else Planck 2015
 
 
 def _description(model, x, y, z_source, cosmology) -> dict:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from ...cosmology import Cosmology, default_cosmology
 from ...errors import InputError
 from ...validate import in_range
-from ..base import ray_shoot_single_plane
+from ..base import model_cosmology, ray_shoot_single_plane
 
 
 class EffectiveDeflectionLens:
@@ -34,7 +34,8 @@ class EffectiveDeflectionLens:
                              f"(not a multi-plane model)")
         self.model = model
         self.z_source = float(in_range("z_source", z_source, float(model.z_lens), None, lo_open=True))
-        self.cosmology = cosmology or getattr(model, "cosmology", None) or default_cosmology()
+        # the model's own distances, else Planck 2015
+        self.cosmology = cosmology or model_cosmology(model, fallback=default_cosmology())
         self.z_lens = float(model.z_lens)
         self.frame = model.frame
         self.name = f"{model.name} (effective, z_s={self.z_source:g})"
