@@ -21,7 +21,9 @@ Submodules, lowest layer first:
 - ``raytable``: :class:`RayTable` (many draws of one HI disk, built from ray arrays), :func:`warm_up`;
 - ``grid``: :class:`SourcePlaneGrid` and :func:`build_source_plane_grid` (grid construction described there);
 - ``imagefinding``: :func:`point_magnification`, :func:`find_images`;
-- ``magnify``: :func:`magnify_hi_disk` and :class:`MagnifyResult` (one HI disk end to end).
+- ``magnify``: :func:`magnify_hi_disk` and :class:`MagnifyResult` (one HI disk end to end);
+- ``spectrum``: the 21-cm line from the same rays (:func:`hi_disk_spectrum`, :class:`LensedSpectrum`,
+  :class:`ChannelGrid`, :func:`profile_statistics`).
 """
 from __future__ import annotations
 
@@ -33,9 +35,11 @@ from .raytable import RayTable, warm_up
 from .grid import SourcePlaneGrid, build_source_plane_grid
 from .imagefinding import find_images, point_magnification
 from .magnify import MagnifyResult, magnify_hi_disk
+from .spectrum import ChannelGrid, LensedSpectrum, LineProfile, channel_grid, hi_disk_spectrum, profile_statistics
 
 __all__ = [
     "GridSettings", "FAST_GRID_SETTINGS", "warm_up_tracer", "SourceProfile", "UNIFORM_DISK", "GAUSSIAN", "HI_DISK",
     "hi_disk_radius_arcsec", "hi_disk_params", "RayTable", "warm_up", "SourcePlaneGrid",
     "build_source_plane_grid", "point_magnification", "find_images", "MagnifyResult", "magnify_hi_disk",
+    "ChannelGrid", "LensedSpectrum", "LineProfile", "channel_grid", "hi_disk_spectrum", "profile_statistics",
 ]
