@@ -418,3 +418,102 @@ def hi_disk_spectrum(result, kinematics: DiskKinematics, channel_kms: float = 10
     intr = intrinsic_profile(p, kinematics, kpa, ch, result.flux_per_mass)
     lens = lensed_profile(result.grid, p, kinematics, kpa, ch, result.flux_per_mass)
     return LensedSpectrum(intrinsic=intr, lensed=lens, kinematics=kinematics)
+
+
+# ---- lensed cube -------------------------------------------------------------------------------------------
+@partial(jax.jit, static_argnames=("curve", "k_window"))
+def _window_chunk(bx, by, w, c, k, u_edges, curve: int, k_window: int):
+    """(channel index (n, 2K+1), flux fraction x ray flux (n, 2K+1)) of each ray: :func:`_bin_core` unsummed."""
+    f = w * surface_density_from_constants(bx, by, c)
+    v = _vlos(bx, by, c, k, curve)
+    n = u_edges.shape[0] - 1
+    j = (jnp.searchsorted(u_edges, v, side="right") - 1)[:, None] + jnp.arange(-k_window, k_window + 1)[None, :]
+    valid = (j >= 0) & (j < n)
+    jc = jnp.clip(j, 0, n - 1)
+    frac = _cdf(u_edges[jc + 1] - v[:, None], k[5]) - _cdf(u_edges[jc] - v[:, None], k[5])
+    return jc, jnp.where(valid, frac * f[:, None], 0.0)
+
+
+def lensed_cube(result, kinematics: DiskKinematics, channels: ChannelGrid, pad: int = 2):
+    """The lensed cube of a :class:`~hilens_infer.raytrace.magnify.MagnifyResult`'s disk: (cube[n_chan, ny, nx] in
+    Jy/pixel per channel, 2-D celestial WCS of the image plane, North up, East left). Pixel (i, j) holds the flux of
+    its own rays (plain or refined sub-rays, as in mu) in each channel (:func:`rays_line_flux`), over the channel
+    width; the cube's sum times the channel width is ``result.flux_jyhz``."""
+    g = result.grid
+    p = result.params
+    kpa = result.r_d_kpc / float(np.asarray(p["r_d_arcsec"]))
+    c = _constants(p)
+    k = _kin_array(kinematics, float(np.asarray(p["inc_rad"])), kpa)
+    ue = jnp.asarray(channels.u_edges_kms)
+    kw = _window(kinematics.sigma_kms, channels.u_edges_kms)
+    code = _CURVE_CODE[kinematics.curve]
+    plain = np.ones(g.n_pixels, bool)
+    plain[g.ref_rows] = False
+    rows = [np.nonzero(plain)[0], np.asarray(g.ref_rows)]
+    sets = [(np.asarray(g.bx)[rows[0]], np.asarray(g.by)[rows[0]], rows[0]),
+            (np.asarray(g.rbx), np.asarray(g.rby), rows[1])]
+    flux = np.zeros((g.n_pixels, channels.n))
+    for bx, by, pix in sets:
+        if bx.size == 0:
+            continue
+        w = g.pixel_arcsec**2 / bx.shape[1]
+        pix_r = np.repeat(pix, bx.shape[1])
+        x, y = bx.ravel(), by.ravel()
+        for s in range(0, x.size, CHUNK_RAYS):
+            e = min(s + CHUNK_RAYS, x.size)
+            pad_n = CHUNK_RAYS - (e - s)
+            jc, contrib = _window_chunk(np.concatenate([x[s:e], np.full(pad_n, c.x0)]),
+                                        np.concatenate([y[s:e], np.full(pad_n, c.y0)]),
+                                        np.concatenate([np.full(e - s, w), np.zeros(pad_n)]), c, k, ue, code, kw)
+            jc, contrib = np.asarray(jc)[: e - s], np.asarray(contrib)[: e - s]
+            np.add.at(flux, (np.broadcast_to(pix_r[s:e, None], jc.shape), jc), contrib)
+    i0, i1, j0, j1 = g.lattice_bounds()
+    i0, j0, i1, j1 = i0 - pad, j0 - pad, i1 + pad, j1 + pad
+    cube = np.zeros((channels.n, j1 - j0 + 1, i1 - i0 + 1))
+    cube[:, g.ij[:, 1] - j0, g.ij[:, 0] - i0] = (flux * result.flux_per_mass / channels.width_hz).T
+    cx, cy = -0.5 * (i0 + i1) * g.pixel_arcsec, 0.5 * (j0 + j1) * g.pixel_arcsec
+    wcs = g.frame.grid_wcs(cube.shape[2], cube.shape[1], g.pixel_arcsec, cx, cy)
+    return cube, wcs
+
+
+def write_lensed_cube(path, result, kinematics: DiskKinematics, channels: ChannelGrid,
+                      beam_arcsec: tuple | None = None) -> None:
+    """Write the lensed cube (:func:`lensed_cube`) as FITS: axes RA---TAN, DEC--TAN, FREQ (Hz, channel 1 at the
+    lowest velocity, RESTFRQ = nu_HI, SPECSYS = SOURCE: frequencies in the source's frame shifted by 1 + z), in
+    Jy/pixel, or with ``beam_arcsec`` = (BMAJ, BMIN, BPA) (FWHM arcsec, arcsec, deg East of North) convolved with
+    that elliptical Gaussian (the map padded by 4 BMAJ so the wings stay in it) and in Jy/beam (x the beam area pi BMAJ BMIN / (4 ln 2) in pixels; the Gaussian FWHM
+    = 2 sqrt(2 ln 2) sigma), with BMAJ/BMIN/BPA in the header (degrees)."""
+    from astropy.convolution import Gaussian2DKernel, convolve_fft
+    from astropy.io import fits
+
+    pad = 2
+    if beam_arcsec is not None:   # room for the beam's wings: 4 FWHM beyond the outermost ray's pixel
+        pad += int(math.ceil(4.0 * float(beam_arcsec[0]) / result.grid.pixel_arcsec))
+    cube, wcs = lensed_cube(result, kinematics, channels, pad=pad)
+    hdr = wcs.to_header()
+    bunit = "Jy/pixel"
+    if beam_arcsec is not None:
+        bmaj, bmin, bpa = (float(v) for v in beam_arcsec)
+        in_range("BMAJ", bmaj, 0.0, None, lo_open=True, unit="arcsec")
+        in_range("BMIN", bmin, 0.0, bmaj, lo_open=True, unit="arcsec")
+        pix = result.grid.pixel_arcsec
+        f2s = 1.0 / (2.0 * math.sqrt(2.0 * math.log(2.0)))
+        # Gaussian2DKernel's theta is counter-clockwise from +x (pixel axis 1 = West); PA is from North to East
+        ker = Gaussian2DKernel(x_stddev=bmaj * f2s / pix, y_stddev=bmin * f2s / pix,
+                               theta=math.radians(bpa) + math.pi / 2.0)
+        ker.normalize("integral")
+        beam_pix = math.pi * bmaj * bmin / (4.0 * math.log(2.0)) / pix**2
+        cube = np.stack([convolve_fft(ch, ker.array, normalize_kernel=False, boundary="fill") for ch in cube])
+        cube *= beam_pix
+        hdr["BMAJ"], hdr["BMIN"], hdr["BPA"] = bmaj / 3600.0, bmin / 3600.0, bpa
+        bunit = "Jy/beam"
+    hdr["WCSAXES"] = 3
+    hdr["CTYPE3"], hdr["CUNIT3"] = "FREQ", "Hz"
+    hdr["CRPIX3"], hdr["CRVAL3"] = 1.0, float(channels.freq_mhz[0] * 1e6)
+    hdr["CDELT3"] = float((channels.freq_mhz[1] - channels.freq_mhz[0]) * 1e6)
+    hdr["RESTFRQ"] = NU_HI_MHZ * 1e6
+    hdr["SPECSYS"] = "SOURCE"
+    hdr["BUNIT"] = bunit
+    hdr["ZSOURCE"] = (result.z, "source redshift")
+    hdr["MU_HI"] = (result.mu, "total HI magnification")
+    fits.PrimaryHDU(data=cube.astype(np.float64), header=hdr).writeto(path, overwrite=True)

@@ -170,3 +170,36 @@ def test_unlensed_profile_against_kinms():
     w_theirs = profile_statistics(u, theirs).w50_kms
     print(f"W50 ours {w_ours:.2f} KinMS {w_theirs:.2f} km/s")
     assert abs(w_ours - w_theirs) < dv
+
+
+@pytest.mark.parametrize("beam", [None, (3.0, 2.0, 30.0)])
+def test_lensed_cube_fits_is_read_by_spectral_cube_and_radio_beam(lensed_disk, tmp_path, beam):
+    SpectralCube = pytest.importorskip("spectral_cube").SpectralCube
+    Beam = pytest.importorskip("radio_beam").Beam
+    import astropy.units as u
+    from astropy.io import fits
+    from hilens_infer.raytrace.spectrum import lensed_cube, write_lensed_cube
+
+    res, kin, sp = lensed_disk
+    cube, _ = lensed_cube(res, kin, sp.channels)
+    # per-channel sums of the cube are the lensed profile
+    np.testing.assert_allclose(cube.sum(axis=(1, 2)), sp.lensed.flux_density_jy, rtol=1e-9,
+                               atol=1e-12 * sp.lensed.flux_density_jy.max())
+    path = tmp_path / "cube.fits"
+    write_lensed_cube(path, res, kin, sp.channels, beam_arcsec=beam)
+    sc = SpectralCube.read(path)
+    assert sc.spectral_axis.unit.is_equivalent(u.Hz)
+    np.testing.assert_allclose(sc.spectral_axis.to_value(u.MHz), sp.channels.freq_mhz, rtol=1e-12)
+    hdr = fits.getheader(path)
+    if beam is None:
+        assert hdr["BUNIT"] == "Jy/pixel"
+    else:
+        b = Beam.from_fits_header(hdr)
+        assert b.major.to_value(u.arcsec) == pytest.approx(3.0) and b.minor.to_value(u.arcsec) == pytest.approx(2.0)
+        assert b.pa.to_value(u.deg) == pytest.approx(30.0)
+        assert sc.unit == u.Jy / u.beam
+        # Jy/beam summed over pixels / beam area in pixels = Jy per channel (flux kept by the convolution)
+        beam_pix = (b.sr / (res.grid.pixel_arcsec * u.arcsec) ** 2).decompose().value
+        data = fits.getdata(path)
+        np.testing.assert_allclose(data.sum(axis=(1, 2)) / beam_pix, sp.lensed.flux_density_jy, rtol=1e-6,
+                                   atol=1e-6 * sp.lensed.flux_density_jy.max())
