@@ -7,9 +7,8 @@ ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
 C_KMS = 299792.458
 #: speed of light in vacuum, m/s (exact, as :data:`C_KMS`)
 C_MS = 299792458.0
-#: rest frequency of the HI 21-cm hyperfine line, MHz (1420.405751768 MHz, Hellwig et al. 1970, IEEE Trans.
-#: Instrum. Meas. IM-19, 200; rounded to the Hz)
-NU_HI_MHZ = 1420.405751
+#: rest frequency of the HI 21-cm hyperfine line, MHz (Hellwig et al. 1970, IEEE Trans. Instrum. Meas. IM-19, 200)
+NU_HI_MHZ = 1420.405751768
 #: constant of the optically thin HI flux-mass relation M_HI = 49.7 D_L^2 S_HI / mu [Msun, Mpc, Jy Hz]
 #: (Meyer et al. 2017, PASA 34, e052, Eq. 50)
 HI_MASS_CONST = 49.7

@@ -4,7 +4,7 @@ The formula (METHOD.md)::
 
     tau = (R * SEFD / S_HI * w_nat / w_robust)^2 * dnu / (2 N_a (N_a - 1)) * (1 + A_gal / A_beam)
 
-with tau in s, SEFD in Jy (per antenna, at nu_obs = 1420.405751 MHz / (1 + z)), S_HI in Jy Hz,
+with tau in s, SEFD in Jy (per antenna, at nu_obs = 1420.405751768 MHz / (1 + z)), S_HI in Jy Hz,
 dnu (the line width) in Hz, N_a antennas, w_robust / w_nat = 0.8 (Briggs robust = 0.5),
 A_gal the lensed image area above 1 % of its peak and A_beam the synthesized-beam area.
 
@@ -323,7 +323,7 @@ def observing_time_hours(flux_jyhz, z, sefd_jy=None, band=None, beam_area_arcsec
     Parameters
     ----------
     flux_jyhz : lensed integrated HI flux S_HI, Jy Hz (> 0).
-    z : HI redshift (>= 0); nu_obs = 1420.405751 MHz / (1 + z).
+    z : HI redshift (>= 0); nu_obs = 1420.405751768 MHz / (1 + z).
     sefd_jy : SEFD per antenna, Jy (> 0). Overrides the band's table when given.
     band : preset name ('uhf', 'l') or :class:`TelescopeBand`; supplies the SEFD at nu_obs and the
         default beam, and nu_obs must lie inside it. One of ``sefd_jy`` / ``band`` is required.

@@ -25,10 +25,10 @@ BASE = dict(flux_jyhz=10.0, z=0.0, sefd_jy=400.0, snr=5.0, width_kms=200.0, ante
 
 # ---- the formula ------------------------------------------------------------------------------------
 def test_hand_computation():
-    # z = 0: nu_obs = 1420.405751 MHz; dnu = 1420.405751e6 Hz * 200 / 299792.458 = 947592.718 Hz
+    # z = 0: nu_obs = 1420.405751768 MHz; dnu = 1420.405751768e6 Hz * 200 / 299792.458 = 947592.718 Hz
     # tau = (5 * 400 / (0.8 * 10))^2 * dnu / (2 * 60 * 59) = 62500 * 947592.718 / 7080 = 8.365049e6 s
     r = observing_time_hours(**BASE)
-    assert r.nu_obs_mhz == pytest.approx(1420.405751, rel=1e-12)
+    assert r.nu_obs_mhz == pytest.approx(1420.405751768, rel=1e-12)
     assert r.dnu_hz == pytest.approx(947592.718, rel=1e-8)
     assert r.seconds == pytest.approx(8.365049e6, rel=1e-6)
     assert r.hours == pytest.approx(2323.6246, rel=1e-6)
@@ -88,7 +88,7 @@ def test_scaling_width_and_weights():
 # ---- presets ----------------------------------------------------------------------------------------
 def test_uhf_selected_for_great_arc_redshift():
     r = observing_time_hours(flux_jyhz=20.0, z=0.725, band="uhf")
-    assert r.nu_obs_mhz == pytest.approx(1420.405751 / 1.725, rel=1e-12)
+    assert r.nu_obs_mhz == pytest.approx(1420.405751768 / 1.725, rel=1e-12)
     assert r.nu_obs_mhz == pytest.approx(823.42, abs=0.01)
     assert r.band == "uhf"
     # the band's SEFD at nu_obs: the model evaluated directly, within interpolation error of the 5 MHz grid
@@ -103,7 +103,7 @@ def test_uhf_selected_for_great_arc_redshift():
 
 @pytest.mark.parametrize("band,z", [("l", 0.725), ("uhf", 1.5), ("uhf", 0.3)])
 def test_line_outside_band_rejected(band, z):
-    nu = 1420.405751 / (1 + z)
+    nu = 1420.405751768 / (1 + z)
     with pytest.raises(InputError) as e:
         observing_time_hours(flux_jyhz=20.0, z=z, band=band)
     msg = str(e.value)
@@ -119,7 +119,7 @@ def test_lband_sefd_from_sarao_table():
     assert 390.0 < r.sefd_jy < 396.0
     # band-edge frequency (z chosen so nu_obs = 870 MHz: inside the band, below the table's 881 MHz and
     # below SARAO's guaranteed 900 MHz): the edge value is held and two notes say so
-    r_edge = observing_time_hours(flux_jyhz=20.0, z=1420.405751 / 870.0 - 1, band="l")
+    r_edge = observing_time_hours(flux_jyhz=20.0, z=1420.405751768 / 870.0 - 1, band="l")
     assert r_edge.sefd_jy == pytest.approx(MEERKAT_L.sefd_jy[0])
     assert len(r_edge.notes) == 2 and "881" in r_edge.notes[0] and "900" in r_edge.notes[1]
 

@@ -15,7 +15,7 @@ import hilens_infer  # noqa: F401
 from hilens_infer.errors import InputError
 from hilens_infer.units import VELOCITY_CONVENTIONS, flux_to_jyhz, jyhz_per_jy_kms, parse_flux
 
-NU_HI = 1420.405751 * u.MHz  # METHOD.md's rest frequency, written out independently of the package
+NU_HI = 1420.405751768 * u.MHz  # Hellwig et al. 1970 (METHOD.md truncates it to 1420.405751), written out here
 
 
 def _dnu_per_dv_astropy(z: float, convention: str) -> float:

@@ -37,7 +37,7 @@ def register(subparsers) -> argparse.ArgumentParser:
                         "'3e-20 W m^-2', '40 mJy km/s' (converted at --z)")
     p.add_argument("--velocity-convention", choices=VELOCITY_CONVENTIONS, default="rest",
                    help="velocity of a Jy km/s flux: rest (default), optical or radio (hilens_infer.units)")
-    p.add_argument("--z", type=float, required=True, help="HI redshift (nu_obs = 1420.405751 MHz / (1+z))")
+    p.add_argument("--z", type=float, required=True, help="HI redshift (nu_obs = 1420.405751768 MHz / (1+z))")
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--sefd", type=float, help="SEFD per antenna [Jy]")
     src.add_argument("--band", choices=sorted(BANDS), type=str.lower,

@@ -338,7 +338,7 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
     post = tmp_path / "post.nc"
     corner_png = tmp_path / "corner.png"
     # the flux in mJy km/s (rest-frame velocity, the default) and its noise in W m^-2 (issue 24 item 6)
-    s0_mjykms = s0 / (1420.405751e6 / (1 + Z) / 299792.458) * 1e3
+    s0_mjykms = s0 / (1420.405751768e6 / (1 + Z) / 299792.458) * 1e3
     args = ap.parse_args(["reconstruct", "--emulators", *map(str, emu_paths), "--weights", "0.5,0.5",
                           "--flux", f"{s0_mjykms!r} mJy km/s", "--sigma", f"{s0 / 8 * 1e-26!r} W m^-2",
                           "--prior", "loguniform:8.2,10.8",
@@ -394,7 +394,7 @@ def test_cli_reconstruct_builds_emulators_from_source_and_lenses(tmp_path, capsy
     assert first["emulators"] == second["emulators"] and len(first["emulators"]) == 2
     assert set(first["model_probabilities"]) == set(lenses)
     post = I.load_posterior(tmp_path / "post0.nc")
-    assert post.constant_data["flux_jyhz"].values[0] == pytest.approx(0.005 * 1420.405751e6 / 2.0 / 299792.458)
+    assert post.constant_data["flux_jyhz"].values[0] == pytest.approx(0.005 * 1420.405751768e6 / 2.0 / 299792.458)
     ap2 = ap.parse_args(base + ["--out", str(tmp_path / "p.nc"), "--emulators", first["emulators"][0]])
     assert ap2.func(ap2) == 2 and "not both" in capsys.readouterr().err
     ap3 = ap.parse_args(["reconstruct", "--flux", "1", "--sigma", "1", "--prior", "loguniform:8,11", "--out",
