@@ -217,7 +217,7 @@ def _signature(args) -> tuple:
     return (str(tree),) + tuple((tuple(np.shape(a)), str(getattr(a, "dtype", np.asarray(a).dtype))) for a in leaves)
 
 
-def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
+def stored_kernel(name: str, fn, *example_args, key: dict | None = None, test_run: bool = True):
     """``fn`` (a jitted function) compiled for arguments shaped like ``example_args`` (same pytree structure,
     shapes and dtypes: call the result only with such arguments), its executable kept in the compilation cache's
     folder (``executables/``) so that a later process loads it instead of tracing, lowering and compiling again.
@@ -232,11 +232,16 @@ def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
     executable was compiled for (:func:`_machine`) and ``key`` (a JSON-able dict of everything else the traced
     program depends on: a caller whose function closes over numbers must describe them there). A file is used
     only if its stored description equals the wanted one. Falls back to ``fn`` itself when the cache is off or
-    anything fails (an unwritable folder, a damaged file, a backend that cannot serialize)."""
+    anything fails (an unwritable folder, a damaged file, a backend that cannot serialize).
+
+    ``test_run``: run the executable on ``example_args`` when it is loaded, and both the compiled and the
+    deserialized copy when it is written (their outputs must agree bit for bit). For a kernel whose one run costs
+    seconds (a whole NUTS run) pass False: a loaded file is then checked only by its SHA-256 and description, and a
+    written one by loading it back; the caller should fall back to ``fn`` if the executable raises."""
     sig = _signature(example_args)
     extra = json.dumps(key, sort_keys=True, default=str) if key is not None else ""
     d = _STATE.get("dir")
-    memo = (name, sig, extra, str(d))
+    memo = (name, sig, extra, str(d), bool(test_run))
     with _STORED_LOCK:
         hit = _STORED.get(memo)
         if hit is not None:
@@ -245,7 +250,7 @@ def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
         out = fn
         if d is not None:
             try:
-                out = _load_or_compile(Path(d), name, fn, example_args, sig, extra)
+                out = _load_or_compile(Path(d), name, fn, example_args, sig, extra, bool(test_run))
             except Exception:  # noqa: BLE001 -- see the docstring: the jitted function is always right
                 out = fn
         _STORED[memo] = out
@@ -254,7 +259,27 @@ def stored_kernel(name: str, fn, *example_args, key: dict | None = None):
         return out
 
 
-def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
+def _init_custom_calls() -> None:
+    """Make the CPU's LAPACK kernels callable before an executable is deserialized. jaxlib fills their function
+    pointers (from SciPy's LAPACK) only when a linear-algebra op is first lowered; an executable loaded from disk
+    into a process that never lowered one (NUTS's dense mass matrix: a Cholesky factorization) would call null
+    pointers and crash the process. jaxlib's initializer is private, so a failure falls back to lowering one
+    1x1 Cholesky (a few ms)."""
+    if _LAPACK_READY:
+        return
+    try:
+        from jaxlib import lapack
+
+        lapack._lapack.initialize()
+    except Exception:  # noqa: BLE001 -- another jaxlib layout: lowering any LAPACK op initializes them too
+        jax.jit(jax.numpy.linalg.cholesky).lower(np.eye(1))
+    _LAPACK_READY.append(True)
+
+
+_LAPACK_READY: list = []
+
+
+def _load_or_compile(folder: Path, name, fn, example_args, sig, extra, test_run: bool = True):
     import pickle
 
     from jax.experimental import serialize_executable as se
@@ -272,8 +297,10 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
                 raise ValueError(f"{path}: checksum mismatch")
             stored_text, payload, in_tree, out_tree = pickle.loads(body)
             if stored_text == text:
+                _init_custom_calls()
                 loaded = se.deserialize_and_load(payload, in_tree, out_tree)
-                jax.block_until_ready(loaded(*example_args))  # a file that loads but cannot run is not used
+                if test_run:
+                    jax.block_until_ready(loaded(*example_args))  # a file that loads but cannot run is not used
                 return loaded
         except Exception:  # noqa: BLE001 -- a damaged or foreign file: compiled again and overwritten
             pass
@@ -286,7 +313,7 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
     stored.__name__ = stored.__qualname__ = f"hilens_{name.replace('-', '_')}_{uuid.uuid4().hex}"
     compiled = jax.jit(stored).lower(*example_args).compile()
     # kept on disk from a background thread (~50 ms: serialize, check, write), off the caller's critical path
-    t = threading.Thread(target=_save, args=(path, text, compiled, example_args), name="hilens-store-kernel",
+    t = threading.Thread(target=_save, args=(path, text, compiled, example_args, test_run), name="hilens-store-kernel",
                          daemon=True)
     t.start()
     _SAVING.append(t)
@@ -296,20 +323,23 @@ def _load_or_compile(folder: Path, name, fn, example_args, sig, extra):
 _SAVING: list = []
 
 
-def _save(path: Path, text: str, compiled, example_args) -> None:
-    """Write ``compiled`` to ``path`` (atomically), only if its serialization loads and gives the executable's own
-    numbers on the example arguments; anything failing leaves no file (the next process compiles again)."""
+def _save(path: Path, text: str, compiled, example_args, test_run: bool = True) -> None:
+    """Write ``compiled`` to ``path`` (atomically), only if its serialization loads and (``test_run``) gives the
+    executable's own numbers on the example arguments; anything failing leaves no file (the next process compiles
+    again)."""
     import pickle
 
     from jax.experimental import serialize_executable as se
 
     try:
         payload, in_tree, out_tree = se.serialize(compiled)
-        want = jax.tree_util.tree_leaves(compiled(*example_args))
-        got = jax.tree_util.tree_leaves(se.deserialize_and_load(payload, in_tree, out_tree)(*example_args))
-        if len(want) != len(got) or not all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
-                                            for a, b in zip(want, got)):
-            return
+        copy = se.deserialize_and_load(payload, in_tree, out_tree)
+        if test_run:
+            want = jax.tree_util.tree_leaves(compiled(*example_args))
+            got = jax.tree_util.tree_leaves(copy(*example_args))
+            if len(want) != len(got) or not all(np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True)
+                                                for a, b in zip(want, got)):
+                return
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}")
         tmp.write_bytes(pack_executable(pickle.dumps((text, payload, in_tree, out_tree),

@@ -92,6 +92,39 @@ def test_stored_kernel_ignores_a_file_made_for_another_description(folder):
     assert pickle.loads(jaxcache.unpack_executable(path.read_bytes()))[0] == text
 
 
+_CHOLESKY_SCRIPT = """
+import sys
+import numpy as np
+import jax
+import jax.numpy as jnp
+import hilens_infer
+from hilens_infer import jaxcache
+
+jaxcache._STATE["dir"] = sys.argv[1]
+fn = jax.jit(lambda a: jnp.linalg.cholesky(a @ a.T + 3.0 * jnp.eye(a.shape[0])).sum())
+a = np.arange(9.0).reshape(3, 3) / 7.0
+k = jaxcache.stored_kernel("test-cholesky", fn, a, test_run=False)
+jaxcache.wait_for_stored_kernels()
+print(repr(float(k(a))), repr(float(fn(a))) if sys.argv[2] == "first" else "")
+"""
+
+
+def test_stored_kernel_with_lapack_loads_in_a_fresh_process(tmp_path):
+    """An executable holding a LAPACK call (NUTS's dense mass matrix: a Cholesky factorization), written without a
+    test run (``test_run=False``), loads and runs in a fresh process that has lowered no linear algebra (jaxlib
+    fills the LAPACK pointers only then; unfilled, the loaded program crashed the process) with the same number."""
+    import subprocess
+    import sys
+
+    first = subprocess.run([sys.executable, "-c", _CHOLESKY_SCRIPT, str(tmp_path), "first"], capture_output=True,
+                           text=True, check=True).stdout.split()
+    assert first[0] == first[1] and len(list((tmp_path / "executables").glob("test-cholesky-*.bin"))) == 1
+    again = subprocess.run([sys.executable, "-c", _CHOLESKY_SCRIPT, str(tmp_path), "again"], capture_output=True,
+                           text=True)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert again.stdout.split() == first[:1]
+
+
 def test_stored_kernel_is_the_function_itself_when_the_cache_is_off(folder, monkeypatch):
     monkeypatch.setitem(jaxcache._STATE, "dir", None)
     assert jaxcache.stored_kernel("test-kernel-off", _kernel, np.ones(8), np.int32(1)) is _kernel
