@@ -19,7 +19,7 @@ from ..emulator import Emulator
 from ..errors import EmulatorWarning, InputError
 from .inputs import SourceInput
 from .priors import parse_prior
-from .sampler import init_unconstrained, prior_runner, run_lanes, to_source_axis
+from .sampler import init_unconstrained, run_lanes, run_prior, to_source_axis
 from .stack import Prepared, flux_tables, group_axis, prepare, prior_dominated, subset
 from .summary import check_convergence
 
@@ -195,7 +195,7 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     pkey = ("mass", prep.prior_kind, infer_weights, knots_t, prep.degree, float(dirichlet_alpha),
             int(quantile_iter), True, True)
     gargs = group_axis((prep.data,), mode)
-    pr = prior_runner(pkey, int(num_prior_samples))(jax.random.split(k_prior, gargs[0].flux.shape[0]), gargs)
+    pr = run_prior(pkey, int(num_prior_samples), jax.random.split(k_prior, gargs[0].flux.shape[0]), gargs)
     pr = to_source_axis({k: np.asarray(v)[:, None] for k, v in pr.items()}, mode)
     prior_pred = {"flux_obs": pr.pop("flux_obs")}
     prior_s = {k: v for k, v in pr.items() if k in _POSTERIOR_VARS}

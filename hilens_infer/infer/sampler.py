@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..emulator import mixture_components, mixture_quantile
+from ..jaxcache import stored_kernel
 from .model import FluxTables, hi_mass_model, hi_mass_model_flux
 from .stack import Prepared, subset
 
@@ -46,17 +47,15 @@ def _nuts_runner(model_key: tuple, num_warmup: int, num_samples: int, target_acc
         st = init_kernel(z0, num_warmup, dense_mass=dense, target_accept_prob=target_accept_prob,
                          max_tree_depth=max_tree_depth, model_args=(args,), rng_key=k)
 
-        def warm(st, _):
-            return sample_kernel(st, model_args=(args,)), None
-
-        st, _ = jax.lax.scan(warm, st, None, length=num_warmup)
-
-        def samp(st, _):
+        # warmup and sampling in one scan (the kernel adapts while its step counter is below num_warmup): the
+        # NUTS step is traced, lowered and compiled once instead of twice; the warmup steps' outputs are dropped
+        def step(st, _):
             st = sample_kernel(st, model_args=(args,))
             return st, (st.z, st.potential_energy, st.energy, st.diverging, st.num_steps, st.accept_prob,
                         st.adapt_state.step_size)
 
-        _, tr = jax.lax.scan(samp, st, None, length=num_samples)
+        _, tr = jax.lax.scan(step, st, None, length=num_warmup + num_samples)
+        tr = jax.tree_util.tree_map(lambda a: a[num_warmup:], tr)
         z_tr = tr[0]
         sites = jax.vmap(lambda zz: constrain_fn(model, (args,), {}, zz, return_deterministic=True))(z_tr)
         return sites, tr[1:]
@@ -86,18 +85,48 @@ def run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
 
     def prep(a, repeat=None):
         # (G, C, ...) lane arrays are flattened; per-group arrays (G, ...) are repeated once per chain (also for
-        # one chain: a (G, ...) array must not be reshaped as if it had a chain axis)
-        a = jnp.repeat(a, repeat, axis=0) if repeat is not None else a.reshape((n,) + a.shape[2:])
+        # one chain: a (G, ...) array must not be reshaped as if it had a chain axis). NumPy: copies of the values,
+        # where eager JAX ops would compile a kernel per shape
+        a = np.asarray(a)
+        a = np.repeat(a, repeat, axis=0) if repeat is not None else a.reshape((n,) + a.shape[2:])
         if pad:
-            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)], axis=0)
+            a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)], axis=0)
         return a.reshape(lead + a.shape[1:])
 
+    call = (prep(keys), jax.tree_util.tree_map(prep, init), jax.tree_util.tree_map(lambda a: prep(a, repeat=c), gargs))
     runner = _nuts_runner(*runner_args, n_devices=n_dev)
-    out = runner(prep(keys), jax.tree_util.tree_map(prep, init),
-                 jax.tree_util.tree_map(lambda a: prep(a, repeat=c), gargs))
+    if n_dev == 1:
+        # the compiled NUTS program kept on disk (jaxcache.stored_kernel): a later process of the same shapes loads
+        # it instead of tracing (~5 s), lowering and compiling it again; keyed by the configuration (model key,
+        # warmup and draw counts, target acceptance, tree depth, mass matrix) and numpyro's version (its code is
+        # traced into the program). Not test-run on load: one run is a whole NUTS run.
+        stored = stored_kernel("nuts", runner, *call, key=_runner_key(runner_args), test_run=False)
+        try:
+            out = stored(*call)
+        except Exception:  # noqa: BLE001 -- an executable that loads but cannot run: the jitted runner is right
+            if stored is runner:
+                raise
+            out = runner(*call)
+    else:
+        out = runner(*call)
     nl = len(lead)
     return jax.tree_util.tree_map(lambda a: np.asarray(a).reshape((nb * b,) + a.shape[nl:])[:n].reshape(
         (g, c) + a.shape[nl:]), out)
+
+
+def _runner_key(args) -> dict:
+    """What a compiled runner depends on besides its arguments' shapes (``jaxcache.stored_kernel``'s ``key``): the
+    runner's configuration tuple and numpyro's version."""
+    import numpyro
+
+    return {"config": repr(args), "numpyro": numpyro.__version__}
+
+
+def run_prior(model_key: tuple, n: int, keys, gargs):
+    """``n`` prior-predictive draws per group (:func:`prior_runner`) from its stored executable
+    (``jaxcache.stored_kernel``; test-run on load, a run takes milliseconds)."""
+    fn = stored_kernel("prior", prior_runner(model_key, n), keys, gargs, key=_runner_key((model_key, n)))
+    return fn(keys, gargs)
 
 
 @lru_cache(maxsize=16)

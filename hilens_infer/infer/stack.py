@@ -17,6 +17,7 @@ from jax.scipy.special import logsumexp
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, EmulatorArrays, mixture_components, mixture_log_prob
 from ..errors import InputError
+from ..jaxcache import stored_kernel
 from .inputs import SourceInput, check_source
 from .model import FluxTables, ModelData, log_prior
 
@@ -110,9 +111,10 @@ def prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> Prep
 
 
 def subset(tree, idx):
-    """The sources ``idx`` (leading axis) of every array of a pytree (:class:`~.model.ModelData`, FluxTables)."""
+    """The sources ``idx`` (leading axis) of every array of a pytree (:class:`~.model.ModelData`, FluxTables), as
+    NumPy arrays: a copy of the values (an eager JAX gather would compile a kernel per array shape)."""
     idx = np.asarray(idx)
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[idx], tree)
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[idx], tree)
 
 
 @lru_cache(maxsize=8)
@@ -181,8 +183,10 @@ def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 
     frac = np.linspace(0.0, 1.0, int(n_y))
     yg = y_lo[..., None] + frac * (y_hi - y_lo)[..., None]  # (S, n_e, n_y)
     xs = c[:, None, None] + e_grid[..., None] - yg
-    kernel = _table_kernel(tuple(float(v) for v in prep.knots), int(prep.degree), prep.prior_kind)
-    lp = np.asarray(kernel((d, jnp.asarray(xs), jnp.asarray(yg))))
+    cfg = (tuple(float(v) for v in prep.knots), int(prep.degree), prep.prior_kind)
+    targs = (d, jnp.asarray(xs), jnp.asarray(yg))
+    kernel = stored_kernel("flux-table", _table_kernel(*cfg), targs, key={"config": repr(cfg)})
+    lp = np.asarray(kernel(targs))
     lp = np.where(np.isfinite(lp), lp, -np.inf)
     mx = lp.max(axis=-1, keepdims=True)
     mx_ok = np.isfinite(mx)
@@ -221,7 +225,8 @@ def prior_dominated(prep: Prepared, tab: FluxTables, ratio: float = 0.6) -> np.n
 
 
 def group_axis(tree, mode: str):
-    """Add a leading group axis: (S, ...) -> (S, 1, ...) for independent sources, (1, S, ...) joint."""
+    """Add a leading group axis: (S, ...) -> (S, 1, ...) for independent sources, (1, S, ...) joint (NumPy arrays,
+    as :func:`subset`)."""
     if mode == "independent":
-        return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[:, None], tree)
-    return jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], tree)
+        return jax.tree_util.tree_map(lambda a: np.asarray(a)[:, None], tree)
+    return jax.tree_util.tree_map(lambda a: np.asarray(a)[None], tree)
