@@ -67,7 +67,8 @@ def run_once(emulator: Path, cache: Path, out: Path, args: argparse.Namespace) -
     env.pop("HILENS_JAX_CACHE_DIR", None)
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
-    p = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    # run outside the checkout: ``python -c`` puts the working folder first on sys.path, ahead of PYTHONPATH
+    p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd=str(cache.parent))
     wall = time.perf_counter() - t0
     if p.returncode != 0:
         raise SystemExit(f"reconstruct failed ({p.returncode}):\n{p.stderr[-3000:]}")
@@ -93,6 +94,7 @@ def main(argv=None) -> int:
     rows = []
     with tempfile.TemporaryDirectory(prefix="hilens-cold-") as tmp:
         cache = Path(tmp) / "cache"
+        cache.mkdir()
         for i in range(1 + int(args.warm_runs)):
             rec = run_once(emulator, cache, Path(tmp) / f"posterior{i}.nc", args)
             rec["cache"] = "empty" if i == 0 else "warm"
