@@ -5,7 +5,7 @@ For source j, x = log10 M_HI, y = log10 mu, e = log10 S_HI and c_j = log10(49.7 
     L_j(x) = ∫ p(S0_j | 10^(x + y - c_j)) p_j(y | x) dy,   p_j(y | x) = sum_k w_jk p_jk(y | x)
 
 (METHOD.md "Inference", the lens-model index k marginalised in closed form as in :mod:`hilens_infer.infer`),
-tabulated once on a fixed x grid by the trapezoid rule of :mod:`hilens_infer.calibration.quadrature` (its e grid
+tabulated once on a fixed x grid by the trapezoid rule of :mod:`hilens_infer.infer.quadrature` (its e grid
 and jitted kernel, reused), so that the hierarchical NUTS only interpolates log L_j(x) (linearly, with the edge
 slopes beyond the grid). The likelihood of a detection is Normal(S0 | S_HI, sigma_S); of an upper limit
 P(S0 < S_lim | S_HI) = Phi((S_lim - S_HI) / sigma_S) (the one-sided, censored likelihood of infer.hi_mass_model).

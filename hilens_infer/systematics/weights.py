@@ -9,7 +9,7 @@ The weightings a user chooses among:
   prior mean of w enters), and the model probabilities P(k | data) = w_k Z_k / sum_j w_j Z_j; the weights are
   learnt only from several sources sharing them (``reconstruct_many(..., share_weights=True)``);
 * ``images``: from each model's reproduction of one common image set of the cluster
-  (:mod:`hilens_infer.images.scoring`, weights defined there).
+  (:mod:`hilens_infer.images`: scores in `scoring`, weights in `weights`).
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ def weights_from_images(specs: Sequence[str], labels: Sequence[str] | None, sour
     ``specs``: the lens specs (as for :func:`~hilens_infer.systematics.compare_lens_models`), ``labels`` their names
     (default the specs); ``source``: a Source or SOURCE spec whose ``cluster`` picks the default image set when the
     models' descriptors do not; ``images``: an image catalogue or descriptor name
-    (:func:`hilens_infer.images.scoring.common_image_set`); ``method``: :func:`hilens_infer.images.scoring.image_weights`
+    (:func:`hilens_infer.images.common_image_set`); ``method``: :func:`hilens_infer.images.image_weights`
     (default inverse-variance in each model's image-plane rms, images not reproduced counted at the match radius).
     The score table is printed through ``progress`` when given.
     """

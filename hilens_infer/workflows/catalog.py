@@ -11,7 +11,7 @@ __all__ = ["select_to_dir"]
 def select_to_dir(cat_path, criteria: SelectionCriteria, lens_spec: str, out_dir, *, cluster: str = "",
                   z_lens: float | None = None, zout_path=None, fout_path=None,
                   image_catalogue=None) -> tuple[SelectionResult, list]:
-    """Criteria (i)-(vii) (:func:`hilens_infer.catalog.select_sources`) on the catalogue ``cat_path`` (with its
+    """Criteria (i)-(vii) (:func:`hilens_infer.sources.select_sources`) on the catalogue ``cat_path`` (with its
     EAZY ``zout_path`` and FAST ``fout_path``, default beside it) behind ``lens_spec`` (``z_lens`` for analytic
     specs and maps); the kept galaxies written as Source TOML files into ``out_dir``. ``image_catalogue``: a
     literature multiple-image catalogue (Lenstool ``mul_*.cat``). Returns (the selection, the paths written)."""

@@ -273,7 +273,7 @@ def test_images_maps_and_pa_sensitivity(tmp_path):
     import matplotlib
 
     matplotlib.use("Agg")
-    from hilens_infer import plots as plots_sim
+    from hilens_infer import plots
 
     lens = parse_lens_spec(SIS_SPEC)
     fine = GridSettings(pixel_arcsec=0.2, supersample=2, search_half_size_arcsec=50)
@@ -291,13 +291,13 @@ def test_images_maps_and_pa_sensitivity(tmp_path):
     assert pa["mu"].shape == (6,) and pa["inc_deg"] == 80.0
     face_on = S.mu_versus_pa(FIXED, lens, 8.5, pa_deg=np.arange(0, 180, 30.0), inc_deg=0.0, settings=FAST)
     assert np.ptp(face_on["mu"]) < 1e-6 * face_on["mu"].mean()  # a face-on disk has no PA (float32 rays: ~1e-7)
-    for fig in (plots_sim.plot_mu_mhi(S.mu_mhi_bands(ds)), plots_sim.plot_flux_cdf(S.flux_distribution(ds)),
-                plots_sim.plot_mean_image_field(mean, lens, 1.0, critical_pixel=2.0),
-                plots_sim.plot_source_plane_map(prod), plots_sim.plot_mu_vs_pa(pa, {"adopted": 175.0})):
+    for fig in (plots.plot_mu_mhi(S.mu_mhi_bands(ds)), plots.plot_flux_cdf(S.flux_distribution(ds)),
+                plots.plot_mean_image_field(mean, lens, 1.0, critical_pixel=2.0),
+                plots.plot_source_plane_map(prod), plots.plot_mu_vs_pa(pa, {"adopted": 175.0})):
         fig.savefig(tmp_path / "f.png")
         matplotlib.pyplot.close(fig)
     _, ax = matplotlib.pyplot.subplots()  # the figure contract: drawn into the given axes, that figure returned
-    assert plots_sim.plot_mu_vs_pa(pa, ax=ax) is ax.figure
+    assert plots.plot_mu_vs_pa(pa, ax=ax) is ax.figure
     matplotlib.pyplot.close(ax.figure)
 
 
