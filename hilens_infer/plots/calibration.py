@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..calibration import SBCResult
+from .axes import figure_and_axes
 
 
 def plot_sbc(result: SBCResult, title: str = "", fig=None):
@@ -56,12 +57,7 @@ def plot_relative_uncertainty(curves: dict, title: str = "", ax=None):
     """Figure of :func:`~hilens_infer.calibration.relative_uncertainty_curves`: Delta M_HI / <M_HI> (68 %: solid,
     95 %: dashed) versus S_HI [Jy Hz], lensing only and with noise. ``ax``: the Axes to draw into (default a new
     Figure). Returns the Figure (callers save it at dpi 110)."""
-    import matplotlib.pyplot as plt
-
-    if ax is None:
-        fig, ax = plt.subplots(figsize=(6, 4.2))
-    else:
-        fig = ax.figure
+    fig, ax = figure_and_axes(ax, (6, 4.2))
     s = curves["flux_jyhz"]
     ax.plot(s, curves["d68_lensing"], color="tab:blue", label="lensing only, 68 %")
     ax.plot(s, curves["d95_lensing"], color="tab:blue", ls="--", label="lensing only, 95 %")

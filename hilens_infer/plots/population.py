@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..population.model import LOG_MSTAR_PIVOT
+from .axes import figure_and_axes
 
 
 def plot_population_corner(idata, truth: dict | None = None, fig=None):
@@ -32,8 +33,6 @@ def plot_relation(idata, truth: dict | None = None, ax=None):
     Draws into ``ax`` or a new 6.0 x 4.6 in Figure and returns the Figure; writes nothing (the CLI saves it with
     ``fig.savefig(path, dpi=110)``).
     """
-    import matplotlib.pyplot as plt
-
     post = idata.posterior
     a = np.asarray(post["alpha"].values).ravel()
     b = np.asarray(post["beta"].values).ravel()
@@ -44,10 +43,7 @@ def plot_relation(idata, truth: dict | None = None, ax=None):
     grid = np.linspace(lo_m - 0.2, hi_m + 0.2, 60)
     lines = a[:, None] + b[:, None] * (grid[None] - LOG_MSTAR_PIVOT)
     new = ax is None
-    if new:
-        fig, ax = plt.subplots(figsize=(6.0, 4.6))
-    else:
-        fig = ax.figure
+    fig, ax = figure_and_axes(ax, (6.0, 4.6))
     for lo, hi, al in ((2.5, 97.5, 0.18), (16, 84, 0.35)):
         ax.fill_between(grid, np.percentile(lines, lo, 0), np.percentile(lines, hi, 0), color="C0", alpha=al, lw=0)
     ax.plot(grid, np.median(lines, 0), color="C0", label="relation (posterior median, 68/95 %)")

@@ -6,9 +6,9 @@ nothing). Inputs are the dicts of :mod:`hilens_infer.simulate`'s summary functio
 """
 from __future__ import annotations
 
-import matplotlib.pyplot as plt
 import numpy as np
 
+from .axes import figure_and_axes
 from .lens import inverse_magnification_grid
 
 __all__ = ["plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
@@ -17,8 +17,7 @@ __all__ = ["plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source
 
 def plot_mu_mhi(bands: dict, title: str = "", ax=None):
     """mu_HI versus log10 M_HI: mean (line), median (dashed), 68 % and 95 % bands (``simulate.mu_mhi_bands``)."""
-    fig = ax.figure if ax is not None else plt.figure(figsize=(6, 4.2))
-    ax = ax or fig.add_subplot()
+    fig, ax = figure_and_axes(ax, (6, 4.2))
     ok = bands["n"] > 0
     x = bands["centre"][ok]
     ax.fill_between(x, bands["lo95"][ok], bands["hi95"][ok], color="tab:blue", alpha=0.18, lw=0, label="95 %")
@@ -36,8 +35,7 @@ def plot_mu_mhi(bands: dict, title: str = "", ax=None):
 
 def plot_flux_cdf(fd: dict, title: str = "", ax=None):
     """Cumulative distribution of S_HI [Jy Hz], median, 68/95 % intervals (``simulate.flux_distribution``)."""
-    fig = ax.figure if ax is not None else plt.figure(figsize=(6, 4.2))
-    ax = ax or fig.add_subplot()
+    fig, ax = figure_and_axes(ax, (6, 4.2))
     ax.axvspan(fd["lo95"], fd["hi95"], color="tab:orange", alpha=0.15, lw=0, label="95 % interval")
     ax.axvspan(fd["lo68"], fd["hi68"], color="tab:orange", alpha=0.3, lw=0, label="68 % interval")
     ax.step(fd["flux"], fd["cdf"], where="post", color="k", lw=1.2, label=r"$P(<S_{\rm HI})$")
@@ -64,8 +62,7 @@ def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, 
     xl, xr, yb, yt = mean["extent"]
     cx, cy = 0.5 * (xl + xr), 0.5 * (yb + yt)
     h = field_half_size or 0.5 * max(abs(xl - xr), abs(yt - yb)) + 30.0
-    fig = ax.figure if ax is not None else plt.figure(figsize=(6.4, 5.6))
-    ax = ax or fig.add_subplot()
+    fig, ax = figure_and_axes(ax, (6.4, 5.6))
     if lens is not None and z_source is not None:
         gx = np.arange(cx - h, cx + h + 0.5 * critical_pixel, critical_pixel)
         gy = np.arange(cy - h, cy + h + 0.5 * critical_pixel, critical_pixel)
@@ -97,8 +94,7 @@ def plot_mean_image_field(mean: dict, lens=None, z_source: float | None = None, 
 def plot_source_plane_map(prod: dict, title: str = "", levels: int = 5, ax=None):
     """Source-plane magnification map around the source (axes arcsec East and North), mean disk contours
     (``simulate.source_plane_products``)."""
-    fig = ax.figure if ax is not None else plt.figure(figsize=(6.2, 5.4))
-    ax = ax or fig.add_subplot()
+    fig, ax = figure_and_axes(ax, (6.2, 5.4))
     xe, ye, m = prod["x_edges"], prod["y_edges"], prod["mu_map"]
     with np.errstate(divide="ignore"):
         lm = np.where(m > 0, np.log10(np.maximum(m, 1e-12)), np.nan)
@@ -121,8 +117,7 @@ def plot_source_plane_map(prod: dict, title: str = "", levels: int = 5, ax=None)
 
 def plot_mu_vs_pa(res: dict, marks: dict | None = None, title: str = "", ax=None):
     """mu_HI versus PA (deg East of North) at fixed M_HI (``simulate.mu_versus_pa``); ``marks``: {label: PA} lines."""
-    fig = ax.figure if ax is not None else plt.figure(figsize=(6, 4))
-    ax = ax or fig.add_subplot()
+    fig, ax = figure_and_axes(ax, (6, 4))
     ax.plot(res["pa_deg"], res["mu"], "-o", ms=3, color="k")
     colors = ["tab:blue", "tab:red", "tab:green", "tab:orange"]
     for i, (lab, pa) in enumerate((marks or {}).items()):
@@ -143,7 +138,7 @@ def plot_mu_mhi_emulator(bands: dict, emulator_bands: dict, log_mhi, mu, mock: d
     """mu_HI versus log10 M_HI [Msun]: the ray-traced draws (``log_mhi``, ``mu``), their median and 68 % per mass bin
     (``bands``: ``simulate.mu_mhi_bands``), an emulator's median and 68/95 % bands (``emulator_bands``:
     ``emulator.mu_of_mhi_bands`` on the grid ``emulator_bands["log_mhi"]``) and a mock ({"log_mhi_true", "mu_true"})."""
-    fig, ax = (ax.figure, ax) if ax is not None else plt.subplots(figsize=(6.2, 4.3))
+    fig, ax = figure_and_axes(ax, (6.2, 4.3))
     b, e = bands, emulator_bands
     g = e["log_mhi"]
     ok = b["n"] > 0

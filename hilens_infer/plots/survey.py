@@ -13,26 +13,19 @@ from __future__ import annotations
 
 import math
 
-import matplotlib.pyplot as plt
 import numpy as np
 
 from ..lens.base import model_footprint
 from ..simulate import lens_label, load_lens_cached
+from .axes import figure_and_axes
 from .lens import critical_curves
 
 __all__ = ["plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky"]
 
 
-def _ax(ax, size=(6.0, 4.5)):
-    if ax is None:
-        fig, ax = plt.subplots(figsize=size)
-        return fig, ax
-    return ax.figure, ax
-
-
 def plot_mu_mhi_sample(rows, cluster: str, ax=None):
     """Median mu_HI (16-84 % bars) against median log10 M_HI [Msun] of one cluster's targets, coloured by z."""
-    fig, ax = _ax(ax)
+    fig, ax = figure_and_axes(ax)
     r = [d for d in rows if d["cluster"] == cluster]
     if r:
         x = np.array([d["log_mhi"] for d in r])
@@ -51,7 +44,7 @@ def plot_mu_mhi_sample(rows, cluster: str, ax=None):
 
 def plot_flux_redshift(rows, flux_min_jyhz: float | None = None, ax=None):
     """Median predicted lensed HI flux [Jy Hz] (16-84 % bars) against redshift, one colour per cluster."""
-    fig, ax = _ax(ax)
+    fig, ax = figure_and_axes(ax)
     for cl in sorted({d["cluster"] for d in rows}):
         r = [d for d in rows if d["cluster"] == cl]
         z = np.array([d["z"] for d in r])
@@ -72,7 +65,7 @@ def plot_targets_on_sky(rows, cluster: str, lens_spec: str, z_curve: float = 1.0
                         ax=None, pixel_arcsec: float = 0.5):
     """A cluster's targets (colour: log10 median flux [Jy Hz]) on the sky, in arcsec East/North of ``lens_spec``'s
     reference point, over its critical curve for a source at ``z_curve``."""
-    fig, ax = _ax(ax, (6.0, 5.5))
+    fig, ax = figure_and_axes(ax, (6.0, 5.5))
     lens = load_lens_cached(lens_spec)
     r = [d for d in rows if d["cluster"] == cluster]
     x, y = (np.asarray(v, float) for v in lens.frame.to_offsets(np.array([d["ra"] for d in r]),
