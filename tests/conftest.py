@@ -6,24 +6,15 @@ import pytest
 
 import hilens_infer  # noqa: F401  (enables JAX x64 before any test builds arrays)
 import hilens_infer.jaxcache
+from hilens_infer.paths import shared_data_dir
 
 # the persistent compilation cache and compile counter, on for the whole session as in the CLI
 hilens_infer.jaxcache.enable()
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _shared_data_dir() -> Path:
-    env = os.environ.get("HILENS_SHARED_DATA")
-    if env:
-        return Path(env)
-    return REPO.parent / "shared" / "data"
-
-
 @pytest.fixture(scope="session")
 def shared_data() -> Path:
     """Path to ../shared/data; skips the test if absent, or fails when HILENS_REQUIRE_DATA=1."""
-    d = _shared_data_dir()
+    d = shared_data_dir()
     if not (d / "hff_lenstool").is_dir():
         msg = f"shared lens-model data not found at {d} (set HILENS_SHARED_DATA)"
         if os.environ.get("HILENS_REQUIRE_DATA") == "1":
