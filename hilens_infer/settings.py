@@ -43,6 +43,12 @@ def cache_root() -> Path:
     return Path(env).expanduser() if env else Path.home() / ".cache" / "hilens"
 
 
+def _folder(name: str, default_sub: str) -> Path:
+    """``$name`` as a folder (``~`` expanded), else ``<cache root>/default_sub``."""
+    env = os.environ.get(name)
+    return Path(env).expanduser() if env else cache_root() / default_sub
+
+
 def jax_cache_on() -> bool:
     """Whether JAX's persistent compilation cache may be switched on (``HILENS_JAX_CACHE``, default on)."""
     return _switch("HILENS_JAX_CACHE")
@@ -50,8 +56,7 @@ def jax_cache_on() -> bool:
 
 def jax_cache_dir() -> Path:
     """Folder of the persistent compilation cache: ``$HILENS_JAX_CACHE_DIR``, else ``<cache root>/jax``."""
-    env = os.environ.get("HILENS_JAX_CACHE_DIR")
-    return Path(env).expanduser() if env else cache_root() / "jax"
+    return _folder("HILENS_JAX_CACHE_DIR", "jax")
 
 
 def grid_cache_on() -> bool:
@@ -61,8 +66,7 @@ def grid_cache_on() -> bool:
 
 def grid_cache_dir() -> Path:
     """Folder of the grid store: ``$HILENS_GRID_CACHE_DIR``, else ``<cache root>/grids``."""
-    env = os.environ.get("HILENS_GRID_CACHE_DIR")
-    return Path(env).expanduser() if env else cache_root() / "grids"
+    return _folder("HILENS_GRID_CACHE_DIR", "grids")
 
 
 def grid_cache_mb(default: float) -> float:
