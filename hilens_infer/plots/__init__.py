@@ -8,7 +8,7 @@ The contract of every figure function here:
 * it never calls ``matplotlib.use`` (on a machine without a display matplotlib picks Agg itself);
 * it writes nothing: the caller saves (``fig.savefig(path, dpi=...)``) and closes the figure.
 
-Modules: :mod:`.lens` (critical curves and caustics, multiple images, lensed images), :mod:`.simulate` (figures of
+Modules: :mod:`.axes` (:func:`figure_and_axes`, :func:`save_figure`: the shared steps), :mod:`.lens` (critical curves and caustics, multiple images, lensed images), :mod:`.simulate` (figures of
 simulation ensembles), :mod:`.emulator` (PIT histograms), :mod:`.infer` (corner plot of a reconstruction),
 :mod:`.calibration` (SBC ranks and coverage, relative uncertainty curves), :mod:`.systematics` (mu_HI(M_HI) of every
 lens model of a comparison), :mod:`.population` (the M*-M_HI relation, its corner plot, the forecast) and
@@ -16,6 +16,7 @@ lens model of a comparison), :mod:`.population` (the M*-M_HI relation, its corne
 """
 from __future__ import annotations
 
+from .axes import figure_and_axes, save_figure
 from .calibration import plot_relative_uncertainty, plot_sbc
 from .emulator import plot_pit
 from .infer import plot_corner
@@ -32,4 +33,4 @@ __all__ = ["critical_curves", "inverse_magnification_grid", "plot_critical_curve
            "plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
            "plot_mu_mhi_emulator", "plot_pit", "plot_corner", "plot_sbc", "plot_relative_uncertainty",
            "plot_mu_mhi_models", "plot_population_corner", "plot_relation", "plot_forecast",
-           "plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky"]
+           "plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky", "figure_and_axes", "save_figure"]

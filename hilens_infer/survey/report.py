@@ -9,7 +9,7 @@ import numpy as np
 
 from ..hi.scaling import relation_by_name
 from ..outputs import write_text_atomic
-from ..plots.survey import plot_flux_redshift, plot_mu_mhi_sample, plot_targets_on_sky
+from ..plots import plot_flux_redshift, plot_mu_mhi_sample, plot_targets_on_sky, save_figure
 from ..simulate import lens_label
 
 __all__ = ["write_report", "top_ranking_table"]
@@ -102,22 +102,17 @@ def write_report(res, cfg, out_dir, figures: bool = True) -> Path:
     lines += top_ranking_table(res.rows, res.ranking, cfg.relations)
     lines.append("")
     if figures and res.rows:
-        import matplotlib.pyplot as plt
-
         figdir.mkdir(parents=True, exist_ok=True)
         lines += ["## Figures", ""]
         fig = plot_flux_redshift(res.rows, cfg.flux_min_jyhz)
-        fig.savefig(figdir / "flux_vs_redshift.png", dpi=110, bbox_inches="tight")
-        plt.close(fig)
+        save_figure(fig, figdir / "flux_vs_redshift.png", dpi=110, bbox_inches="tight")
         lines.append("![predicted flux vs redshift](figures/flux_vs_redshift.png)")
         for p in res.plans:
             c = p.input.cluster
             fig = plot_mu_mhi_sample(res.rows, c)
-            fig.savefig(figdir / f"mu_mhi_{c}.png", dpi=110, bbox_inches="tight")
-            plt.close(fig)
+            save_figure(fig, figdir / f"mu_mhi_{c}.png", dpi=110, bbox_inches="tight")
             fig = plot_targets_on_sky(res.rows, c, p.input.selection_spec)
-            fig.savefig(figdir / f"sky_{c}.png", dpi=110, bbox_inches="tight")
-            plt.close(fig)
+            save_figure(fig, figdir / f"sky_{c}.png", dpi=110, bbox_inches="tight")
             lines.append(f"![mu_HI vs M_HI, {c}](figures/mu_mhi_{c}.png) ![{c} on the sky](figures/sky_{c}.png)")
         lines.append("")
     lines += ["## Assumptions", "",

@@ -12,7 +12,7 @@ from ..emulator import load_emulator
 from ..errors import InputError
 from ..infer import parse_prior
 from ..lens.registry import expand_lens_specs
-from ..plots.calibration import plot_relative_uncertainty, plot_sbc
+from ..plots import plot_relative_uncertainty, plot_sbc, save_figure
 from ..raytrace import FAST_GRID_SETTINGS, GridSettings
 from ..simulate import ForwardModel, SimulationConfig, lens_tag
 from ..sources import load_source
@@ -51,8 +51,6 @@ def run_calibration(sources: Sequence[str], lens_specs: Sequence[str], out_dir, 
     ``curves_<source>.png`` (dpi 110) to ``out_dir``; ``progress`` receives one line per step (prefixed ``"    "``
     inside a simulation and fit).
     """
-    import matplotlib.pyplot as plt
-
     lens_specs = expand_lens_specs(lens_specs)
     if isinstance(studies, str):
         studies = studies.split(",")
@@ -99,8 +97,7 @@ def run_calibration(sources: Sequence[str], lens_specs: Sequence[str], out_dir, 
             sbc = run_sbc(fwds, emus, prior, int(n_sbc), weights=weights, sigma_jyhz=sigma_jyhz,
                           snr_ref=snr_ref, engine=engine, seed=int(seed), progress=say)
             fig = plot_sbc(sbc, title=f"{src.name}: SBC, {sbc.n} fresh mocks")
-            fig.savefig(out / f"sbc_{src.name}.png", dpi=110)
-            plt.close(fig)
+            save_figure(fig, out / f"sbc_{src.name}.png", dpi=110)
             rep["sbc"] = sbc.to_dict(arrays=True)
             md += ["```", sbc.table(), "```", "", f"![SBC](sbc_{src.name}.png)", ""]
         if "bias" in studies:
@@ -116,8 +113,7 @@ def run_calibration(sources: Sequence[str], lens_specs: Sequence[str], out_dir, 
         if "curves" in studies:
             cur = relative_uncertainty_curves(emus, prior, weights=weights)
             fig = plot_relative_uncertainty(cur, title=src.name)
-            fig.savefig(out / f"curves_{src.name}.png", dpi=110)
-            plt.close(fig)
+            save_figure(fig, out / f"curves_{src.name}.png", dpi=110)
             rep["curves"] = cur
             md += [f"![relative uncertainty](curves_{src.name}.png)", ""]
         report["sources"][src.name] = rep

@@ -45,10 +45,7 @@ from ..calibration import bias_experiment, run_sbc, to_jsonable
 from ..emulator import EmulatorConfig, fit_emulator, load_emulator, mu_of_mhi_bands, validate_emulator
 from ..infer import load_posterior, parse_prior, quadrature_posteriors, reconstruct, save_posterior, summarize
 from ..observe import galaxy_area_arcsec2, observing_time_hours
-from ..plots import plot_lensed_image, plot_mu_mhi_emulator
-from ..plots.calibration import plot_sbc
-from ..plots.emulator import plot_pit
-from ..plots.infer import plot_corner
+from ..plots import plot_corner, plot_lensed_image, plot_mu_mhi_emulator, plot_pit, plot_sbc, save_figure
 from ..raytrace import FAST_GRID_SETTINGS, magnify_hi_disk
 from ..simulate import (ForwardModel, SimulationConfig, chunk_path, config_hash, flux_distribution, fresh_key,
                         mu_mhi_bands, open_ensemble, simulate_to_dir)
@@ -222,11 +219,8 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     # ---- 3. validate ---------------------------------------------------------------------------------
     def do_val():
         v = validate_emulator(emu, held)
-        import matplotlib.pyplot as plt
-
         fig = plot_pit(v, title=f"{src.name} / {DEMO_LENS}: emulator PIT (held-out draws)")
-        fig.savefig(out / "figures" / "pit.png", dpi=110)
-        plt.close(fig)
+        save_figure(fig, out / "figures" / "pit.png", dpi=110)
         d = v.to_dict()
         d["table"] = v.table()
         d["passed"] = bool(v.passed())
@@ -266,11 +260,8 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
             idata = reconstruct(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], prior, num_chains=int(cfg.num_chains),
                                 num_warmup=int(cfg.num_warmup), num_samples=int(cfg.num_samples), seed=int(cfg.seed))
         save_posterior(idata, out / "posterior.nc")
-        import matplotlib.pyplot as plt
-
         fig = plot_corner(idata)
-        fig.savefig(out / "figures" / "corner.png", dpi=100)
-        plt.close(fig)
+        save_figure(fig, out / "figures" / "corner.png", dpi=100)
         extra = {"warnings": sorted({" ".join(str(w.message).split())[:400] for w in caught})}
         if mstar_spec:
             q = quadrature_posteriors(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], mstar_spec)
@@ -292,11 +283,8 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     # ---- 6. coverage + bias --------------------------------------------------------------------------
     def do_cov():
         sbc = run_sbc(forward(), emu, prior, int(cfg.n_coverage), seed=int(cfg.seed), engine="quadrature")
-        import matplotlib.pyplot as plt
-
         fig = plot_sbc(sbc, title=f"{src.name} / {DEMO_LENS}: SBC with {sbc.n} fresh ray-traced mocks")
-        fig.savefig(out / "figures" / "coverage.png", dpi=110)
-        plt.close(fig)
+        save_figure(fig, out / "figures" / "coverage.png", dpi=110)
         b = bias_experiment(forward(), emu, x0, prior, int(cfg.n_bias), snr=float(cfg.snr), seed=int(cfg.seed),
                             n_mu=min(200, int(cfg.n_bias)))
         d = {"sbc": sbc.to_dict(arrays=True), "bias": b.row()}
@@ -316,7 +304,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
         img, wcs = r.lensed_image()
         r.write_image(out / "lensed_hi.fits")
         fig = plot_lensed_image(img, wcs, title=f"{src.name}: lensed HI, log M_HI = {x0}, mu = {r.mu:.1f}")
-        _save(fig, out / "figures" / "lensed_image.png", dpi=110)
+        save_figure(fig, out / "figures" / "lensed_image.png", dpi=110)
         pix = r.grid.pixel_arcsec ** 2
         a_gal = galaxy_area_arcsec2(img, pix)
         ot = observing_time_hours(mock["flux_true_jyhz"], src.z, band=cfg.band, galaxy_area_arcsec2=a_gal,
@@ -334,7 +322,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
     def do_report():
         fig = plot_mu_mhi_emulator(mu_mhi_bands(ds, bin_dex=0.25), mu_of_mhi_bands(emu, np.linspace(*emu.mhi_range, 61)),
                                    ds["log_mhi"].values, ds["mu"].values, mock, title=f"{src.name} / {DEMO_LENS}")
-        _save(fig, out / "figures" / "mu_mhi.png", dpi=110)
+        save_figure(fig, out / "figures" / "mu_mhi.png", dpi=110)
         return True
 
     steps.run("figures", "mu_HI(M_HI) figure", {"sim": h_sim, "emu": h_emu, "mock": h_mock}, ["figures/mu_mhi.png"],
@@ -377,14 +365,6 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
 def _nanmin(v) -> float | None:
     a = np.asarray([np.nan if x is None else x for x in v], float)
     return float(np.nanmin(a)) if np.any(np.isfinite(a)) else None
-
-
-def _save(fig, path: Path, dpi: int) -> None:
-    """Save a figure as PNG at ``dpi`` and close it."""
-    import matplotlib.pyplot as plt
-
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
 
 
 def _fmt(v, spec=".3f") -> str:

@@ -1,11 +1,8 @@
 """``hilens emulate`` as one call each: :func:`fit_emulator_file` (fit an emulator on SimulationSet chunks and write its
 JSON) and :func:`validate_emulator_file` (an emulator JSON against SimulationSet chunks)."""
 from __future__ import annotations
-
-import matplotlib.pyplot as plt
-
 from ..emulator import Emulator, EmulatorConfig, EmulatorValidation, fit_emulator, load_emulator, validate_emulator
-from ..plots.emulator import plot_pit
+from ..plots import plot_pit, save_figure
 
 __all__ = ["fit_emulator_file", "validate_emulator_file"]
 
@@ -31,6 +28,5 @@ def validate_emulator_file(emulator_path, sims, *, n_bins: int = 5, figure=None)
     val = validate_emulator(emu, sims, n_bins=n_bins)
     if figure is not None:
         fig = plot_pit(val, title=f"{emu.source} / {emu.lens_model}")
-        fig.savefig(figure, dpi=110)
-        plt.close(fig)
+        save_figure(fig, figure, dpi=110)
     return emu, val

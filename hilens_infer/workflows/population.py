@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-
-import matplotlib.pyplot as plt
-
 from ..calibration.util import to_jsonable
 from ..infer.summary import save_posterior
 from ..outputs import write_text_atomic
-from ..plots.population import plot_forecast, plot_population_corner, plot_relation
+from ..plots import plot_forecast, plot_population_corner, plot_relation, save_figure
 from ..population import fit_population, parse_hyperpriors, population_json, read_population_table
 from ..population.forecast import forecast
 
@@ -32,8 +29,7 @@ def fit_population_file(table, out_path, *, hyperpriors: str | None = None, plot
     save_posterior(idata, out_path)
     if plots_dir:
         for name, fig in (("corner.png", plot_population_corner(idata)), ("relation.png", plot_relation(idata))):
-            fig.savefig(Path(plots_dir) / name, dpi=110)
-            plt.close(fig)
+            save_figure(fig, Path(plots_dir) / name, dpi=110)
     return population_json(idata)
 
 
@@ -48,6 +44,5 @@ def forecast_to_dir(targets, hours, out_dir, *, target_counts=None, relation=Non
     out = Path(out_dir)
     write_text_atomic(out / "forecast.json", json.dumps(to_jsonable(r), indent=1))
     fig = plot_forecast(r)
-    fig.savefig(out / "forecast.png", dpi=110)
-    plt.close(fig)
+    save_figure(fig, out / "forecast.png", dpi=110)
     return r

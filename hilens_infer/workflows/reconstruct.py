@@ -10,14 +10,11 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 from typing import Callable, Sequence
-
-import matplotlib.pyplot as plt
-
 from ..calibration.prepare import emulators_for
 from ..emulator import load_emulator
 from ..errors import InputError
 from ..infer import parse_prior, reconstruct, save_posterior, summarize
-from ..plots.infer import plot_corner
+from ..plots import plot_corner, save_figure
 from ..simulate.priors import LOG_MHI_LIMITS
 
 __all__ = ["reconstruct_to_file"]
@@ -81,7 +78,6 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
         out["emulators"] = [str(p) for _, _, p in built]
     if corner:
         fig = plot_corner(idata)
-        fig.savefig(corner, dpi=100)
-        plt.close(fig)
+        save_figure(fig, corner, dpi=100)
         out["corner"] = str(corner)
     return out, list(caught)

@@ -15,7 +15,8 @@ from ..simulate import CampaignReport, run_campaign
 from ..errors import InputError
 from ..lens.registry import expand_lens_specs
 from ..lens.tabulated import LensTabulation
-from ..plots import (plot_flux_cdf, plot_mean_image_field, plot_mu_mhi, plot_mu_vs_pa, plot_source_plane_map)
+from ..plots import (plot_flux_cdf, plot_mean_image_field, plot_mu_mhi, plot_mu_vs_pa, plot_source_plane_map,
+                     save_figure)
 from ..raytrace import GridSettings
 from ..simulate import (SimulateResult, SimulationConfig, chunk_plan, find_chunks, flux_distribution,
                         load_lens_cached, mean_lensed_image, mu_mhi_bands, mu_versus_pa, open_ensemble,
@@ -107,13 +108,6 @@ def campaign_from_specs(sources: Sequence, lens_specs: Sequence[str], config: Si
     return run_campaign(_expand_sources(sources), expand_lens_specs(lens_specs), config, out_dir, **kw)
 
 
-def _save(fig, path: Path) -> None:
-    import matplotlib.pyplot as plt
-
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def summarize_dir(chunk_dir, out_dir=None, *, images: bool = True, n_image: int = 48) -> tuple[list, Path]:
     """Table and figures of every ensemble (source, lens model) of the chunk files in ``chunk_dir``.
 
@@ -135,8 +129,8 @@ def summarize_dir(chunk_dir, out_dir=None, *, images: bool = True, n_image: int 
         rows.append(row)
         stem = f"{src_name}__{tag}"
         title = f"{src_name} x {ds.attrs['lens_model']}"
-        _save(plot_mu_mhi(mu_mhi_bands(ds), title=title), out / f"{stem}_mu_mhi.png")
-        _save(plot_flux_cdf(flux_distribution(ds), title=title), out / f"{stem}_flux_cdf.png")
+        save_figure(plot_mu_mhi(mu_mhi_bands(ds), title=title), out / f"{stem}_mu_mhi.png", dpi=120)
+        save_figure(plot_flux_cdf(flux_distribution(ds), title=title), out / f"{stem}_flux_cdf.png", dpi=120)
         if images:
             _image_products(ds, out, stem, title, n_image)
     keys = [k for k in rows[0] if k != "mhi_relation"]
@@ -159,9 +153,10 @@ def _image_products(ds, out: Path, stem: str, title: str, n_image: int) -> None:
     mean = mean_lensed_image(ds, lens, n_max=n_image, settings=settings)
     write_mean_image(out / f"{stem}_mean_image.fits", mean["image"], mean["wcs"], ds, mean["draws"].sizes["draw"])
     z = float(ds.attrs["z_source"])
-    _save(plot_mean_image_field(mean, lens, z, title=f"{title}: mean lensed HI"), out / f"{stem}_mean_image.png")
+    save_figure(plot_mean_image_field(mean, lens, z, title=f"{title}: mean lensed HI"), out / f"{stem}_mean_image.png",
+                dpi=120)
     prod = source_plane_products(ds, mean["grid"], n_max=n_image)
-    _save(plot_source_plane_map(prod, title=f"{title}: source plane"), out / f"{stem}_source_map.png")
+    save_figure(plot_source_plane_map(prod, title=f"{title}: source plane"), out / f"{stem}_source_map.png", dpi=120)
     src = source_from_json(ds.attrs["source_json"])
     if src.pa_deg is not None:
         log_m = float(np.median(ds["log_mhi"].values))
@@ -170,5 +165,5 @@ def _image_products(ds, out: Path, stem: str, title: str, n_image: int) -> None:
         pub = src.extra.get("orientation", {}).get("pa_published_deg")
         if pub is not None:
             marks["published value read as East of North"] = float(pub)
-        _save(plot_mu_vs_pa(res, marks, title=f"{title}: mu_HI(PA) at log M_HI = {log_m:.2f}"),
-              out / f"{stem}_mu_pa.png")
+        save_figure(plot_mu_vs_pa(res, marks, title=f"{title}: mu_HI(PA) at log M_HI = {log_m:.2f}"),
+                    out / f"{stem}_mu_pa.png", dpi=120)

@@ -7,7 +7,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..lens.registry import expand_lens_specs
 from ..lens.tabulated import LensTabulation
-from ..plots import plot_mu_mhi_models
+from ..plots import plot_mu_mhi_models, save_figure
 from ..raytrace import FAST_GRID_SETTINGS, GridSettings
 from ..simulate import SimulationConfig
 from ..sources import load_source
@@ -33,8 +33,6 @@ def run_systematics(source, lens_specs, labels=None, *, out_dir=None, image_set:
     ``n``, ``prior`` and ``seed`` with them (with neither, and no ``config``, that of
     :func:`~hilens_infer.systematics.compare_lens_models`).
     """
-    import matplotlib.pyplot as plt
-
     lens_specs = expand_lens_specs(lens_specs)
     if config is None and (fast_grids or direct):
         config = SimulationConfig(n=n, prior=prior, chunk=min(n, 1000), seed=seed,
@@ -55,7 +53,6 @@ def run_systematics(source, lens_specs, labels=None, *, out_dir=None, image_set:
                                  title=f"{src.name} (z = {src.z}): mu_HI(M_HI) per lens model")
         res.figure = out / "mu_mhi_models.png"
         res.figure.parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(res.figure, dpi=130)
-        plt.close(fig)
+        save_figure(fig, res.figure, dpi=130)
         res.save(out)
     return res
