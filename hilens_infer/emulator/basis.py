@@ -25,6 +25,8 @@ def _is_clamped_uniform(knots: np.ndarray, degree: int) -> int:
 
 
 def cox_de_boor(t, knots: np.ndarray, degree: int):
+    """B-spline basis values (..., n_knots - 1 - degree) at ``t`` (same units as ``knots``, here log10 M_HI) by the
+    Cox-de Boor recursion (de Boor 1978, A Practical Guide to Splines, Ch. IX); 0/0 terms of repeated knots are 0."""
     knots = np.asarray(knots, dtype=float)
     t = t[..., None]
     kl = jnp.asarray(knots[:-1])

@@ -103,6 +103,7 @@ def _tan_homography(w: WCS, frame: SkyFrame):
 
 
 def check_equatorial(w: WCS, path) -> None:
+    """Raise :class:`FileFormatError` (naming ``path``) unless ``w``'s celestial axes are RA/Dec on FITS axes 1, 2."""
     ct = [c.upper() for c in w.wcs.ctype]
     lng, lat = ct[w.wcs.lng], ct[w.wcs.lat]
     if not (lng.startswith("RA") and lat.startswith("DEC")):
@@ -118,10 +119,12 @@ def pix2world(w: WCS, px, py):
 
 
 def frame_at_reference(w: WCS) -> SkyFrame:
+    """The lens frame centred on the map WCS's reference point CRVAL (RA, Dec deg)."""
     return SkyFrame(float(w.wcs.crval[w.wcs.lng]), float(w.wcs.crval[w.wcs.lat]))
 
 
 def frame_at_centre(w: WCS, shape) -> SkyFrame:
+    """The lens frame centred on the RA/Dec (deg) of the centre of a map of ``shape`` (ny, nx) pixels."""
     ny, nx = shape
     ra, dec = pix2world(w, [(nx - 1) / 2.0], [(ny - 1) / 2.0])
     return SkyFrame(float(ra[0]), float(dec[0]))
@@ -178,4 +181,5 @@ def map_geometry(w: WCS, shape, frame: SkyFrame, path) -> _Geometry:
 
 
 def tuple33(h):
+    """A 3x3 matrix (e.g. the frame -> pixel homography) as a tuple of tuples of floats (hashable, JSON-able)."""
     return tuple(tuple(float(v) for v in row) for row in np.asarray(h))

@@ -23,6 +23,7 @@ EDGE_TOL_PIX = 1e-6
 
 
 def is_tracer(*arrays) -> bool:
+    """True if any of ``arrays`` is a JAX tracer (called inside jit/vmap/grad), i.e. its values are not known."""
     return any(isinstance(a, jax.core.Tracer) for a in arrays)
 
 
@@ -35,6 +36,8 @@ def _keys_weights(t):
 
 @jax.jit
 def pixel_coords(h, x, y):
+    """Pixel coordinates (i, j) of frame offsets ``x``, ``y`` [arcsec] through the homography ``h`` (3x3):
+    (i, j, 1) ~ h (x, y, 1) (projective map, divided by its third component)."""
     w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
     return (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w, (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w
 

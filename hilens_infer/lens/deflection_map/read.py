@@ -241,6 +241,8 @@ def _axis_from_name(path) -> str | None:
 
 
 def y_twin(x_path: str) -> str:
+    """The path of the y-deflection map that pairs with the HFF x-deflection map ``x_path`` (``x-arcsec-deflect`` ->
+    ``y-arcsec-deflect``, same for ``pixels``)."""
     d, n = os.path.split(x_path)
     n2 = re.sub(r"x-(arcsec|pixels)-deflect", r"y-\1-deflect", n)
     return os.path.join(d, n2)

@@ -100,6 +100,8 @@ def _parse_sexagesimal(tok: str, hours: bool) -> float:
 
 
 def par_reference(par: ParFile):
+    """The ``runmode`` block's ``reference 1|3 RA Dec`` of a ``.par`` file: ((RA, Dec) deg, the entry's line), or
+    (None, None) without one; a mode other than 1 or 3 or a malformed entry is a :class:`FileFormatError`."""
     b = par.first("runmode")
     if b is None:
         return None, None

@@ -388,6 +388,8 @@ def read_lenstool(path, name: str | None = None) -> LenstoolModel:
 
 
 def model_from_par(par: ParFile, name: str | None = None) -> LenstoolModel:
+    """The :class:`LenstoolModel` of a parsed ``.par`` file (its reference, cosmology, potentials and potfiles);
+    ``name`` defaults to the file's. A file without a ``reference`` line is a :class:`FileFormatError`."""
     ref, _ = par_reference(par)
     if ref is None:
         raise FileFormatError(par.path, "no 'reference' line in a runmode block: expected "

@@ -26,6 +26,7 @@ _KEYS_NAMED_LIKE_SECTIONS = {"runmode": {"image", "source", "time", "arclet", "g
 
 
 def fmt_loc(block: "ParBlock") -> str:
+    """Where a ``.par`` block is, for error messages: ``'keyword label' (line N)``."""
     return f"'{block.keyword}{' ' + block.label if block.label else ''}' (line {block.line})"
 
 
@@ -190,6 +191,7 @@ def entry_value(path: str, block: ParBlock, entry: ParEntry, index: int = 0, kin
 
 
 def is_float(t: str) -> bool:
+    """True if the token ``t`` reads as a number (Python's ``float``)."""
     try:
         float(t)
         return True
