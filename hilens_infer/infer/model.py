@@ -130,14 +130,25 @@ class FluxTables(NamedTuple):
     log_z: jnp.ndarray
 
 
+def take_row(a, i):
+    """``a[s, i[s]]`` for each source s: row ``i`` of each source's table (``a`` (S, n, ...), ``i`` (S,) int,
+    in bounds by the caller's clipping)."""
+    return jax.vmap(lambda a_s, i_s: jax.lax.dynamic_index_in_dim(a_s, i_s, axis=0, keepdims=False))(a, i)
+
+
+def take_node(a, i):
+    """``a[s, i[s]]`` for each source s of a (S, n) array; ``i`` (S,) int, in bounds by the caller's clipping."""
+    return jnp.take_along_axis(a, i[:, None], axis=1, mode="promise_in_bounds")[:, 0]
+
+
 def _flux_quantile(u, e, tab: FluxTables):
     """T(u; e) and log dT/du (exact for this T) from the two rows bracketing e (uniform e grid).
 
     Between rows the support [y_lo, y_lo + y_span] is interpolated linearly in e (exact where a prior
     edge cuts it, since the edge moves linearly with e) and, on the unit interval s, the densities are
     mixed linearly, (1 - w) g_a(s) + w g_b(s): pointwise second-order accurate in the row spacing, also
-    where mode weights change with e. The mixed CDF is the same mix of the row CDFs; its cell is found
-    by bisection on the node index and inverted exactly within the cell (quadratic CDF,
+    where mode weights change with e. The mixed CDF is the same mix of the row CDFs; its cell (the last
+    node at or below u) is found by counting the row's nodes at or below u and inverted exactly within the cell (quadratic CDF,
     t = 2 r / (d_i + sqrt(d_i^2 + 2 a r)), the cancellation-free root, Press et al. 2007 Eq. 5.6.4).
     """
     n_src, n_e = tab.e_grid.shape
@@ -147,32 +158,27 @@ def _flux_quantile(u, e, tab: FluxTables):
     pos = (e - e0) / de
     i = jnp.clip(jnp.floor(jax.lax.stop_gradient(pos)), 0, n_e - 2).astype(jnp.int32)
     w = jnp.clip(pos - i, 0.0, 1.0)
-    cdf = tab.cdf.reshape(n_src, n_e * n_y)
-    dens = tab.dens.reshape(n_src, n_e * n_y)
-    ba, bb = i * n_y, (i + 1) * n_y
-    take = lambda a, j: jnp.take_along_axis(a, j[:, None], axis=1)[:, 0]  # noqa: E731
-    blend = lambda a, k: (1.0 - w) * take(a, ba + k) + w * take(a, bb + k)  # noqa: E731
-    u0 = jax.lax.stop_gradient(u)
+    # the two bracketing rows as whole slices, and single nodes of them by index: the indices are clipped
+    # above, so the gathers are promised in bounds (jnp's default "fill" mode adds masks and selects to
+    # every gather and to its gradient: most of the compiled NUTS program)
+    rows = lambda a: (take_row(a, i), take_row(a, i + 1))  # noqa: E731
+    cdf_a, cdf_b = rows(tab.cdf)
+    dens_a, dens_b = rows(tab.dens)
     w0 = jax.lax.stop_gradient(w)
-    lo = jnp.zeros_like(i)
-    hi = jnp.full_like(i, n_y - 1)
-    for _ in range(int(math.ceil(math.log2(n_y - 1)))):
-        mid = (lo + hi) // 2
-        cm = (1.0 - w0) * take(cdf, ba + mid) + w0 * take(cdf, bb + mid)
-        below = cm <= u0
-        lo = jnp.where(below, mid, lo)
-        hi = jnp.where(below, hi, mid)
-    k = jnp.clip(lo, 0, n_y - 2)
-    c0 = blend(cdf, k)
-    d0, d1 = blend(dens, k), blend(dens, k + 1)
+    # the cell of the mixed CDF holding u: the last node with (1 - w) F_a + w F_b <= u (a count over the row,
+    # the same index a bisection finds on a monotone CDF, without its log2(n_y) unrolled gathers)
+    cm = (1.0 - w0)[:, None] * cdf_a + w0[:, None] * cdf_b
+    k = jnp.clip(jnp.sum(cm <= jax.lax.stop_gradient(u)[:, None], axis=1) - 1, 0, n_y - 2).astype(jnp.int32)
+    blend = lambda ra, rb, j: (1.0 - w) * take_node(ra, j) + w * take_node(rb, j)  # noqa: E731
+    c0 = blend(cdf_a, cdf_b, k)
+    d0, d1 = blend(dens_a, dens_b, k), blend(dens_a, dens_b, k + 1)
     h = 1.0 / (n_y - 1)
     a = (d1 - d0) / h
     r = jnp.clip(u - c0, 0.0, None)
     t = 2.0 * r / (d0 + jnp.sqrt(jnp.clip(d0 * d0 + 2.0 * a * r, 0.0, None)))
     sv, gs = k * h + t, d0 + a * t
-    col = lambda a_, j: jnp.take_along_axis(a_, j[:, None], axis=1)[:, 0]  # noqa: E731
-    y_lo = (1.0 - w) * col(tab.y_lo, i) + w * col(tab.y_lo, i + 1)
-    span = (1.0 - w) * col(tab.y_span, i) + w * col(tab.y_span, i + 1)
+    y_lo = (1.0 - w) * take_node(tab.y_lo, i) + w * take_node(tab.y_lo, i + 1)
+    span = (1.0 - w) * take_node(tab.y_span, i) + w * take_node(tab.y_span, i + 1)
     return y_lo + sv * span, jnp.log(span) - jnp.log(gs)
 
 

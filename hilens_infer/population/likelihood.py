@@ -137,8 +137,10 @@ def interp_log_l(x_grid_lo: float, dx: float, log_l, x):
     pos = (x - x_grid_lo) / dx
     i = jnp.clip(jnp.floor(jax.lax.stop_gradient(pos)), 0, n_x - 2).astype(jnp.int32)
     t = pos - i
-    a = jnp.take_along_axis(log_l, i[:, None], axis=1)[:, 0]
-    b = jnp.take_along_axis(log_l, i[:, None] + 1, axis=1)[:, 0]
+    # i is clipped into the grid: gathers promised in bounds (the default "fill" mode adds masks to the gathers and
+    # their gradients in every NUTS step)
+    a = jnp.take_along_axis(log_l, i[:, None], axis=1, mode="promise_in_bounds")[:, 0]
+    b = jnp.take_along_axis(log_l, i[:, None] + 1, axis=1, mode="promise_in_bounds")[:, 0]
     return a + t * (b - a)
 
 
