@@ -345,7 +345,7 @@ def test_reconstruct_one_chain_end_to_end():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         idata = infer.reconstruct([e], 1.0, 0.2, infer.parse_prior("loguniform:7,11"), num_chains=1, num_warmup=5,
-                                  num_samples=5, parametrisation="mass", num_prior_samples=5)
+                                  num_samples=5, parametrisation="mass", num_prior_samples=5, engine="nuts")
     assert idata.posterior.sizes["chain"] == 1 and np.isfinite(infer.summarize(idata)[0]["log_mhi_median"])
     assert any("r_hat n/a (one chain)" in str(w.message) for w in caught)
 

@@ -41,7 +41,8 @@ def nuts_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, up
         warnings.simplefilter("ignore")
         idata = reconstruct_many(srcs, num_chains=int(num_chains), num_warmup=int(num_warmup),
                                  num_samples=int(num_samples), max_tree_depth=int(max_tree_depth), seed=int(seed),
-                                 parametrisation=parametrisation, check=False, **{"num_prior_samples": 10, **kwargs})
+                                 parametrisation=parametrisation, check=False, engine="nuts",
+                                 **{"num_prior_samples": 10, **kwargs})
     wall = time.perf_counter() - t0
     x = np.asarray(idata.posterior["log_mhi"].values)  # (C, N, S)
     draws = np.moveaxis(x, -1, 0).reshape(f.size, -1)

@@ -14,12 +14,14 @@ def register(sub) -> None:
     p = sub.add_parser(
         "demo", help="run the whole chain on the built-in demo cluster and source; write a report folder",
         description="Simulate the built-in demo source behind the demo cluster, fit and validate the emulator, "
-                    "reconstruct a mock 5-sigma detection with NUTS, run a small coverage study with fresh "
+                    "reconstruct a mock 5-sigma detection (exact quadrature draws, or NUTS with --engine nuts), run a small coverage study with fresh "
                     "ray-traced mocks and a bias experiment, compute the MeerKAT UHF observing time, and write "
                     "figures, report.md and summary.json to --out. Re-running with the same --out reuses steps "
                     "whose inputs are unchanged and recomputes (overwrites) the others.")
     p.add_argument("--out", default="demo-report", type=output_dir(), help="report folder (default demo-report)")
-    p.add_argument("--quick", action="store_true", help="small sizes (1200 draws, 2 x 300 NUTS draws, 100 mocks)")
+    p.add_argument("--quick", action="store_true", help="small sizes (1200 draws, 2 x 300 posterior draws, 100 mocks)")
+    p.add_argument("--engine", choices=("auto", "nuts", "quadrature"), default="auto",
+                   help="posterior engine (default auto: quadrature, exact for this one source with fixed weights)")
     p.add_argument("--fresh", action="store_true", help="recompute every step even if its inputs are unchanged")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -30,7 +32,8 @@ def run(args) -> int:
     """Run :func:`hilens_infer.workflows.run_demo` and print where the report is."""
     from ..workflows import DemoConfig, run_demo
 
-    cfg = DemoConfig.quick(seed=args.seed) if args.quick else DemoConfig(seed=args.seed)
+    cfg = (DemoConfig.quick(seed=args.seed, engine=args.engine) if args.quick
+           else DemoConfig(seed=args.seed, engine=args.engine))
     s = run_demo(args.out, quick=args.quick, config=cfg, reuse=not args.fresh,
                  progress=None if args.quiet else (lambda m: print(m, flush=True)))
     p = s["posterior"]

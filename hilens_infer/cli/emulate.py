@@ -58,7 +58,7 @@ def register(subparsers) -> None:
     p.set_defaults(func=_cmd_emulate)
 
     r = subparsers.add_parser(
-        "reconstruct", help="posterior of the intrinsic HI mass from a lensed 21-cm flux (NUTS)",
+        "reconstruct", help="posterior of the intrinsic HI mass from a lensed 21-cm flux",
         description="Infer log10 M_HI from a lensed flux S0 +- sigma (Jy Hz; or W m^-2, Jy km/s, mJy km/s) with lens-model emulators "
                     "(METHOD.md 'Inference'); writes ArviZ InferenceData (netCDF).")
     r.add_argument("--emulators", nargs="+", metavar="EMU",
@@ -90,9 +90,12 @@ def register(subparsers) -> None:
     r.add_argument("--out", required=True, type=output_file(".nc"), help="posterior netCDF to write")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--corner", type=output_file(what="--corner"), help="corner plot PNG of log M_HI, log mu and flux")
-    r.add_argument("--chains", type=int, default=4)
-    r.add_argument("--warmup", type=int, default=1000)
-    r.add_argument("--samples", type=int, default=1000)
+    r.add_argument("--engine", choices=("auto", "nuts", "quadrature"), default="auto",
+                   help="quadrature: independent draws of the exact posterior on a grid (fixed weights); nuts: NumPyro "
+                        "NUTS; auto (default): quadrature unless --infer-weights")
+    r.add_argument("--chains", type=int, default=4, help="chains (quadrature: groups of independent draws)")
+    r.add_argument("--warmup", type=int, default=1000, help="NUTS warmup steps per chain")
+    r.add_argument("--samples", type=int, default=1000, help="draws per chain")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--target-accept", type=float, default=0.85)
     r.set_defaults(func=_cmd_reconstruct)
@@ -181,7 +184,7 @@ def _reconstruct(args) -> int:
         lens_specs=args.lens, sim_draws=args.sim_draws, sim_dir=args.sim_dir, weights=weights,
         infer_weights=args.infer_weights, upper_limit=args.upper_limit, velocity_convention=args.velocity_convention,
         num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples, seed=args.seed,
-        target_accept_prob=args.target_accept, corner=args.corner, progress=lambda m: print(m, file=sys.stderr))
+        target_accept_prob=args.target_accept, engine=args.engine, corner=args.corner, progress=lambda m: print(m, file=sys.stderr))
     for w in caught:
         print(f"warning: {w.category.__name__}: {w.message}", file=sys.stderr)
     if args.json:

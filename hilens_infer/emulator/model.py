@@ -334,6 +334,14 @@ def _kernels(knots: tuple, degree: int) -> dict:
             "quantiles": jax.jit(quantiles), "sample": jax.jit(sample, static_argnums=3)}
 
 
+def compiled_components(arr, log_mhi, knots, degree: int):
+    """:func:`~.mixture.mixture_components` of the arrays ``arr`` at ``log_mhi`` [log10 Msun] through one compiled
+    kernel per knot vector and degree (as :meth:`Emulator.components`; called eagerly, each of its operations would
+    compile a kernel of its own): (log weights, means [dex], widths [dex]), shape ``broadcast + (K,)``."""
+    return _kernels(tuple(float(v) for v in knots), int(degree))["components"](arr, jnp.asarray(log_mhi,
+                                                                                               dtype=jnp.float64))
+
+
 def load_emulator(path) -> Emulator:
     """Read an emulator JSON (see :meth:`Emulator.save`)."""
     return Emulator.load(path)

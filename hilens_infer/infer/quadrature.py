@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
+from scipy.special import logsumexp as logsumexp_np
 
 from ..cosmology import Cosmology, default_cosmology
 from ..emulator import Emulator, mixture_log_prob, mixture_on_grid
@@ -125,13 +126,11 @@ def quadrature_kernel(batch: int):
     return jax.jit(run)
 
 
-def flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
-    """Per-mock grid e = log10 S_HI [dex] and log(L(S0 | 10^e) x trapezoid weight) on it, shapes (n, n_log + n_lin).
+def flux_nodes(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
+    """Per-mock grid e = log10 S_HI [dex] and its trapezoid weights [dex], shapes (n, n_log + n_lin).
 
     ``n_log`` points uniform in e over [``e_lo``, min(S0 + 8 sigma_S, 10^``e_hi``)] merged with ``n_lin`` points
-    uniform in S_HI over S0 +- 8 sigma_S (from 10^``e_lo`` for upper limits); L is Normal(S0 | S_HI, sigma_S),
-    or Phi((S_lim - S_HI) / sigma_S) for upper limits (the likelihood of infer.hi_mass_model).
-    """
+    uniform in S_HI over S0 +- 8 sigma_S (from 10^``e_lo`` for upper limits)."""
     s_top = f + 8.0 * sg
     top = np.where(s_top > 10.0 ** e_lo, np.log10(np.maximum(s_top, 1e-300)), e_hi)
     top = np.minimum(top, e_hi)
@@ -145,12 +144,25 @@ def flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
     wt = np.zeros_like(eg)
     wt[:, 1:] += 0.5 * de
     wt[:, :-1] += 0.5 * de
-    sflux = 10.0 ** eg
+    return eg, wt
+
+
+def flux_log_likelihood(eg, f, sg, up):
+    """log L(S0 | S_HI = 10^eg) per mock and node, up to the Gaussian's normalisation: -(S0 - S_HI)^2 / (2 sigma_S^2),
+    or log Phi((S_lim - S_HI) / sigma_S) for upper limits (the likelihood of infer.hi_mass_model). ``eg`` (n, n_e)
+    [dex]; ``f``, ``sg`` [Jy Hz] and ``up`` (n,)."""
     from scipy.special import log_ndtr as _lndtr
 
-    log_l = np.where(up[:, None], _lndtr((f[:, None] - sflux) / sg[:, None]),
-                     -0.5 * ((f[:, None] - sflux) / sg[:, None]) ** 2)
-    return eg, log_l + np.log(np.maximum(wt, 1e-300))
+    sflux = 10.0 ** eg
+    return np.where(up[:, None], _lndtr((f[:, None] - sflux) / sg[:, None]),
+                    -0.5 * ((f[:, None] - sflux) / sg[:, None]) ** 2)
+
+
+def flux_grid(f, sg, up, e_lo: float, e_hi: float, n_log: int, n_lin: int):
+    """Per-mock grid e = log10 S_HI [dex] and log(L(S0 | 10^e) x trapezoid weight) on it, shapes (n, n_log + n_lin):
+    the nodes of :func:`flux_nodes` and the likelihood of :func:`flux_log_likelihood`."""
+    eg, wt = flux_nodes(f, sg, up, e_lo, e_hi, n_log, n_lin)
+    return eg, flux_log_likelihood(eg, f, sg, up) + np.log(np.maximum(wt, 1e-300))
 
 
 def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=None, upper_limit=False,
@@ -171,6 +183,26 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     [Jy Hz] and ``upper_limit``: scalars or arrays (n,); ``prior``: LogUniformPrior, MstarPrior or a
     parse_prior string; ``weights``: lens-model weights (default equal). Cost ~ n n_x (n_log + n_lin) K.
     """
+    return _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_source, cosmology, n_x, n_log,
+                  n_lin, batch, True)[0]
+
+
+@dataclass
+class _Grids:
+    """What :func:`_solve` integrated on: x grid (n_x,) and log p(x) there, the lens-model mixture (n_x, K), c, the
+    e grids (n, n_e) with their trapezoid weights and log-likelihoods, the weights and the emulators."""
+
+    xg: np.ndarray
+    log_px: np.ndarray
+    c: float
+    eg: np.ndarray
+    log_l: np.ndarray
+    weights: np.ndarray
+    emulators: list
+
+
+def _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_source, cosmology, n_x, n_log, n_lin,
+           batch, warn_range: bool):
     emus = _as_list(emulators)
     if not emus or not all(isinstance(e, Emulator) for e in emus):
         raise InputError("emulators must be one or more hilens_infer.emulator.Emulator")
@@ -186,14 +218,14 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     if not (np.all(np.isfinite(f)) and np.all(np.isfinite(sg)) and np.all(sg > 0)):
         raise InputError("flux_jyhz must be finite and sigma_jyhz finite and > 0 (Jy Hz)")
     lo, hi = prior_support(prior)
-    for e in emus:
+    for e in emus if warn_range else ():
         elo, ehi = e.mhi_range
         if lo < elo - 1e-6 or hi > ehi + 1e-6:
             warnings.warn(EmulatorWarning(
                 f"prior support [{lo:.3f}, {hi:.3f}] reaches beyond emulator {e.lens_model!r}'s range "
-                f"[{elo:g}, {ehi:g}]; p(mu | M_HI) is held at its edge value there"), stacklevel=2)
+                f"[{elo:g}, {ehi:g}]; p(mu | M_HI) is held at its edge value there"), stacklevel=3)
     xg = np.linspace(lo, hi, int(n_x))
-    log_px = np.asarray(prior.log_prob(jnp.asarray(xg)), float)
+    log_px = prior_log_prob(prior, xg)
     log_px = np.where(np.isfinite(log_px), log_px, -1e300)
     lw, m, s = mixture_on_grid(emus, w, xg)
     live = lw > -25.0
@@ -201,7 +233,9 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     ymax = float(np.max(np.where(live, m + 8 * s, -np.inf)))
     c = cosmo.log_flux_constant(z)
     e_lo, e_hi = lo + ymin - c, hi + ymax - c
-    eg, log_lw = flux_grid(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
+    eg, wt = flux_nodes(f, sg, up, e_lo, e_hi, int(n_log), int(n_lin))
+    log_l = flux_log_likelihood(eg, f, sg, up)
+    log_lw = log_l + np.log(np.maximum(wt, 1e-300))
     lp = np.asarray(quadrature_kernel(int(batch))(jnp.asarray(xg), jnp.asarray(log_px), jnp.asarray(lw), jnp.asarray(m),
                                              jnp.asarray(s), c, jnp.asarray(eg), jnp.asarray(log_lw)))
     mx = lp.max(axis=1, keepdims=True)
@@ -216,4 +250,127 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
     dx = np.diff(xg)
     cdf = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(0.5 * (p[:, 1:] + p[:, :-1]) * dx, axis=1)], axis=1)
     cdf /= cdf[:, -1:]
-    return QuadraturePosteriors(xg, p, cdf, log_z)
+    return QuadraturePosteriors(xg, p, cdf, log_z), _Grids(xg, log_px, c, eg, log_l, w, emus)
+
+
+def quadrature_draws(emulators, flux_jyhz: float, sigma_jyhz: float, prior, rng: np.random.Generator, n_draws: int,
+                     *, weights=None, upper_limit: bool = False, z_source: float | None = None,
+                     cosmology: Cosmology | None = None, n_x: int = 512, n_log: int = 384, n_lin: int = 128,
+                     n_prior: int = 0) -> dict:
+    """Independent draws of (log10 M_HI, log10 mu) from the posterior of one source, by the quadrature.
+
+    x = log10 M_HI by inverting the CDF of p(x | S0) (:func:`quadrature_posteriors`, same grids); then, at each drawn
+    x, y = log10 mu from p(y | x, S0) ∝ p(y | x) L(S0 | 10^(x + y - c)) on the nodes y = e + c - x of the flux grid
+    (so a narrow likelihood is resolved as in the integral): a cell chosen with probability its trapezoid mass, then
+    the CDF of the density linear across the cell inverted exactly (t = 2 r / (g_i + sqrt(g_i^2 + 2 a r)), Press et
+    al. 2007 Eq. 5.6.4). Exact up to the grids, the same order as the quadrature itself; no Markov chain, so no
+    burn-in, autocorrelation or divergences. ``n_prior`` > 0 adds as many draws of the generative model (x from the
+    prior, y from the lens-model mixture at x: a component drawn by its weight, then its Gaussian).
+
+    ``rng``: NumPy generator. Returns ``log_mhi`` [log10 Msun], ``log_mu`` [dex] (n_draws,), ``model_resp``
+    (n_draws, J), each lens model's responsibility softmax_j(log w_j + log p_j(y | x)), ``log_density`` (log p(x) +
+    log p(y | x) + log L, unnormalised [log 1/dex^2]), ``log_flux_constant`` c; with ``n_prior``, ``prior_log_mhi``,
+    ``prior_log_mu`` and ``prior_model_resp`` likewise. Unlike :func:`quadrature_posteriors` it does not warn
+    when the prior's 1e-6 tails reach beyond an emulator's mass range: the caller checks where the posterior lies.
+    """
+    qp, g = _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_source, cosmology, n_x, n_log,
+                   n_lin, 16, False)
+    if qp.n != 1:
+        raise InputError("quadrature_draws is for one source: give one flux and one sigma")
+    prior = reconstruction_prior(prior)
+    nd, npr = int(n_draws), int(n_prior)
+    c, idx = np.unique(qp.cdf[0], return_index=True)
+    x = np.interp(rng.uniform(size=nd), c, qp.log_mhi[idx])
+    x_all = np.concatenate([x, prior_log_mhi_draws(prior, rng, npr)])
+    # every lens model's mixture at every x in one call per emulator (one compiled shape)
+    comps = [tuple(np.asarray(a, float) for a in e.components(jnp.asarray(x_all))) for e in g.emulators]
+    log_wj = np.where(g.weights > 0, np.log(np.maximum(g.weights, 1e-300)), -1e3)
+    lw = np.concatenate([cj[0] + lwj for cj, lwj in zip(comps, log_wj)], axis=-1)  # (n, sum K)
+    m = np.concatenate([cj[1] for cj in comps], axis=-1)
+    s = np.concatenate([cj[2] for cj in comps], axis=-1)
+    owner = np.concatenate([np.full(cj[0].shape[-1], j) for j, cj in enumerate(comps)])
+    y = _conditional_y(rng, x, lw[:nd], m[:nd], s[:nd], g.eg[0] + g.c, g.log_l[0])
+    log_pj = _log_pj(lw[:nd], m[:nd], s[:nd], owner, len(comps), y)  # (nd, J), weights included
+    out = {"log_mhi": x, "log_mu": y, "model_resp": _softmax(log_pj), "log_flux_constant": float(g.c)}
+    f, sg, up = (np.atleast_1d(np.asarray(v, t)) for v, t in ((flux_jyhz, float), (sigma_jyhz, float),
+                                                              (upper_limit, bool)))
+    out["log_density"] = (prior_log_prob(prior, x) + logsumexp_np(log_pj, axis=1)
+                          + flux_log_likelihood((x + y - g.c)[None], f, sg, up)[0])
+    if npr:
+        sl = slice(nd, nd + npr)
+        gumbel = -np.log(-np.log(rng.uniform(size=lw[sl].shape)))
+        k = np.argmax(lw[sl] + gumbel, axis=1)  # component drawn by its weight (Gumbel-max)
+        rows = np.arange(npr)
+        yp = m[sl][rows, k] + s[sl][rows, k] * rng.standard_normal(npr)
+        out.update(prior_log_mhi=x_all[sl], prior_log_mu=yp,
+                   prior_model_resp=_softmax(_log_pj(lw[sl], m[sl], s[sl], owner, len(comps), yp)))
+    return out
+
+
+def prior_log_mhi_draws(prior, rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` draws of log10 M_HI [log10 Msun] from a reconstruction prior, by NumPy (uniform for log-uniform; a
+    component by its weight, then its Gaussian, for the M* mixture)."""
+    if getattr(prior, "kind", "") == "mstar":
+        lw, m, s = (np.asarray(a, float) for a in prior.components())
+        k = rng.choice(lw.size, size=int(n), p=np.exp(lw) / np.exp(lw).sum())
+        return m[k] + s[k] * rng.standard_normal(int(n))
+    lo, hi = prior_support(prior)
+    return rng.uniform(lo, hi, size=int(n))
+
+
+def prior_log_prob(prior, x) -> np.ndarray:
+    """log p(log10 M_HI = ``x``) [log 1/dex] of a reconstruction prior, by NumPy (the values of its ``log_prob``)."""
+    x = np.asarray(x, float)
+    if getattr(prior, "kind", "") == "mstar":
+        lw, m, s = (np.asarray(a, float) for a in prior.components())
+        z = (x[:, None] - m) / s
+        return logsumexp_np(lw - 0.5 * z * z - np.log(s) - 0.5 * math.log(2.0 * math.pi), axis=1)
+    lo, hi = prior_support(prior)
+    return np.where((x >= lo) & (x <= hi), -math.log(hi - lo), -np.inf)
+
+
+def _log_pj(lw, m, s, owner, n_mod: int, y):
+    """log(w_j p_j(y | x)) per draw and lens model from the concatenated components (n, K) of all models."""
+    z = (y[:, None] - m) / s
+    lc = lw - 0.5 * z * z - np.log(s) - 0.5 * math.log(2.0 * math.pi)
+    return np.stack([logsumexp_np(lc[:, owner == j], axis=1) for j in range(n_mod)], axis=1)
+
+
+def _softmax(a):
+    r = np.exp(a - a.max(axis=1, keepdims=True))
+    return r / r.sum(axis=1, keepdims=True)
+
+
+_Y_CHUNK = 256  # draws per call of the compiled conditional sampler (one shape for any number of draws)
+
+
+def _conditional_y(rng, x, lw, m, s, y_off, log_l):
+    """One y per x from the density linear between the nodes y = y_off - x (see :func:`quadrature_draws`), in
+    chunks of :data:`_Y_CHUNK` draws (the last padded)."""
+    n = x.size
+    out = np.empty(n)
+    u = rng.uniform(size=n)
+    for a in range(0, n, _Y_CHUNK):
+        b = min(n, a + _Y_CHUNK)
+        pad = lambda v: np.concatenate([v[a:b], np.repeat(v[b - 1:b], _Y_CHUNK - (b - a), axis=0)])  # noqa: E731
+        y = _conditional_y_kernel(pad(x), pad(lw), pad(m), pad(s), y_off, log_l, pad(u))
+        out[a:b] = np.asarray(y)[:b - a]
+    return out
+
+
+@jax.jit
+def _conditional_y_kernel(x, lw, m, s, y_off, log_l, u):
+    y = y_off[None, :] - x[:, None]  # (n, n_e), increasing along the row
+    lg = mixture_log_prob(lw[:, None, :], m[:, None, :], s[:, None, :], y) + log_l[None, :]
+    g = jnp.exp(lg - jnp.max(lg, axis=1, keepdims=True))
+    h = jnp.diff(y, axis=1)
+    mass = 0.5 * (g[:, 1:] + g[:, :-1]) * h
+    cum = jnp.cumsum(mass, axis=1)
+    ut = u * cum[:, -1]
+    i = jnp.minimum(jnp.sum(cum < ut[:, None], axis=1), mass.shape[1] - 1)  # the cell holding ut
+    take = lambda v, j: jnp.take_along_axis(v, j[:, None], axis=1, mode="promise_in_bounds")[:, 0]  # noqa: E731
+    g0, g1, h0, m0 = take(g, i), take(g, i + 1), take(h, i), take(mass, i)
+    r = ut - (take(cum, i) - m0)
+    slope = (g1 - g0) / h0
+    t = 2.0 * r / (g0 + jnp.sqrt(jnp.maximum(g0 * g0 + 2.0 * slope * r, 0.0)))
+    return take(y, i) + jnp.clip(t, 0.0, h0)

@@ -19,8 +19,9 @@ from ..emulator import Emulator
 from ..errors import EmulatorWarning, InputError
 from .inputs import SourceInput
 from .priors import parse_prior
+from .quadrature import quadrature_draws
 from .sampler import init_unconstrained, run_lanes, run_prior, to_source_axis
-from .stack import Prepared, flux_tables, group_axis, prepare, prior_dominated, subset
+from .stack import Prepared, flux_range, flux_tables, group_axis, prepare, prior_dominated, subset
 from .summary import check_convergence
 
 log = logging.getLogger(__name__)
@@ -56,8 +57,14 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
                      num_samples: int = 1000, seed: int = 0, target_accept_prob: float = 0.85,
                      max_tree_depth: int = 10, dense_mass: bool = True, parametrisation: str = "auto",
                      num_prior_samples: int = 1000, quantile_iter: int = 20, table_shape=(48, 256), block_lanes: int | None = None,
-                     cosmology: Cosmology | None = None, check: bool = True):
-    """Posteriors of log10 M_HI for many sources at once (NUTS), as one ArviZ InferenceData.
+                     cosmology: Cosmology | None = None, check: bool = True, engine: str = "auto"):
+    """Posteriors of log10 M_HI for many sources at once (NUTS or independent draws by quadrature), as one ArviZ
+    InferenceData.
+
+    ``engine``: ``"nuts"`` (below), ``"quadrature"`` (fixed lens-model weights only: every source's posterior
+    is then two-dimensional, and :func:`~.quadrature.quadrature_draws` gives ``num_chains`` x ``num_samples``
+    independent draws of it, exact up to its grids, no Markov chain: the NUTS settings do not apply) or
+    ``"auto"`` (default: quadrature unless the weights are inferred, which couples sources and needs NUTS).
 
     Every source has its own chains (vectorised over sources) unless ``infer_weights`` and
     ``share_weights`` (one set of lens-model weights for all sources, Dirichlet(``dirichlet_alpha``)
@@ -89,10 +96,17 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
         raise InputError(f"dirichlet_alpha must be > 0, got {dirichlet_alpha}")
     if parametrisation not in ("auto", "flux", "mass"):
         raise InputError(f"parametrisation must be 'auto', 'flux' or 'mass', got {parametrisation!r}")
+    if engine not in ENGINES:
+        raise InputError(f"engine must be one of {', '.join(map(repr, ENGINES))}, got {engine!r}")
+    if engine == "quadrature" and infer_weights:
+        raise InputError("engine='quadrature' needs fixed lens-model weights; inferred weights need engine='nuts'")
     sources = [sources] if isinstance(sources, SourceInput) else list(sources)
     prep = prepare(sources, cosmology)
+    if engine == "quadrature" or (engine == "auto" and not infer_weights):
+        flux_range(prep)  # a flux no mass in the prior support can produce: the same named error as NUTS's
+        return _quadrature_idata(sources, prep, int(num_chains), int(num_samples), int(seed),
+                                 int(num_prior_samples), cosmology)
     n_src = len(prep.names)
-    n_mod = prep.weights.shape[1]
     infer_weights = bool(infer_weights)
     if infer_weights and share_weights and n_src > 1:
         if any(lm != prep.lens_models[0] for lm in prep.lens_models):
@@ -199,40 +213,18 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     pr = to_source_axis({k: np.asarray(v)[:, None] for k, v in pr.items()}, mode)
     prior_pred = {"flux_obs": pr.pop("flux_obs")}
     prior_s = {k: v for k, v in pr.items() if k in _POSTERIOR_VARS}
-    src_coord = _unique(prep.names)
-    same_lm = all(lm == prep.lens_models[0] for lm in prep.lens_models)
-    coords = {"source": src_coord, "lens_model": prep.lens_models[0] if same_lm else [f"model{j}" for j in range(n_mod)]}
-    dims = {k: ["source"] for k in ("log_mhi", "log_mu", "mu_hi", "flux_model", "flux_obs")}
-    dims["model_resp"] = ["source", "lens_model"]
-    dims["model_weights"] = ["source", "lens_model"] if mode == "independent" else ["lens_model"]
-    if mode == "independent":
-        for k in stats:
-            dims[k] = ["source"]
+    coords, dims = _coords_dims(prep, mode, stats)
     const = _constant_data(prep)
     const["flux_parametrisation"] = use_flux.astype(np.int8)
     const["convergence_rerun"] = retried
-    if not same_lm:
-        const["lens_model_name"] = np.asarray(prep.lens_models, dtype=str)
-    for k, v in const.items():
-        dims[k] = ["source", "lens_model"] if np.ndim(v) == 2 else ["source"]
-    attrs = {
-        "hilens_version": __version__, "inference_library": "numpyro", "sampler": "NUTS",
-        "sampling_mode": mode, "num_chains": n_c, "num_warmup": int(num_warmup), "num_samples": n_s,
-        "seed": int(seed), "infer_weights": int(infer_weights), "dirichlet_alpha": float(dirichlet_alpha),
-        "target_accept_prob": float(target_accept_prob), "dense_mass": int(bool(dense_mass)),
-        "parametrisation": parametrisation,
-        "prior_kind": prep.prior_kind, "priors": json.dumps([p.describe() for p in prep.priors]),
-        "lens_models": json.dumps(prep.lens_models),
-        "emulators": json.dumps([[{"source": e.source, "lens_model": e.lens_model, "z_source": e.z_source,
-                                   "mhi_range": list(e.mhi_range), "fit_loss": e.fit_info.get("loss"),
-                                   "simset_seed": str(e.provenance.get("seed")),
-                                   "n_draws": e.provenance.get("n_draws")} for e in emus]
-                                 for emus in prep.emulators], default=str),
-        "likelihood": "Normal(S0 | mu M_HI / (49.7 D_L^2), sigma_S); upper limits: Phi((S_lim - S_HI)/sigma_S)",
-    }
-    given = [getattr(s_, "flux_input", None) for s_ in sources]
-    if any(given):
-        attrs["flux_input"] = json.dumps(given)
+    _const_dims(prep, const, dims)
+    attrs = _attrs(prep, int(seed), n_c, n_s, sampler="NUTS", inference_library="numpyro")
+    attrs.update({
+        "sampling_mode": mode, "num_warmup": int(num_warmup), "infer_weights": int(infer_weights),
+        "dirichlet_alpha": float(dirichlet_alpha), "target_accept_prob": float(target_accept_prob),
+        "dense_mass": int(bool(dense_mass)), "parametrisation": parametrisation, "engine": "nuts",
+    })
+    _flux_input_attr(sources, attrs)
     log_lik, post_pred = pointwise_log_likelihood(post["flux_model"], prep.data.flux, prep.data.sigma,
                                                   prep.data.upper, jax.random.fold_in(key, 3))
     idata = az.from_dict(posterior=post, sample_stats=stats, observed_data={"flux_obs": np.asarray(prep.data.flux)},
@@ -243,6 +235,94 @@ def reconstruct_many(sources: Sequence[SourceInput], *, infer_weights: bool = Fa
     if check:
         check_convergence(idata)
     return idata
+
+
+def _quadrature_idata(sources, prep: Prepared, n_c: int, n_s: int, seed: int, n_prior: int, cosmology):
+    """The InferenceData of :func:`reconstruct_many` with ``engine="quadrature"``: per source, n_c x n_s independent
+    posterior draws (:func:`~.quadrature.quadrature_draws`) and ``n_prior`` prior draws (log M_HI from the prior,
+    log mu from the lens-model mixture at it: the generative model), in the groups and variables of the NUTS
+    engine; ``sample_stats`` holds ``lp``, the log posterior density up to a constant."""
+    import arviz as az
+
+    n_src = len(prep.names)
+    post = {k: [] for k in ("log_mhi", "log_mu", "mu_hi", "flux_model", "model_resp")}
+    lp, prior_s, prior_pred = [], {k: [] for k in post}, []
+    for i in range(n_src):
+        f, sg, up = float(prep.data.flux[i]), float(prep.data.sigma[i]), bool(prep.data.upper[i])
+        rng = hrandom.rng(seed, spawn_key=(i,))
+        d = quadrature_draws(prep.emulators[i], f, sg, prep.priors[i], rng, n_c * n_s, weights=prep.weights[i],
+                             upper_limit=up, z_source=float(prep.z_source[i]), cosmology=cosmology, n_prior=n_prior)
+        c = d["log_flux_constant"]
+        for k, v in (("log_mhi", d["log_mhi"]), ("log_mu", d["log_mu"]), ("mu_hi", 10.0 ** d["log_mu"]),
+                     ("flux_model", 10.0 ** (d["log_mhi"] + d["log_mu"] - c)), ("model_resp", d["model_resp"])):
+            post[k].append(v.reshape((n_c, n_s) + v.shape[1:]))
+        lp.append(d["log_density"].reshape(n_c, n_s))
+        fm = 10.0 ** (d["prior_log_mhi"] + d["prior_log_mu"] - c)
+        for k, v in (("log_mhi", d["prior_log_mhi"]), ("log_mu", d["prior_log_mu"]), ("mu_hi", 10.0 ** d["prior_log_mu"]),
+                     ("flux_model", fm), ("model_resp", d["prior_model_resp"])):
+            prior_s[k].append(v[None])
+        prior_pred.append((fm + sg * rng.standard_normal(fm.shape))[None])
+    stack = lambda parts: np.stack(parts, axis=2)  # noqa: E731  (chain, draw, source, ...)
+    post = {k: stack(v) for k, v in post.items()}
+    prior_s = {k: stack(v) for k, v in prior_s.items()}
+    stats = {"lp": stack(lp)}
+    coords, dims = _coords_dims(prep, "independent", stats)
+    const = _constant_data(prep)
+    _const_dims(prep, const, dims)
+    attrs = _attrs(prep, seed, n_c, n_s, sampler="quadrature (independent draws)", inference_library="hilens_infer")
+    attrs.update({"engine": "quadrature", "sampling_mode": "independent", "infer_weights": 0,
+                  "quadrature_grid": "log M_HI: 512 nodes over the prior support; log S_HI: 384 log + 128 linear"})
+    _flux_input_attr(sources, attrs)
+    log_lik, post_pred = pointwise_log_likelihood(post["flux_model"], prep.data.flux, prep.data.sigma,
+                                                  prep.data.upper, jax.random.fold_in(hrandom.key(seed), 3))
+    idata = az.from_dict(posterior=post, sample_stats=stats, observed_data={"flux_obs": np.asarray(prep.data.flux)},
+                         constant_data=const, prior=prior_s, prior_predictive={"flux_obs": stack(prior_pred)},
+                         log_likelihood={"flux_obs": log_lik}, posterior_predictive={"flux_obs": post_pred},
+                         coords=coords, dims=dims, attrs=attrs, posterior_attrs=dict(attrs))
+    _check_posterior_range(idata, prep)
+    return idata
+
+
+def _coords_dims(prep: Prepared, mode: str, stats: dict):
+    n_mod = prep.weights.shape[1]
+    same_lm = all(lm == prep.lens_models[0] for lm in prep.lens_models)
+    coords = {"source": _unique(prep.names),
+              "lens_model": prep.lens_models[0] if same_lm else [f"model{j}" for j in range(n_mod)]}
+    dims = {k: ["source"] for k in ("log_mhi", "log_mu", "mu_hi", "flux_model", "flux_obs")}
+    dims["model_resp"] = ["source", "lens_model"]
+    dims["model_weights"] = ["source", "lens_model"] if mode == "independent" else ["lens_model"]
+    if mode == "independent":
+        for k in stats:
+            dims[k] = ["source"]
+    return coords, dims
+
+
+def _const_dims(prep: Prepared, const: dict, dims: dict):
+    if not all(lm == prep.lens_models[0] for lm in prep.lens_models):
+        const["lens_model_name"] = np.asarray(prep.lens_models, dtype=str)
+    for k, v in const.items():
+        dims[k] = ["source", "lens_model"] if np.ndim(v) == 2 else ["source"]
+
+
+def _attrs(prep: Prepared, seed: int, n_c: int, n_s: int, *, sampler: str, inference_library: str) -> dict:
+    return {
+        "hilens_version": __version__, "inference_library": inference_library, "sampler": sampler,
+        "num_chains": n_c, "num_samples": n_s, "seed": int(seed),
+        "prior_kind": prep.prior_kind, "priors": json.dumps([p.describe() for p in prep.priors]),
+        "lens_models": json.dumps(prep.lens_models),
+        "emulators": json.dumps([[{"source": e.source, "lens_model": e.lens_model, "z_source": e.z_source,
+                                   "mhi_range": list(e.mhi_range), "fit_loss": e.fit_info.get("loss"),
+                                   "simset_seed": str(e.provenance.get("seed")),
+                                   "n_draws": e.provenance.get("n_draws")} for e in emus]
+                                 for emus in prep.emulators], default=str),
+        "likelihood": "Normal(S0 | mu M_HI / (49.7 D_L^2), sigma_S); upper limits: Phi((S_lim - S_HI)/sigma_S)",
+    }
+
+
+def _flux_input_attr(sources, attrs: dict):
+    given = [getattr(s_, "flux_input", None) for s_ in sources]
+    if any(given):
+        attrs["flux_input"] = json.dumps(given)
 
 
 def pointwise_log_likelihood(flux_model, flux_obs, sigma, upper, key):
@@ -268,6 +348,9 @@ def pointwise_log_likelihood(flux_model, flux_obs, sigma, upper, key):
     rep = fm + sg * np.asarray(jax.random.normal(key, fm.shape))
     return log_lik, rep
 
+
+#: the reconstruction engines of :func:`reconstruct_many`
+ENGINES = ("auto", "nuts", "quadrature")
 
 _POSTERIOR_VARS = ("log_mhi", "log_mu", "mu_hi", "flux_model", "model_resp", "model_weights")
 

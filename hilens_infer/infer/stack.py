@@ -12,10 +12,10 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.scipy.special import logsumexp
+from scipy.special import logsumexp as logsumexp_np
 
 from ..cosmology import Cosmology, default_cosmology
-from ..emulator import Emulator, EmulatorArrays, mixture_components, mixture_log_prob
+from ..emulator import Emulator, EmulatorArrays, compiled_components, mixture_components, mixture_log_prob
 from ..errors import InputError
 from ..jaxcache import stored_kernel
 from .inputs import SourceInput, check_source
@@ -23,12 +23,13 @@ from .model import FluxTables, ModelData, log_prior
 
 
 def _pad_emulator(e: Emulator, k: int) -> EmulatorArrays:
-    a = e.arrays()
+    # NumPy throughout the stacking: eager JAX ops would compile a kernel per operation and shape (~50 ms each)
+    a = jax.tree_util.tree_map(np.asarray, e.arrays())
     pad = k - e.n_components
     if pad == 0:
         return a
-    return a._replace(logit=jnp.pad(a.logit, ((0, 0), (0, pad)), constant_values=-40.0),
-                      mean=jnp.pad(a.mean, ((0, 0), (0, pad))), logsd=jnp.pad(a.logsd, ((0, 0), (0, pad))))
+    return a._replace(logit=np.pad(a.logit, ((0, 0), (0, pad)), constant_values=-40.0),
+                      mean=np.pad(a.mean, ((0, 0), (0, pad))), logsd=np.pad(a.logsd, ((0, 0), (0, pad))))
 
 
 @dataclass
@@ -77,9 +78,9 @@ def prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> Prep
                 raise InputError("all emulators of one call need the same spline knots and degree "
                                  f"(refit with the same n_knots); got {len(e.knots)} vs {len(e0.knots)} knots")
     k_max = max(e.n_components for emus in emus_all for e in emus)
-    stacked = [jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[_pad_emulator(e, k_max) for e in emus])
+    stacked = [jax.tree_util.tree_map(lambda *xs: np.stack(xs), *[_pad_emulator(e, k_max) for e in emus])
                for emus in emus_all]
-    emu_arr = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *stacked)
+    emu_arr = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *stacked)
     cosmo = cosmology or default_cosmology()
     zs = np.array([c[1] for c in checked])
     dl = np.asarray(cosmo.luminosity_distance_mpc(zs), dtype=float).reshape(-1)
@@ -98,14 +99,14 @@ def prepare(sources: Sequence[SourceInput], cosmology: Cosmology | None) -> Prep
         psd = np.ones((n_src, q))
         for i, (a, b, c) in enumerate(comps):
             plw[i, :len(a)], pm[i, :len(a)], psd[i, :len(a)] = a, b, c
-        plw = plw - np.asarray(logsumexp(jnp.asarray(plw), axis=1, keepdims=True))
+        plw = plw - logsumexp_np(plw, axis=1, keepdims=True)
         lo = hi = np.zeros(n_src)
-    data = ModelData(emu=emu_arr, log_weights=jnp.log(jnp.clip(jnp.asarray(w), 1e-300)),
-                     flux=jnp.asarray([float(s.flux_jyhz) for s in sources]),
-                     sigma=jnp.asarray([float(s.sigma_jyhz) for s in sources]),
-                     upper=jnp.asarray([bool(s.upper_limit) for s in sources]), log_c=jnp.asarray(log_c),
-                     prior_lo=jnp.asarray(lo), prior_hi=jnp.asarray(hi), prior_logw=jnp.asarray(plw),
-                     prior_mean=jnp.asarray(pm), prior_sd=jnp.asarray(psd))
+    data = ModelData(emu=emu_arr, log_weights=np.log(np.clip(np.asarray(w, float), 1e-300, None)),
+                     flux=np.asarray([float(s.flux_jyhz) for s in sources]),
+                     sigma=np.asarray([float(s.sigma_jyhz) for s in sources]),
+                     upper=np.asarray([bool(s.upper_limit) for s in sources]), log_c=np.asarray(log_c, float),
+                     prior_lo=np.asarray(lo, float), prior_hi=np.asarray(hi, float), prior_logw=np.asarray(plw),
+                     prior_mean=np.asarray(pm), prior_sd=np.asarray(psd))
     return Prepared(data, [c[0] for c in checked], [c[3] for c in checked], zs, dl, w,
                      [s.prior for s in sources], np.asarray(e0.knots), int(e0.degree), prior_kind, emus_all)
 
@@ -136,14 +137,12 @@ def _table_kernel(knots: tuple, degree: int, kind: str):
     return jax.jit(lambda a: jax.lax.map(one, a))
 
 
-def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 8.0) -> FluxTables:
-    """Build :class:`FluxTables` for every source (e range: where prior support and likelihood overlap).
-
-    The e range is the part of [prior support + plausible log mu] that lies within ``n_sigma`` of
-    the measured flux (detections) or below the limit + ``n_sigma`` sigma_S (upper limits); its ``n_e``
-    rows are uniform in e (the densities change on the 0.1-dex scale of the emulators' mass
-    dependence, so ~0.05 dex spacing keeps the interpolated map close to the exact one).
-    """
+def flux_range(prep: Prepared, n_sigma: float = 8.0):
+    """Per source, the range of e = log10(S_HI / s_ref) [dex] where prior support, emulated magnifications and the
+    likelihood overlap (:func:`flux_tables`): returns (c, s_ref, sup, ymin, ymax, ea, eb) with c = log10(s_ref) +
+    log10(49.7 D_L^2), s_ref = max(S0, sigma_S) [Jy Hz], the priors' 1e-7 supports (S, 2) [log10 Msun] and the
+    magnification range [ymin, ymax] [dex]. A flux that no mass in the prior support can produce (within
+    ``n_sigma`` sigma_S) is an InputError naming the source."""
     d = prep.data
     flux = np.asarray(d.flux, dtype=float)
     sig = np.asarray(d.sigma, dtype=float)
@@ -153,8 +152,8 @@ def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 
     c = np.log10(s_ref) + log_c
     sup = np.array([p.support(1e-7) for p in prep.priors])  # (S, 2)
     xg = np.linspace(0.0, 1.0, 33)[:, None] * (sup[:, 1] - sup[:, 0])[None] + sup[:, 0][None]  # (33, S)
-    lw, m, s = (np.asarray(a) for a in mixture_components(d.emu, jnp.asarray(xg)[:, :, None], prep.knots,
-                                                         prep.degree))  # (33, S, J, K)
+    lw, m, s = (np.asarray(a) for a in compiled_components(d.emu, xg[:, :, None], prep.knots,
+                                                          prep.degree))  # (33, S, J, K)
     live = (lw + np.asarray(d.log_weights)[None, :, :, None]) > -25
     ymin = np.where(live, m - 8 * s, np.inf).min(axis=(0, 2, 3))
     ymax = np.where(live, m + 8 * s, -np.inf).max(axis=(0, 2, 3))
@@ -174,6 +173,19 @@ def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 
                          f"{'(upper limit) ' if upper[i] else ''}cannot be produced by any M_HI in the prior support "
                          f"[{sup[i, 0]:.2f}, {sup[i, 1]:.2f}] with the emulated magnifications "
                          f"(log10 mu in [{ymin[i]:.2f}, {ymax[i]:.2f}])")
+    return c, s_ref, sup, ymin, ymax, ea, eb
+
+
+def flux_tables(prep: Prepared, n_e: int = 48, n_y: int = 256, n_sigma: float = 8.0) -> FluxTables:
+    """Build :class:`FluxTables` for every source (e range: where prior support and likelihood overlap).
+
+    The e range is the part of [prior support + plausible log mu] that lies within ``n_sigma`` of
+    the measured flux (detections) or below the limit + ``n_sigma`` sigma_S (upper limits); its ``n_e``
+    rows are uniform in e (the densities change on the 0.1-dex scale of the emulators' mass
+    dependence, so ~0.05 dex spacing keeps the interpolated map close to the exact one).
+    """
+    d = prep.data
+    c, s_ref, sup, ymin, ymax, ea, eb = flux_range(prep, n_sigma)
     pad = 1e-4 * (eb - ea)
     ea, eb = ea + pad, eb - pad
     e_grid = ea[:, None] + np.linspace(0.0, 1.0, int(n_e))[None] * (eb - ea)[:, None]  # (S, n_e)

@@ -19,6 +19,15 @@ from ..outputs import check_output_file
 log = logging.getLogger(__name__)
 
 
+def divergences(idata) -> np.ndarray:
+    """NUTS's divergent-transition flags (chain, draw[, source]) of a posterior; all False for independent draws
+    (the quadrature engine: no Markov chain, so nothing can diverge), which carry no ``diverging`` stat."""
+    st = getattr(idata, "sample_stats", None)
+    if st is not None and "diverging" in st:
+        return np.asarray(st["diverging"].values)
+    return np.zeros(tuple(idata.posterior.sizes[d] for d in ("chain", "draw", "source")), dtype=bool)
+
+
 def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var_names=("log_mhi", "log_mu")) -> dict:
     """Warn (:class:`ConvergenceWarning` + logging) when r_hat > ``rhat_max``, bulk or tail ESS <
     ``ess_min`` (Vehtari et al. 2021, Bayesian Analysis 16, 667, Sec. 4-5) or any divergence. With one chain
@@ -33,7 +42,7 @@ def check_convergence(idata, rhat_max: float = 1.01, ess_min: float = 400.0, var
     ess_b = az.ess(post, method="bulk")
     ess_t = az.ess(post, method="tail")
     src = list(idata.posterior["source"].values)
-    div = np.asarray(idata.sample_stats["diverging"].values)
+    div = divergences(idata)
     out = {"source": src, "r_hat": [], "ess_bulk": [], "ess_tail": [], "n_divergent": [], "ok": []}
     problems = []
     for i, s in enumerate(src):
@@ -75,7 +84,7 @@ def summarize(idata) -> list[dict]:
     lms = [str(v) for v in post["lens_model"].values]
     rhat = az.rhat(post[["log_mhi"]])["log_mhi"].values
     essb = az.ess(post[["log_mhi"]], method="bulk")["log_mhi"].values
-    div = np.asarray(idata.sample_stats["diverging"].values)
+    div = divergences(idata)
     out = []
     qs = [50, 16, 84, 2.5, 97.5]
     for i, s in enumerate(post["source"].values):

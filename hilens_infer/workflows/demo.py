@@ -9,8 +9,9 @@ z = 0.375); source: ``demo-source`` (models/sources/demo-source.toml, z = 0.725,
 3. **validate** it on the other 20 % (PIT KS tests and 16/50/84 % quantiles per mass bin);
 4. **mock**: a galaxy with log10 M_HI = 9.8 and a FRESH ray-traced disk (new orientation and R_c),
    S_HI = mu M_HI / (49.7 D_L^2) (METHOD.md), observed as S0 ~ Normal(S_HI, S_HI / 5) (a 5-sigma detection);
-5. **posterior** of the mock with NUTS (:func:`hilens_infer.infer.reconstruct`, log-uniform prior on
-   [8, 11]); also the posterior with the M*-based prior (quadrature engine, for comparison);
+5. **posterior** of the mock (:func:`hilens_infer.infer.reconstruct`, log-uniform prior on [8, 11]; by default
+   its exact engine for one source with fixed weights, independent draws by quadrature; ``engine="nuts"`` for
+   NumPyro's NUTS); also the posterior with the M*-based prior (quadrature engine, for comparison);
 6. **coverage**: a small simulation-based calibration (:func:`hilens_infer.calibration.run_sbc`, fresh
    ray-traced mocks, quadrature engine) and a small bias experiment at the mock's mass;
 7. **obstime**: MeerKAT UHF time to detect the mock's S_HI at S/N 5 (METHOD.md "Observing time"),
@@ -63,8 +64,9 @@ class DemoConfig:
     """Settings of :func:`run_demo` (``quick()`` gives the small version used by tests and ``--quick``).
 
     ``n_sim`` simulated draws (log10 M_HI ~ ``sim_prior``); ``prior``: reconstruction prior (log-uniform);
-    ``log_mhi_true`` [log10 Msun] and ``snr`` of the mock (sigma_S = S_HI / snr); NUTS settings
-    ``num_chains``, ``num_warmup``, ``num_samples``; ``n_coverage`` SBC mocks and ``n_bias`` noise
+    ``log_mhi_true`` [log10 Msun] and ``snr`` of the mock (sigma_S = S_HI / snr); the posterior's ``engine``
+    (:func:`hilens_infer.infer.reconstruct_many`: ``"auto"``, ``"quadrature"`` or ``"nuts"``), ``num_chains``,
+    ``num_samples`` and NUTS's ``num_warmup``; ``n_coverage`` SBC mocks and ``n_bias`` noise
     realisations (quadrature engine); ``emulator_steps`` = (Adam, L-BFGS) steps of the emulator fit;
     ``band``: MeerKAT band preset of the observing time; ``seed``.
     """
@@ -77,6 +79,7 @@ class DemoConfig:
     num_chains: int = 4
     num_warmup: int = 500
     num_samples: int = 1000
+    engine: str = "auto"
     n_coverage: int = 200
     n_bias: int = 200
     emulator_steps: tuple = (1500, 100)
@@ -85,7 +88,7 @@ class DemoConfig:
 
     @classmethod
     def quick(cls, **kw) -> "DemoConfig":
-        """Small sizes for tests (``hilens demo --quick``): 1200 draws, 2 x 300 NUTS draws, 100 mocks."""
+        """Small sizes for tests (``hilens demo --quick``): 1200 draws, 2 x 300 posterior draws, 100 mocks."""
         base = dict(n_sim=1200, num_chains=2, num_warmup=300, num_samples=300, n_coverage=100, n_bias=100,
                     emulator_steps=(600, 50))
         base.update(kw)
@@ -94,6 +97,13 @@ class DemoConfig:
     def to_dict(self) -> dict:
         """Plain dict (for hashes and the report)."""
         return dataclasses.asdict(self)
+
+
+def _sampler(cfg: DemoConfig) -> str:
+    """The posterior step's engine and sizes, in words."""
+    if cfg.engine == "nuts":
+        return f"NUTS {cfg.num_chains} chains x {cfg.num_samples} (warmup {cfg.num_warmup})"
+    return f"quadrature, {cfg.num_chains} x {cfg.num_samples} independent draws"
 
 
 def _hash(obj) -> str:
@@ -258,7 +268,8 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             idata = reconstruct(emu, mock["flux_obs_jyhz"], mock["sigma_jyhz"], prior, num_chains=int(cfg.num_chains),
-                                num_warmup=int(cfg.num_warmup), num_samples=int(cfg.num_samples), seed=int(cfg.seed))
+                                num_warmup=int(cfg.num_warmup), num_samples=int(cfg.num_samples), seed=int(cfg.seed),
+                                engine=cfg.engine)
         save_posterior(idata, out / "posterior.nc")
         fig = plot_corner(idata)
         save_figure(fig, out / "figures" / "corner.png", dpi=100)
@@ -270,7 +281,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
         return idata, extra
 
     (idata, post_extra), h_post = steps.run(
-        "posterior", f"reconstruct the mock with NUTS ({cfg.num_chains} chains x {cfg.num_samples} draws)",
+        "posterior", f"reconstruct the mock ({_sampler(cfg)})",
         {"emu": h_emu, "mock": h_mock, "cfg": cfg.to_dict()}, ["posterior.nc", "posterior_extra.json",
                                                                "figures/corner.png"],
         do_post, lambda: (load_posterior(out / "posterior.nc"),
@@ -344,7 +355,7 @@ def run_demo(out_dir="demo-report", quick: bool = False, *, config: DemoConfig |
                                     "bin_edges": val["bin_edges"]}},
         "mock": mock,
         "posterior": {**{k: v for k, v in post.items() if k != "source"}, "prior": prior.describe(),
-                      "sampler": f"NUTS {cfg.num_chains} chains x {cfg.num_samples} (warmup {cfg.num_warmup})",
+                      "sampler": _sampler(cfg),
                       "warnings": post_extra.get("warnings", [])},
         "posterior_mstar_prior": post_extra.get("mstar_prior"),
         "coverage": {k: v for k, v in cov["sbc"].items() if k not in ("truths", "model_index", "mu_true", "flux_true",

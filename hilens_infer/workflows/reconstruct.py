@@ -29,7 +29,7 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
                         weights: Sequence[float] | None = None, infer_weights: bool = False,
                         upper_limit: bool = False, velocity_convention: str = "rest", num_chains: int = 4,
                         num_warmup: int = 1000, num_samples: int = 1000, seed: int = 0,
-                        target_accept_prob: float = 0.85, corner=None,
+                        target_accept_prob: float = 0.85, engine: str = "auto", corner=None,
                         progress: Callable | None = None) -> tuple[dict, list]:
     """The posterior of log10 M_HI [log10 Msun] of a lensed flux ``flux`` +- ``sigma`` (Jy Hz, or astropy
     quantities converted at the emulators' z_source in ``velocity_convention``) under ``prior``
@@ -39,7 +39,7 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     simulated draws per model with log M_HI uniform over the prior's support within [6, 12], kept in ``sim_dir``
     (default ``reconstruct_emulators/`` beside ``out_path``) and reused by later calls with the same inputs.
     ``weights``: lens-model weights (default equal); ``infer_weights``: Dirichlet(1) weights; ``upper_limit``: the
-    observation is S0 < ``flux``; NUTS settings as :func:`hilens_infer.infer.reconstruct`; ``corner``: a PNG path
+    observation is S0 < ``flux``; ``engine`` and the sampler settings as :func:`hilens_infer.infer.reconstruct_many`; ``corner``: a PNG path
     for the corner plot; ``progress``: callable(str) for the simulation and fit steps.
 
     Returns (summary, warnings): the summary has :data:`SUMMARY_KEYS`, mu_HI's 68 % interval, r_hat, bulk ESS,
@@ -68,7 +68,7 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
         idata = reconstruct(emus, flux, sigma, pr, upper_limit=upper_limit, weights=weights,
                             velocity_convention=velocity_convention, infer_weights=infer_weights,
                             num_chains=num_chains, num_warmup=num_warmup, num_samples=num_samples, seed=seed,
-                            target_accept_prob=target_accept_prob)
+                            target_accept_prob=target_accept_prob, engine=engine)
     save_posterior(idata, out_path)
     s = summarize(idata)[0]
     out = {k: s[k] for k in SUMMARY_KEYS}

@@ -26,7 +26,7 @@ from hilens_infer.errors import ConvergenceWarning, EmulatorWarning, InputError
 from hilens_infer.plots.infer import plot_corner
 from hilens_infer.simset import SyntheticMuModel, synthetic_simset
 
-FAST = dict(num_chains=4, num_warmup=300, num_samples=500, num_prior_samples=1000)
+FAST = dict(num_chains=4, num_warmup=300, num_samples=500, num_prior_samples=1000, engine="nuts")
 MODEL_B = SyntheticMuModel(base=0.30, slope=-0.10, amp2=0.1)
 PRIOR = I.LogUniformPrior(8.2, 10.8)
 Z = 0.5
@@ -416,7 +416,7 @@ def big():
     return (a, b), [fit_emulator(a.isel(draw=fit)), fit_emulator(b.isel(draw=fit))]
 
 
-SLOW = dict(num_chains=4, num_warmup=1000, num_samples=2500, num_prior_samples=200)
+SLOW = dict(num_chains=4, num_warmup=1000, num_samples=2500, num_prior_samples=200, engine="nuts")
 
 
 def _quantile_se(q, q_tail, p, p_tail, ess):
