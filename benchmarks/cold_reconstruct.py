@@ -1,5 +1,7 @@
 """Wall time of ``hilens reconstruct`` of one source in fresh processes: an empty cache folder, then the same
-folder warm, twice (issue 24: targets <= 10 s empty and <= 3 s warm, default sampling included).
+folder warm, twice (issue 24: targets <= 10 s empty and <= 3 s warm, default sampling included), for each engine
+(``--engines``: the default ``auto``, i.e. the quadrature's independent draws for this fixed-weight source, and
+``nuts``).
 
 Each run is a new Python process running the CLI (``hilens_infer.cli.main``) with ``HILENS_CACHE`` set to one
 temporary folder (the JAX compilation cache and the stored executables live there). A small wrapper around
@@ -59,10 +61,11 @@ def _demo_emulator(folder: Path) -> Path:
     return emu
 
 
-def run_once(emulator: Path, cache: Path, out: Path, args: argparse.Namespace) -> dict:
+def run_once(emulator: Path, cache: Path, out: Path, args: argparse.Namespace, engine: str) -> dict:
     """One fresh process of ``hilens reconstruct``: wall time [s], compile counts and seconds, load average."""
     cmd = [sys.executable, "-c", _WRAPPER, "reconstruct", "--emulators", str(emulator), "--flux", str(args.flux),
-           "--sigma", str(args.sigma), "--prior", args.prior, "--out", str(out), "--seed", str(args.seed), "--json"]
+           "--sigma", str(args.sigma), "--prior", args.prior, "--out", str(out), "--seed", str(args.seed), "--json",
+           "--engine", engine]
     env = dict(os.environ, HILENS_CACHE=str(cache))
     env.pop("HILENS_JAX_CACHE_DIR", None)
     load = os.getloadavg()[0]
@@ -88,28 +91,36 @@ def main(argv=None) -> int:
     ap.add_argument("--prior", default="loguniform:8,11")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--warm-runs", type=int, default=2)
+    ap.add_argument("--engines", default="auto,nuts",
+                    help="comma-separated --engine values, each timed with its own empty cache (default auto,nuts: the "
+                         "default quadrature draws, then NUTS)")
     ap.add_argument("--json", action="store_true", help="print the records as JSON")
     args = ap.parse_args(argv)
     emulator = args.emulator or _demo_emulator(args.demo_dir)
     rows = []
-    with tempfile.TemporaryDirectory(prefix="hilens-cold-") as tmp:
-        cache = Path(tmp) / "cache"
-        cache.mkdir()
-        for i in range(1 + int(args.warm_runs)):
-            rec = run_once(emulator, cache, Path(tmp) / f"posterior{i}.nc", args)
-            rec["cache"] = "empty" if i == 0 else "warm"
-            rows.append(rec)
-    same = all(r["summary"]["log_mhi_median"] == rows[0]["summary"]["log_mhi_median"] for r in rows)
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    for engine in engines:
+        with tempfile.TemporaryDirectory(prefix="hilens-cold-") as tmp:
+            cache = Path(tmp) / "cache"
+            cache.mkdir()
+            for i in range(1 + int(args.warm_runs)):
+                rec = run_once(emulator, cache, Path(tmp) / f"posterior{i}.nc", args, engine)
+                rec.update(cache="empty" if i == 0 else "warm", engine=engine)
+                rows.append(rec)
     if args.json:
         print(json.dumps(rows, indent=1))
-    print(f"{'cache':6} {'wall s':>7} {'import s':>8} {'compiles':>8} {'hits':>5} {'trace s':>7} {'lower s':>7} "
-          f"{'xla s':>6} {'load':>5}  target ratio")
+    print(f"{'engine':10} {'cache':6} {'wall s':>7} {'import s':>8} {'compiles':>8} {'hits':>5} {'trace s':>7} "
+          f"{'lower s':>7} {'xla s':>6} {'load':>5} {'median':>8}  target ratio")
     for r in rows:
         target = TARGET_EMPTY_S if r["cache"] == "empty" else TARGET_WARM_S
-        print(f"{r['cache']:6} {r['wall_s']:7.2f} {r['import_s']:8.2f} {r['compiles']:8d} {r['cache_hits']:5d} "
-              f"{r['trace_s']:7.2f} {r['lower_s']:7.2f} {r['compile_s']:6.2f} {r['load_1min_before']:5.2f}  "
-              f"{r['wall_s'] / target:.2f} of {target:g} s")
-    print(f"same posterior median in every run: {same}; cpu count {os.cpu_count()}")
+        print(f"{r['engine']:10} {r['cache']:6} {r['wall_s']:7.2f} {r['import_s']:8.2f} {r['compiles']:8d} "
+              f"{r['cache_hits']:5d} {r['trace_s']:7.2f} {r['lower_s']:7.2f} {r['compile_s']:6.2f} "
+              f"{r['load_1min_before']:5.2f} {r['summary']['log_mhi_median']:8.4f}  {r['wall_s'] / target:.2f} of "
+              f"{target:g} s")
+    for engine in engines:
+        med = {r["summary"]["log_mhi_median"] for r in rows if r["engine"] == engine}
+        print(f"{engine}: same posterior median in every run: {len(med) == 1}")
+    print(f"cpu count {os.cpu_count()}")
     return 0
 
 

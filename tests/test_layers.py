@@ -3,7 +3,9 @@
 Every ``import`` of ``hilens_infer`` is read with ``ast``: at module level, inside functions and under
 ``if TYPE_CHECKING`` alike. The test fails on an import of a layer a package may not use, on any cycle
 of modules (function-local imports included, so no cycle hides behind a lazy import), on a
-``hilens_infer`` import inside a function outside ``cli/`` and the root's PEP 562 ``__getattr__``, and on a
+``hilens_infer`` import inside a function outside ``cli/``, ``workflows/`` (the two top layers: one command's
+optional branches import their layers when taken, which keeps every ``hilens`` call's start-up short) and the
+root's PEP 562 ``__getattr__``, and on a
 ``_name`` imported from another module (by the package or by the tests).
 """
 from __future__ import annotations
@@ -175,10 +177,10 @@ def test_imports_at_module_level():
         for target, _, where, line in imports[path]:
             if where == "module":
                 continue
-            if _group(mod) == "cli" or (mod == "hilens_infer" and where == "function:__getattr__"):
+            if _group(mod) in ("cli", "workflows") or (mod == "hilens_infer" and where == "function:__getattr__"):
                 continue
             bad.append(f"{path.relative_to(REPO)}:{line} imports {target} ({where})")
-    assert not bad, "hilens_infer imports outside module level (allowed only in cli/):\n" + "\n".join(bad)
+    assert not bad, "hilens_infer imports outside module level (allowed only in cli/ and workflows/):\n" + "\n".join(bad)
 
 
 @pytest.mark.parametrize("where", ["package", "tests"])

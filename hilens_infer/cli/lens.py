@@ -48,10 +48,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from ..cosmology import Cosmology
 from ..errors import InputError
-from ..lens.base import model_cosmology
-from ..lens.lenstool import check_images, load_lens_model, read_chires, read_image_catalogue, redshifts_from_chires
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -101,8 +98,9 @@ def register(subparsers) -> argparse.ArgumentParser:
                          "image set of the model's cluster")
     pc.add_argument("--images", metavar="CAT", default=None,
                     help="common image set: a lens-descriptor name (its image catalogue, e.g. "
-                         "abells1063-caminha2016) or a catalogue file; default per cluster: "
-                         + ", ".join(f"{k}: {v}" for k, v in sorted(_default_image_sets().items())))
+                         "abells1063-caminha2016) or a catalogue file; default per cluster: its common image set "
+                         "(hilens_infer.images.DEFAULT_IMAGE_SETS: the Caminha 2016 set for S1063, the CATS "
+                         "constraint catalogues for A2744 and A370)")
     pc.add_argument("--z-from", metavar="CHIRES", default=None,
                     help="take system redshifts from Lenstool's chires.dat (includes optimised ones; Lenstool mode)")
     pc.add_argument("--barycentre", choices=("magnification", "mean"), default="magnification",
@@ -214,9 +212,12 @@ def _floats(text: str, what: str, n: int | None = None) -> list:
     return vals
 
 
-def _cosmology(choice: str, model) -> Cosmology:
+def _cosmology(choice: str, model):
     """``--cosmology``: ``"model"``: the model's own (Lenstool's ``cosmologie`` block), else Planck 2015;
     ``"planck15"``: Planck 2015 (METHOD.md)."""
+    from ..cosmology import Cosmology
+    from ..lens.base import model_cosmology
+
     if choice == "planck15":
         return Cosmology.planck15()
     if choice != "model":
@@ -326,7 +327,7 @@ def run_list(args) -> int:
 
 def _lenstool_model(spec: str):
     """``best.par[#K]``, or a lens-catalogue name (``NAME[#K]``) of a Lenstool model."""
-    from ..lens.lenstool import LenstoolModel
+    from ..lens.lenstool import LenstoolModel, load_lens_model
     from ..lens.registry import load_lens
 
     if str(spec).split("#", 1)[0].strip().endswith(".par"):
@@ -380,16 +381,11 @@ def run_info(args) -> int:
     return 0
 
 
-def _default_image_sets() -> dict:
-    from ..images import DEFAULT_IMAGE_SETS
-
-    return DEFAULT_IMAGE_SETS
-
-
 def run_check_images(args) -> int:
     """``hilens lens check-images MODEL CATALOGUE`` (Lenstool's chires.dat), or the common-set score
     (:func:`run_score_images`) for @CLUSTER, a non-Lenstool model, --images or no CATALOGUE."""
-    from ..lens.lenstool import LenstoolModel
+    from ..lens.lenstool import (LenstoolModel, check_images, load_lens_model, read_chires, read_image_catalogue,
+                                 redshifts_from_chires)
     from ..lens.registry import load_lens
 
     spec = str(args.model).strip()

@@ -18,6 +18,7 @@ import numpy as np
 
 from .._version import __version__
 from ..errors import FileFormatError, InputError, read_text
+from ..jaxcache import stored_kernel
 from ..outputs import write_text_atomic
 from ..schema import check_keys
 from .io import FORMAT_NAME, FORMAT_VERSION, MODEL_KEYS, TOP_KEYS, checksum, jsonable
@@ -151,8 +152,9 @@ class Emulator:
         return _kernels(tuple(float(v) for v in self.knots), int(self.degree))
 
     def components(self, log_mhi):
-        """(log weights, means [dex], widths [dex]) of the mixture at ``log_mhi``, shape ``log_mhi.shape + (K,)``."""
-        return self._kern()["components"](self.arrays(), jnp.asarray(log_mhi, dtype=jnp.float64))
+        """(log weights, means [dex], widths [dex]) of the mixture at ``log_mhi``, shape ``log_mhi.shape + (K,)``
+        (:func:`compiled_components`)."""
+        return compiled_components(self.arrays(), log_mhi, self.knots, self.degree)
 
     def log_prob(self, log_mu, log_mhi):
         """log p(log10 mu | log10 M_HI) [log of 1/dex], broadcasting ``log_mu`` against ``log_mhi``."""
@@ -336,10 +338,17 @@ def _kernels(knots: tuple, degree: int) -> dict:
 
 def compiled_components(arr, log_mhi, knots, degree: int):
     """:func:`~.mixture.mixture_components` of the arrays ``arr`` at ``log_mhi`` [log10 Msun] through one compiled
-    kernel per knot vector and degree (as :meth:`Emulator.components`; called eagerly, each of its operations would
-    compile a kernel of its own): (log weights, means [dex], widths [dex]), shape ``broadcast + (K,)``."""
-    return _kernels(tuple(float(v) for v in knots), int(degree))["components"](arr, jnp.asarray(log_mhi,
-                                                                                               dtype=jnp.float64))
+    kernel per knot vector and degree (called eagerly, each of its operations would compile a kernel of its own),
+    kept as a stored executable per argument shape (``jaxcache.stored_kernel``: a later process loads it instead of
+    tracing the B-spline recursion again, ~0.2 s): (log weights, means [dex], widths [dex]), shape
+    ``broadcast + (K,)``."""
+    kn = tuple(float(v) for v in knots)
+    args = (jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=jnp.float64), arr),
+            jnp.asarray(log_mhi, dtype=jnp.float64))
+    jitted = _kernels(kn, int(degree))["components"]
+    if any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(args)):
+        return jitted(*args)  # inside a trace: part of the caller's program
+    return stored_kernel("emulator-components", jitted, *args, key={"knots": kn, "degree": int(degree)})(*args)
 
 
 def load_emulator(path) -> Emulator:

@@ -17,22 +17,38 @@ these and prints). They may use every layer of the package but :mod:`hilens_infe
   ``forecast``);
 * :mod:`.survey`: :func:`survey_from_files` (``hilens survey``);
 * :mod:`.cache`: :func:`cache_folders`, :func:`clear_cache_folders` (``hilens cache``).
+
+The names are imported on first use (PEP 562 ``__getattr__``): a command imports its own workflow module, not all
+twelve (importing them all costs ~1.5 s of every ``hilens`` call: the simulation, calibration and plotting layers).
 """
 from __future__ import annotations
 
-from .cache import cache_folders, clear_cache_folders
-from .calibrate import run_calibration
-from .catalog import select_to_dir
-from .demo import DEMO_LENS, DEMO_SOURCE, DemoConfig, run_demo
-from .emulate import fit_emulator_file, validate_emulator_file
-from .magnify import magnify_at
-from .population import fit_population_file, forecast_to_dir
-from .reconstruct import reconstruct_to_file
-from .simulate import campaign_from_specs, simulate_source, simulation_config, summarize_dir
-from .survey import survey_from_files
-from .systematics import run_systematics
+import importlib
+
+#: public name -> the workflow module that defines it
+_WHERE = {
+    "cache_folders": "cache", "clear_cache_folders": "cache", "run_calibration": "calibrate",
+    "select_to_dir": "catalog", "DEMO_LENS": "demo", "DEMO_SOURCE": "demo", "DemoConfig": "demo", "run_demo": "demo",
+    "fit_emulator_file": "emulate", "validate_emulator_file": "emulate", "magnify_at": "magnify",
+    "fit_population_file": "population", "forecast_to_dir": "population", "reconstruct_to_file": "reconstruct",
+    "campaign_from_specs": "simulate", "simulate_source": "simulate", "simulation_config": "simulate",
+    "summarize_dir": "simulate", "survey_from_files": "survey", "run_systematics": "systematics",
+}
 
 __all__ = ["DEMO_LENS", "DEMO_SOURCE", "DemoConfig", "run_demo", "simulation_config", "simulate_source",
            "campaign_from_specs", "summarize_dir", "select_to_dir", "fit_emulator_file", "validate_emulator_file",
            "reconstruct_to_file", "magnify_at", "run_systematics", "run_calibration", "fit_population_file",
            "forecast_to_dir", "survey_from_files", "cache_folders", "clear_cache_folders"]
+
+
+def __getattr__(name):
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{mod}"), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

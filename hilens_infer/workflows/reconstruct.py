@@ -2,20 +2,18 @@
 
 From emulator files, or from a source and its lens models (``@CLUSTER``: every model of the cluster), whose
 ensembles and emulators are simulated and fitted where missing and reused where present
-(:func:`hilens_infer.calibration.prepare.emulators_for`), to the posterior of the intrinsic HI mass (NUTS,
-:func:`hilens_infer.infer.reconstruct`) written as netCDF, with its summary.
+(:func:`hilens_infer.calibration.prepare.emulators_for`), to the posterior of the intrinsic HI mass
+(:func:`hilens_infer.infer.reconstruct`: exact quadrature draws for fixed weights, NUTS for inferred ones) written
+as netCDF, with its summary.
 """
 from __future__ import annotations
 
 import warnings
 from pathlib import Path
 from typing import Callable, Sequence
-from ..calibration.prepare import emulators_for
 from ..emulator import load_emulator
 from ..errors import InputError
 from ..infer import parse_prior, reconstruct, save_posterior, summarize
-from ..plots import plot_corner, save_figure
-from ..simulate.priors import LOG_MHI_LIMITS
 
 __all__ = ["reconstruct_to_file"]
 
@@ -54,6 +52,10 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     if emulators:
         emus = [load_emulator(p) for p in emulators]
     elif source and lens_specs:
+        # imported in this branch only: the simulation layers cost ~1 s of start-up that emulator files do not need
+        from ..calibration.prepare import emulators_for
+        from ..simulate.priors import LOG_MHI_LIMITS
+
         lo, hi = pr.support()
         lo, hi = max(lo, LOG_MHI_LIMITS[0]), min(hi, LOG_MHI_LIMITS[1])
         sim_dir = sim_dir or (Path(out_path).parent / "reconstruct_emulators")
@@ -77,6 +79,8 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     if built is not None:
         out["emulators"] = [str(p) for _, _, p in built]
     if corner:
+        from ..plots import plot_corner, save_figure
+
         fig = plot_corner(idata)
         save_figure(fig, corner, dpi=100)
         out["corner"] = str(corner)
