@@ -13,7 +13,10 @@ machine running other jobs the times are not comparable.
     python benchmarks/cold_reconstruct.py                       # makes the demo's emulator if needed
     python benchmarks/cold_reconstruct.py --emulator EMU.json --json
 
-Exit status 0; the ratios against the targets are printed (below 1: met).
+    python benchmarks/cold_reconstruct.py --population POP/population.csv   # also 'hilens population fit'
+
+Exit status 0; the ratios against the targets are printed (below 1: met; the population fit has no target of its
+own, the ratio is against the reconstruct targets).
 """
 from __future__ import annotations
 
@@ -62,10 +65,15 @@ def _demo_emulator(folder: Path) -> Path:
 
 
 def run_once(emulator: Path, cache: Path, out: Path, args: argparse.Namespace, engine: str) -> dict:
-    """One fresh process of ``hilens reconstruct``: wall time [s], compile counts and seconds, load average."""
-    cmd = [sys.executable, "-c", _WRAPPER, "reconstruct", "--emulators", str(emulator), "--flux", str(args.flux),
-           "--sigma", str(args.sigma), "--prior", args.prior, "--out", str(out), "--seed", str(args.seed), "--json",
-           "--engine", engine]
+    """One fresh process of ``hilens reconstruct`` (``engine`` "population": ``hilens population fit`` of
+    ``args.population``): wall time [s], compile counts and seconds, load average."""
+    if engine == "population":
+        cmd = [sys.executable, "-c", _WRAPPER, "population", "fit", str(args.population), "--out", str(out),
+               "--seed", str(args.seed), "--json"]
+    else:
+        cmd = [sys.executable, "-c", _WRAPPER, "reconstruct", "--emulators", str(emulator), "--flux", str(args.flux),
+               "--sigma", str(args.sigma), "--prior", args.prior, "--out", str(out), "--seed", str(args.seed),
+               "--json", "--engine", engine]
     env = dict(os.environ, HILENS_CACHE=str(cache))
     env.pop("HILENS_JAX_CACHE_DIR", None)
     load = os.getloadavg()[0]
@@ -82,6 +90,12 @@ def run_once(emulator: Path, cache: Path, out: Path, args: argparse.Namespace, e
     return rec
 
 
+def _headline(rec: dict) -> float:
+    """The run's headline number: the posterior median of log M_HI (reconstruct) or of alpha (population fit)."""
+    summ = rec["summary"]
+    return float(summ["log_mhi_median"] if "log_mhi_median" in summ else summ["alpha_median"])
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--emulator", type=Path, help="emulator JSON (default: the quick demo's, made if missing)")
@@ -94,11 +108,13 @@ def main(argv=None) -> int:
     ap.add_argument("--engines", default="auto,nuts",
                     help="comma-separated --engine values, each timed with its own empty cache (default auto,nuts: the "
                          "default quadrature draws, then NUTS)")
+    ap.add_argument("--population", type=Path, default=None,
+                    help="a population table (hilens population simulate): also time 'hilens population fit' of it")
     ap.add_argument("--json", action="store_true", help="print the records as JSON")
     args = ap.parse_args(argv)
     emulator = args.emulator or _demo_emulator(args.demo_dir)
     rows = []
-    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()] + (["population"] if args.population else [])
     for engine in engines:
         with tempfile.TemporaryDirectory(prefix="hilens-cold-") as tmp:
             cache = Path(tmp) / "cache"
@@ -115,10 +131,9 @@ def main(argv=None) -> int:
         target = TARGET_EMPTY_S if r["cache"] == "empty" else TARGET_WARM_S
         print(f"{r['engine']:10} {r['cache']:6} {r['wall_s']:7.2f} {r['import_s']:8.2f} {r['compiles']:8d} "
               f"{r['cache_hits']:5d} {r['trace_s']:7.2f} {r['lower_s']:7.2f} {r['compile_s']:6.2f} "
-              f"{r['load_1min_before']:5.2f} {r['summary']['log_mhi_median']:8.4f}  {r['wall_s'] / target:.2f} of "
-              f"{target:g} s")
+              f"{r['load_1min_before']:5.2f} {_headline(r):8.4f}  {r['wall_s'] / target:.2f} of {target:g} s")
     for engine in engines:
-        med = {r["summary"]["log_mhi_median"] for r in rows if r["engine"] == engine}
+        med = {_headline(r) for r in rows if r["engine"] == engine}
         print(f"{engine}: same posterior median in every run: {len(med) == 1}")
     print(f"cpu count {os.cpu_count()}")
     return 0

@@ -54,13 +54,13 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
                 pytest.fail(f"notebook {name[:2]} needs ../shared/data (HILENS_REQUIRE_DATA=1)")
             pytest.skip(f"shared data absent: notebook {name[:2]} skipped itself")
     if name.startswith("02"):
-        assert "NUTS:" in text and "quadrature:" in text
+        assert "draws:" in text and "quadrature:" in text
     if name.startswith("04"):
         assert "image-set weights" in text and "max/min of the medians" in text and "width / equal" in text
     if name.startswith("06"):
         assert "targets ranked" in text and "top target" in text and "median ratio" in text
     if name.startswith("01"):
-        assert "NUTS:" in text and "h for S/N = 5" in text
+        assert "draws:" in text and "h for S/N = 5" in text
     if name.startswith("03"):
         assert "verdict:" in text and "SBC (quadrature" in text
     if name.startswith("05"):
