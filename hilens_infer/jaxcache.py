@@ -260,6 +260,18 @@ def stored_kernel(name: str, fn, *example_args, key: dict | None = None, test_ru
         return out
 
 
+def run_stored(name: str, fn, *args, key: dict | None = None):
+    """``fn(*args)`` through its stored executable (:func:`stored_kernel` with ``test_run=False``: for a kernel whose
+    one run is the whole job, e.g. a NUTS run), falling back to ``fn`` itself if the loaded executable raises."""
+    stored = stored_kernel(name, fn, *args, key=key, test_run=False)
+    try:
+        return stored(*args)
+    except Exception:  # noqa: BLE001 -- an executable that loads but cannot run: the jitted function is right
+        if stored is fn:
+            raise
+        return fn(*args)
+
+
 def _init_custom_calls() -> None:
     """Make the CPU's LAPACK kernels callable before an executable is deserialized. jaxlib fills their function
     pointers (from SciPy's LAPACK) only when a linear-algebra op is first lowered; an executable loaded from disk

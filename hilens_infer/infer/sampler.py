@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..emulator import mixture_components, mixture_quantile
-from ..jaxcache import stored_kernel
+from ..jaxcache import run_stored, stored_kernel
 from .model import FluxTables, hi_mass_model, hi_mass_model_flux
 from .stack import Prepared, subset
 
@@ -100,13 +100,7 @@ def run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
         # it instead of tracing (~5 s), lowering and compiling it again; keyed by the configuration (model key,
         # warmup and draw counts, target acceptance, tree depth, mass matrix) and numpyro's version (its code is
         # traced into the program). Not test-run on load: one run is a whole NUTS run.
-        stored = stored_kernel("nuts", runner, *call, key=_runner_key(runner_args), test_run=False)
-        try:
-            out = stored(*call)
-        except Exception:  # noqa: BLE001 -- an executable that loads but cannot run: the jitted runner is right
-            if stored is runner:
-                raise
-            out = runner(*call)
+        out = run_stored("nuts", runner, *call, key=runner_key(runner_args))
     else:
         out = runner(*call)
     nl = len(lead)
@@ -114,7 +108,7 @@ def run_lanes(runner_args: tuple, keys, init, gargs, block_lanes: int):
         (g, c) + a.shape[nl:]), out)
 
 
-def _runner_key(args) -> dict:
+def runner_key(args) -> dict:
     """What a compiled runner depends on besides its arguments' shapes (``jaxcache.stored_kernel``'s ``key``): the
     runner's configuration tuple and numpyro's version."""
     import numpyro
@@ -125,7 +119,7 @@ def _runner_key(args) -> dict:
 def run_prior(model_key: tuple, n: int, keys, gargs):
     """``n`` prior-predictive draws per group (:func:`prior_runner`) from its stored executable
     (``jaxcache.stored_kernel``; test-run on load, a run takes milliseconds)."""
-    fn = stored_kernel("prior", prior_runner(model_key, n), keys, gargs, key=_runner_key((model_key, n)))
+    fn = stored_kernel("prior", prior_runner(model_key, n), keys, gargs, key=runner_key((model_key, n)))
     return fn(keys, gargs)
 
 

@@ -12,6 +12,8 @@ import numpy as np
 
 from .. import random as hrandom
 from ..errors import InputError
+from ..infer.sampler import runner_key
+from ..jaxcache import run_stored
 from .likelihood import (LOG_MHI_GRID, LikelihoodTables, draw_log_mhi, draw_log_mu, likelihood_tables,
                          marginal_log_l, replicate_fluxes)
 from .model import (LOG_MSTAR_PIVOT, Hyperpriors, PopulationData, population_model, population_model_marginal,
@@ -61,14 +63,15 @@ def _runner(parametrisation: str, fit_gamma: bool, num_warmup: int, num_samples:
     def one_lane(k, z0, data, hyper):
         st = init_kernel(z0, num_warmup, dense_mass=dense, target_accept_prob=target_accept_prob,
                          max_tree_depth=max_tree_depth, model_args=(data, hyper), rng_key=k)
-        st, _ = jax.lax.scan(lambda st, _: (sample_kernel(st, model_args=(data, hyper)), None), st, None,
-                             length=num_warmup)
 
-        def samp(st, _):
+        # warmup and sampling in one scan (the kernel adapts while its step counter is below num_warmup): the NUTS
+        # step is traced, lowered and compiled once instead of twice; the warmup steps' outputs are dropped
+        def step(st, _):
             st = sample_kernel(st, model_args=(data, hyper))
             return st, (st.z, st.diverging, st.num_steps)
 
-        _, (z_tr, div, nsteps) = jax.lax.scan(samp, st, None, length=num_samples)
+        _, tr = jax.lax.scan(step, st, None, length=num_warmup + num_samples)
+        z_tr, div, nsteps = jax.tree_util.tree_map(lambda a: a[num_warmup:], tr)
         sites = jax.vmap(lambda zz: constrain_fn(model, (data, hyper), {}, zz, return_deterministic=True))(z_tr)
         return sites, div, nsteps
 
@@ -121,9 +124,12 @@ def run_nuts(datas, hyper: Hyperpriors, *, fit_gamma: bool = False, num_warmup: 
     key = hrandom.key(int(seed))
     z0 = _init_points(jax.random.fold_in(key, 1), hyper, n_pop * c, datas[0].log_l.shape[0], parametrisation,
                       fit_gamma)
-    runner = _runner(parametrisation, bool(fit_gamma), int(num_warmup), int(num_samples), float(target_accept_prob),
-                     int(max_tree_depth))
-    sites, div, nsteps = runner(jax.random.split(key, n_pop * c), z0, stacked, ha)
+    cfg = (parametrisation, bool(fit_gamma), int(num_warmup), int(num_samples), float(target_accept_prob),
+           int(max_tree_depth))
+    # the compiled NUTS program kept on disk (jaxcache.run_stored): a later process of the same shapes loads it
+    # instead of tracing (~5 s), lowering and compiling it again
+    sites, div, nsteps = run_stored("population-nuts", _runner(*cfg), jax.random.split(key, n_pop * c), z0, stacked,
+                                    ha, key=runner_key(cfg))
     r = lambda a: np.asarray(a).reshape((n_pop, c) + np.asarray(a).shape[1:])  # noqa: E731
     return {"sites": {k: r(v) for k, v in sites.items()}, "diverging": r(div), "num_steps": r(nsteps)}
 
