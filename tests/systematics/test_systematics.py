@@ -39,8 +39,10 @@ def test_two_models_shift_the_mass_by_their_magnification_ratio(tmp_path):
     from hilens_infer.workflows import run_systematics
 
     cfg = SimulationConfig(n=600, prior="uniform:8,11", chunk=1000, seed=1, settings=FAST_GRID_SETTINGS)
+    # NUTS in the generative ("mass") coordinates: one run, where "auto" tried flux coordinates first and reran
+    # twice (a third of the test's time each); the assertions below hold for either
     res = run_systematics("demo-source", [DEMO, HEAVY], ["demo", "heavy"], config=cfg, out_dir=tmp_path,
-                              nuts={"num_warmup": 300, "num_samples": 500}, seed=2, weights=[3, 1],
+                              nuts={"num_warmup": 300, "num_samples": 500, "parametrisation": "mass"}, seed=2, weights=[3, 1],
                               inferred="nuts")
     print(res.table())
     a, b = res.posteriors["demo alone"], res.posteriors["heavy alone"]
