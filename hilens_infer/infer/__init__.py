@@ -1,4 +1,5 @@
-"""From a measured (lensed) HI flux to the intrinsic HI mass: NumPyro model, NUTS, ArviZ output.
+"""From a measured (lensed) HI flux to the intrinsic HI mass: NumPyro model, NUTS or exact quadrature draws,
+ArviZ output.
 
 METHOD.md "Inference": p(M_HI | S0) ∝ p(M_HI) ∫ p(S0 | S_HI) p(S_HI | M_HI) dS_HI with
 S_HI = mu_HI M_HI / (49.7 D_L^2) and mu_HI ~ p(mu | M_HI) from the per-source simulations,
@@ -23,6 +24,10 @@ closed form, and the posterior probability of each model is the mean responsibil
   lens-model mixture at x, solved by safeguarded Newton iterations with implicit-function gradients
   (:func:`hilens_infer.emulator.mixture_quantile`); the prior becomes p(x) Normal(z).
 
+Engines (:func:`reconstruct_many`'s ``engine``): with fixed lens-model weights each source's posterior is
+two-dimensional, and the default draws it exactly by quadrature (:func:`quadrature_draws`, independent draws, no
+Markov chain); inferred weights couple the lens models (and, shared, the sources) and use NUTS.
+
 Sources are independent unless lens-model weights are inferred and shared: then one joint NUTS
 runs over all sources (a numpyro plate); otherwise every source gets its own NUTS chains (own
 step size and dense mass matrix), vectorised with ``jax.vmap`` and run block by block.
@@ -44,7 +49,7 @@ from .grid import GridPosterior, grid_posterior
 from .inputs import SourceInput
 from .model import FluxTables, ModelData, hi_mass_model, hi_mass_model_flux
 from .priors import LogUniformPrior, MstarPrior, parse_prior
-from .quadrature import QuadraturePosteriors, quadrature_posteriors
+from .quadrature import QuadraturePosteriors, quadrature_draws, quadrature_posteriors
 from .reconstruction import pointwise_log_likelihood, reconstruct, reconstruct_many
 from .summary import check_convergence, load_posterior, save_posterior, summarize
 
@@ -52,5 +57,5 @@ __all__ = [
     "LogUniformPrior", "MstarPrior", "parse_prior", "SourceInput",
     "hi_mass_model", "hi_mass_model_flux", "ModelData", "FluxTables", "reconstruct", "reconstruct_many", "pointwise_log_likelihood", "summarize", "save_posterior", "load_posterior",
     "check_convergence", "grid_posterior", "GridPosterior", "QuadraturePosteriors",
-    "quadrature_posteriors",
+    "quadrature_posteriors", "quadrature_draws",
 ]
