@@ -28,8 +28,43 @@ def register(sub) -> None:
     p.add_argument("--supersample", type=int, default=None, help="sub-rays per pixel per axis (default 2)")
     p.add_argument("--search", type=float, default=None, help="half-size of the image search box, arcsec")
     p.add_argument("--image", default=None, type=output_file(".fits", ".fit", ".fts", what="--image"), help="write the lensed image to this FITS file (Jy Hz/arcsec^2)")
+    line = p.add_argument_group("the 21-cm line (from the same rays; docs/velocity.md)")
+    line.add_argument("--spectrum", default=None, type=output_file(".csv", what="--spectrum"),
+                      help="write the intrinsic and lensed line to this CSV: freq_mhz, velocity_kms (source frame), "
+                           "radio/optical velocities, flux_intrinsic_jy, flux_lensed_jy, mu, channel_width_hz per "
+                           "channel")
+    line.add_argument("--cube", default=None, type=output_file(".fits", ".fit", ".fts", what="--cube"),
+                      help="write the lensed cube to this FITS file (RA/Dec/FREQ WCS; Jy/pixel, or Jy/beam with "
+                           "--beam)")
+    line.add_argument("--channel-kms", type=float, default=10.0, help="channel width, km/s (source frame; default 10)")
+    line.add_argument("--beam", default=None, metavar="BMAJ[,BMIN[,BPA]]",
+                      help="convolve the cube with this Gaussian beam: FWHM arcsec (BMIN = BMAJ unless given), BPA "
+                           "deg East of North")
+    line.add_argument("--log-mstar", type=float, default=None,
+                      help="log10 stellar mass (Msun): the flat rotation speed from the Lelli et al. 2019 baryonic "
+                           "Tully-Fisher relation (M_b = M* + 1.33 M_HI)")
+    line.add_argument("--vflat", type=float, default=None, help="flat rotation speed, km/s (instead of --log-mstar)")
+    line.add_argument("--sigma-v", type=float, default=None,
+                      help="HI velocity dispersion, km/s (default 11.7, Mogotsi et al. 2016)")
+    line.add_argument("--curve", choices=("arctan", "polyex"), default="arctan", help="rotation curve (default arctan)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
+
+
+def _beam(text):
+    """``--beam BMAJ[,BMIN[,BPA]]`` as (BMAJ, BMIN, BPA) [arcsec, arcsec, deg]."""
+    from ..errors import InputError
+
+    try:
+        vals = [float(v) for v in str(text).split(",")]
+    except ValueError:
+        raise InputError(f"--beam must be BMAJ[,BMIN[,BPA]] in arcsec (and deg), got {text!r}") from None
+    if not 1 <= len(vals) <= 3 or not all(math.isfinite(v) for v in vals):
+        raise InputError(f"--beam must be one to three finite numbers BMAJ[,BMIN[,BPA]], got {text!r}")
+    bmaj = in_range("--beam BMAJ", vals[0], 0.0, None, lo_open=True, unit="arcsec")
+    bmin = in_range("--beam BMIN", vals[1] if len(vals) > 1 else bmaj, 0.0, bmaj, lo_open=True,
+                    unit="arcsec (at most BMAJ)")
+    return bmaj, bmin, vals[2] if len(vals) > 2 else 0.0
 
 
 def run(args) -> int:
@@ -56,8 +91,32 @@ def run(args) -> int:
     if args.search is not None:
         kw["search_half_size_arcsec"] = args.search
     settings = GridSettings(**kw)
+    line = None
+    wants_line = args.spectrum or args.cube
+    if wants_line or args.beam or args.log_mstar is not None or args.vflat is not None:
+        from ..errors import InputError
+        from ..hi.kinematics import SIGMA_HI_KMS
+        from ..workflows.magnify import LineSettings
+
+        if not wants_line:
+            raise InputError("--beam, --log-mstar and --vflat describe the line: give --spectrum and/or --cube")
+        if (args.log_mstar is None) == (args.vflat is None):
+            raise InputError("--spectrum/--cube need exactly one of --log-mstar (the flat speed from the baryonic "
+                             "Tully-Fisher relation) or --vflat KMS")
+        if args.beam and not args.cube:
+            raise InputError("--beam convolves the cube: give --cube")
+        in_range("--channel-kms", args.channel_kms, 0.0, 500.0, lo_open=True, unit="km/s")
+        if args.log_mstar is not None:
+            in_range("--log-mstar", args.log_mstar, 4.0, 13.0, unit="(log10 Msun)")
+        if args.vflat is not None:
+            in_range("--vflat", args.vflat, 0.0, 1000.0, lo_open=True, unit="km/s")
+        sigma = SIGMA_HI_KMS if args.sigma_v is None else in_range("--sigma-v", args.sigma_v, 0.0, 200.0, unit="km/s")
+        line = LineSettings(log_mstar=args.log_mstar, v_flat_kms=args.vflat, sigma_kms=sigma, curve=args.curve,
+                            channel_kms=args.channel_kms)
+    beam = _beam(args.beam) if args.beam else None
     out = magnify_at(args.lens, args.source_ra, args.source_dec, args.z, args.log_mhi, args.inc, args.pa, args.rc,
-                     z_lens=args.z_lens, settings=settings, image=args.image)
+                     z_lens=args.z_lens, settings=settings, image=args.image, spectrum=args.spectrum,
+                     cube=args.cube, line=line, beam_arcsec=beam)
     if args.json:
         print(json.dumps(out))
     else:
@@ -70,4 +129,16 @@ def run(args) -> int:
         print(f"rays            {out['n_rays']} on {out['n_pixels']} pixels of {settings.pixel_arcsec} arcsec")
         if args.image:
             print(f"image           {args.image}")
+        if "line" in out:
+            ln = out["line"]
+            k = ln["kinematics"]
+            print(f"line            V_flat = {k['v_flat_kms']:.1f} km/s, sigma = {k['sigma_kms']:.1f} km/s, "
+                  f"{ln['n_channels']} channels of {ln['channel_kms']:g} km/s; mu(line) = {ln['mu_line']:.4f}")
+            for nm in ("intrinsic", "lensed"):
+                st = ln[nm]
+                print(f"  {nm:13} W50 = {st['w50_kms']:.1f} km/s  W20 = {st['w20_kms']:.1f} km/s  "
+                      f"centroid = {st['centroid_kms']:+.1f} km/s  peak asymmetry = {st['peak_asymmetry']:.3f}")
+            for what in ("spectrum", "cube"):
+                if ln[what]:
+                    print(f"{what:15} {ln[what]}")
     return 0

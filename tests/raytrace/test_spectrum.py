@@ -203,3 +203,39 @@ def test_lensed_cube_fits_is_read_by_spectral_cube_and_radio_beam(lensed_disk, t
         data = fits.getdata(path)
         np.testing.assert_allclose(data.sum(axis=(1, 2)) / beam_pix, sp.lensed.flux_density_jy, rtol=1e-6,
                                    atol=1e-6 * sp.lensed.flux_density_jy.max())
+
+
+def test_cli_magnify_writes_spectrum_and_cube(tmp_path, capsys):
+    """``hilens magnify --spectrum --cube --beam``: the CSV's columns as documented, its lensed flux densities times
+    the channel widths summing to the ``flux_jyhz`` the JSON prints (the same rays: to 1e-9), the line's mu equal to
+    mu_HI, and a cube in Jy/beam whose header carries the beam; option errors named before any tracing."""
+    import csv
+    import json
+    import re
+
+    from astropy.io import fits
+
+    from hilens_infer.cli import main
+    from hilens_infer.workflows.magnify import SPECTRUM_COLUMNS
+
+    spec, cube = tmp_path / "line.csv", tmp_path / "cube.fits"
+    argv = ["magnify", "--lens", "demo-cluster", "--source-ra", "39.9720", "--source-dec", "-1.5830", "--z", "0.725",
+            "--log-mhi", "9.5", "--inc", "60", "--pa", "30", "--pixel", "0.2", "--log-mstar", "10.0"]
+    assert main(argv + ["--spectrum", str(spec), "--cube", str(cube), "--beam", "1.5,1.0,30", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    with open(spec) as fh:
+        rows = list(csv.DictReader(fh))
+    assert tuple(rows[0]) == SPECTRUM_COLUMNS and len(rows) == out["line"]["n_channels"]
+    lensed = sum(float(r["flux_lensed_jy"]) * float(r["channel_width_hz"]) for r in rows)
+    assert lensed == pytest.approx(out["flux_jyhz"], rel=1e-9)
+    assert out["line"]["mu_line"] == pytest.approx(out["mu"], rel=1e-4)
+    assert 100.0 < out["line"]["intrinsic"]["w50_kms"] < 600.0
+    hdr = fits.getheader(cube)
+    assert hdr["BUNIT"] == "Jy/beam" and hdr["BMAJ"] == pytest.approx(1.5 / 3600.0)
+    for bad, pat in ((["--spectrum", str(tmp_path / "a.csv"), "--log-mstar", "10", "--vflat", "200"], "exactly one"),
+                     (["--beam", "1.0"], "give --spectrum and/or --cube"),
+                     (["--cube", str(tmp_path / "b.fits"), "--vflat", "200", "--beam", "1,2"], r"--beam BMIN must lie")):
+        args = [a for a in argv if a not in ("--log-mstar", "10.0")] + bad
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert re.search(pat, err), err
