@@ -11,8 +11,8 @@ The contract of every figure function here:
 Modules: :mod:`.axes` (:func:`figure_and_axes`, :func:`save_figure`: the shared steps), :mod:`.lens` (critical curves and caustics, multiple images, lensed images), :mod:`.simulate` (figures of
 simulation ensembles), :mod:`.emulator` (PIT histograms), :mod:`.infer` (corner plot of a reconstruction),
 :mod:`.calibration` (SBC ranks and coverage, relative uncertainty curves), :mod:`.systematics` (mu_HI(M_HI) of every
-lens model of a comparison), :mod:`.population` (the M*-M_HI relation, its corner plot, the forecast) and
-:mod:`.survey` (the survey report's figures).
+lens model of a comparison), :mod:`.population` (the M*-M_HI relation, its corner plot, the forecast),
+:mod:`.spectrum` (intrinsic and lensed 21-cm lines, mu(v)) and :mod:`.survey` (the survey report's figures).
 """
 from __future__ import annotations
 
@@ -25,6 +25,7 @@ from .lens import (critical_curves, default_region, inverse_magnification_grid, 
 from .population import plot_forecast, plot_population_corner, plot_relation
 from .simulate import (plot_flux_cdf, plot_mean_image_field, plot_mu_mhi, plot_mu_mhi_emulator, plot_mu_vs_pa,
                        plot_source_plane_map)
+from .spectrum import plot_line_profiles
 from .survey import plot_flux_redshift, plot_mu_mhi_sample, plot_targets_on_sky
 from .systematics import plot_mu_mhi_models
 
@@ -33,4 +34,5 @@ __all__ = ["critical_curves", "inverse_magnification_grid", "plot_critical_curve
            "plot_mu_mhi", "plot_flux_cdf", "plot_mean_image_field", "plot_source_plane_map", "plot_mu_vs_pa",
            "plot_mu_mhi_emulator", "plot_pit", "plot_corner", "plot_sbc", "plot_relative_uncertainty",
            "plot_mu_mhi_models", "plot_population_corner", "plot_relation", "plot_forecast",
-           "plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky", "figure_and_axes", "save_figure"]
+           "plot_mu_mhi_sample", "plot_flux_redshift", "plot_targets_on_sky", "plot_line_profiles", "figure_and_axes",
+           "save_figure"]

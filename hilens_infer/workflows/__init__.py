@@ -8,7 +8,8 @@ these and prints). They may use every layer of the package but :mod:`hilens_infe
 * :mod:`.emulate`: :func:`fit_emulator_file`, :func:`validate_emulator_file` (``hilens emulate``);
 * :mod:`.reconstruct`: :func:`reconstruct_to_file` (``hilens reconstruct``, from emulators or from a source and
   its lens models);
-* :mod:`.magnify`: :func:`magnify_at`, :class:`LineSettings` (``hilens magnify``, with the 21-cm line);
+* :mod:`.magnify`: :func:`magnify_at`, :class:`LineSettings` (``hilens magnify``, with the 21-cm line),
+  :func:`line_profiles_for_source` (one catalogued source's line behind every model of its cluster);
 * :mod:`.systematics`: :func:`run_systematics` (``hilens systematics``: the image-set weights, the comparison, its
   figure and tables);
 * :mod:`.calibrate`: :func:`run_calibration` (``hilens calibrate``: SBC, bias and relative-uncertainty studies, their
@@ -29,7 +30,7 @@ import importlib
 _WHERE = {
     "cache_folders": "cache", "clear_cache_folders": "cache", "run_calibration": "calibrate",
     "select_to_dir": "catalog", "DEMO_LENS": "demo", "DEMO_SOURCE": "demo", "DemoConfig": "demo", "run_demo": "demo",
-    "fit_emulator_file": "emulate", "validate_emulator_file": "emulate", "magnify_at": "magnify", "LineSettings": "magnify",
+    "fit_emulator_file": "emulate", "validate_emulator_file": "emulate", "magnify_at": "magnify", "LineSettings": "magnify", "line_profiles_for_source": "magnify",
     "fit_population_file": "population", "forecast_to_dir": "population", "reconstruct_to_file": "reconstruct",
     "campaign_from_specs": "simulate", "simulate_source": "simulate", "simulation_config": "simulate",
     "summarize_dir": "simulate", "survey_from_files": "survey", "run_systematics": "systematics",
@@ -37,7 +38,7 @@ _WHERE = {
 
 __all__ = ["DEMO_LENS", "DEMO_SOURCE", "DemoConfig", "run_demo", "simulation_config", "simulate_source",
            "campaign_from_specs", "summarize_dir", "select_to_dir", "fit_emulator_file", "validate_emulator_file",
-           "reconstruct_to_file", "magnify_at", "LineSettings", "run_systematics", "run_calibration", "fit_population_file",
+           "reconstruct_to_file", "magnify_at", "LineSettings", "line_profiles_for_source", "run_systematics", "run_calibration", "fit_population_file",
            "forecast_to_dir", "survey_from_files", "cache_folders", "clear_cache_folders"]
 
 

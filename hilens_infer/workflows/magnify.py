@@ -7,14 +7,16 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..cosmology import default_cosmology
+from ..hi.disk import DEFAULT_R_C
 from ..errors import InputError
 from ..hi.kinematics import SIGMA_HI_KMS, X_TURN_DEFAULT, DiskKinematics, disk_kinematics
-from ..lens.registry import load_lens
+from ..lens.registry import expand_lens_specs, load_lens
 from ..outputs import write_text_atomic
 from ..raytrace import GridSettings, hi_disk_spectrum, magnify_hi_disk
 from ..raytrace.spectrum import channels_for, write_lensed_cube
+from ..sources import load_source
 
-__all__ = ["LineSettings", "magnify_at", "SPECTRUM_COLUMNS"]
+__all__ = ["LineSettings", "magnify_at", "line_profiles_for_source", "SPECTRUM_COLUMNS"]
 
 #: the columns of ``--spectrum``, in order (:meth:`~hilens_infer.raytrace.LensedSpectrum.to_columns`)
 SPECTRUM_COLUMNS = ("freq_mhz", "velocity_kms", "radio_velocity_kms", "optical_velocity_kms", "flux_intrinsic_jy",
@@ -91,4 +93,34 @@ def magnify_at(lens_spec: str, source_ra: float, source_dec: float, z: float, lo
                        "flux_intrinsic_jyhz": sp.intrinsic.total_jyhz,
                        "intrinsic": sp.intrinsic.statistics().to_dict(), "lensed": sp.lensed.statistics().to_dict(),
                        "spectrum": str(spectrum) if spectrum else None, "cube": str(cube) if cube else None}
+    return out
+
+
+def line_profiles_for_source(source, lens_specs, log_mhi: float, line: LineSettings, *, inc_deg: float | None = None,
+                             pa_deg: float | None = None, r_c: float = DEFAULT_R_C,
+                             settings: GridSettings | None = None, progress=None) -> dict:
+    """The 21-cm line of one disk of a catalogued ``source`` (name or TOML: redshift, images, orientation) behind
+    each lens model of ``lens_specs`` (``@CLUSTER`` for every model of a cluster), on common channels: {model label:
+    :class:`~hilens_infer.raytrace.LensedSpectrum`}, for :func:`~hilens_infer.plots.plot_line_profiles`.
+
+    Each model places the source by its own images (:meth:`~hilens_infer.sources.Source.source_offsets`); the disk
+    has log10 M_HI = ``log_mhi`` [log10 Msun], inclination and PA [deg, East of North] from the source record unless
+    given (a record without them needs them), ``r_c``, and the kinematics of ``line``."""
+    src = load_source(source)
+    inc = src.inc_deg if inc_deg is None else float(inc_deg)
+    pa = src.pa_deg if pa_deg is None else float(pa_deg)
+    if inc is None or pa is None:
+        raise InputError(f"source {src.name} records no orientation: give inc_deg and pa_deg")
+    out = {}
+    ch = None
+    for spec in expand_lens_specs(lens_specs):
+        lens = load_lens(spec)
+        x, y = src.source_offsets(lens)
+        res = magnify_hi_disk(lens, x, y, src.z, log_mhi, inc, pa, r_c, settings=settings or GridSettings(),
+                              cosmology=default_cosmology())
+        kin = line.kinematics(log_mhi, res.r_d_kpc)
+        ch = ch or channels_for(kin, inc, src.z, line.channel_kms)
+        out[spec] = hi_disk_spectrum(res, kin, channels=ch)
+        if progress:
+            progress(f"{src.name} behind {spec}: mu_HI = {res.mu:.3f}, line mu = {out[spec].mu:.3f}")
     return out

@@ -239,3 +239,24 @@ def test_cli_magnify_writes_spectrum_and_cube(tmp_path, capsys):
         assert main(args) == 2
         err = capsys.readouterr().err
         assert re.search(pat, err), err
+
+
+def test_plot_line_profiles_draws_what_it_is_given(lensed_disk):
+    """``plots.plot_line_profiles``: the intrinsic profile scaled by the line's mu and one lensed step curve per
+    spectrum in the upper panel (in mJy), mu(v) only where the intrinsic line exceeds 1 % of
+    its peak, each total mu as a level line."""
+    import matplotlib.pyplot as plt
+
+    from hilens_infer.plots import plot_line_profiles
+
+    _, _, sp = lensed_disk
+    fig = plot_line_profiles({"sie+shear": sp}, title="t")
+    ax_f, ax_mu = fig.axes
+    assert len(ax_f.lines) == 2
+    np.testing.assert_allclose(ax_f.lines[1].get_ydata(), 1e3 * sp.lensed.flux_density_jy)
+    np.testing.assert_allclose(ax_f.lines[0].get_ydata(), 1e3 * sp.mu * sp.intrinsic.flux_density_jy)
+    mu_line = ax_mu.lines[0].get_ydata()
+    fi = sp.intrinsic.flux_density_jy
+    assert np.all(np.isnan(mu_line[fi <= 0.01 * fi.max()])) and np.all(np.isfinite(mu_line[fi > 0.01 * fi.max()]))
+    assert ax_mu.lines[1].get_ydata()[0] == pytest.approx(sp.mu)
+    plt.close(fig)

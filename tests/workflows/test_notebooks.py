@@ -8,7 +8,7 @@ nbformat = pytest.importorskip("nbformat")
 
 NB_DIR = Path(__file__).resolve().parents[2] / "notebooks"
 NOTEBOOKS = ["01_quickstart.ipynb", "02_a370_great_arc.ipynb", "03_coverage_bias.ipynb", "04_lens_systematics.ipynb",
-             "05_population.ipynb", "06_survey.ipynb"]
+             "05_population.ipynb", "06_survey.ipynb", "07_line_profiles.ipynb"]
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
@@ -42,12 +42,13 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
                                      resources={"metadata": {"path": str(NB_DIR)}})
     client.execute()
     text = _output_text(nb)
-    if name.startswith(("02", "04", "06")):
+    if name.startswith(("02", "04", "06", "07")):
         from hilens_infer.paths import shared_data_dir
 
         need = {"02": "hff_lenstool/abell370/cats_v4/best.par",
                 "04": "hff_williams_v4/hlsp_frontier_model_abell2744_williams_v4_x-arcsec-deflect.fits",
-                "06": "hff_pagul21/photometry_cluster_a370.csv"}[name[:2]]
+                "06": "hff_pagul21/photometry_cluster_a370.csv",
+                "07": "hff_williams_v4/hlsp_frontier_model_abell370_williams_v4_x-arcsec-deflect.fits"}[name[:2]]
         if not (shared_data_dir() / need).is_file():
             assert "SKIPPING this notebook" in text
             if os.environ.get("HILENS_REQUIRE_DATA") == "1":
@@ -63,5 +64,7 @@ def test_notebook_executes_quick(name, tmp_path, monkeypatch):
         assert "draws:" in text and "h for S/N = 5" in text
     if name.startswith("03"):
         assert "verdict:" in text and "SBC (quadrature" in text
+    if name.startswith("07"):
+        assert "intrinsic W50 =" in text and "line mu =" in text
     if name.startswith("05"):
         assert "population SBC:" in text and "w68 alpha" in text and "divergences:" in text
