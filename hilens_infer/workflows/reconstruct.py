@@ -41,7 +41,7 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     for the corner plot; ``progress``: callable(str) for the simulation and fit steps.
 
     Returns (summary, warnings): the summary has :data:`SUMMARY_KEYS`, mu_HI's 68 % interval, r_hat, bulk ESS,
-    divergences, the posterior's path, the emulators' paths (when built) and the corner plot's path (when drawn);
+    divergences, the engine that made the posterior (``"quadrature"`` or ``"nuts"``), the posterior's path, the emulators' paths (when built) and the corner plot's path (when drawn);
     the warnings (``warnings.WarningMessage``) are those of the sampler (convergence), the posterior being written
     all the same.
     """
@@ -75,7 +75,8 @@ def reconstruct_to_file(flux, sigma, prior: str, out_path, *, emulators: Sequenc
     s = summarize(idata)[0]
     out = {k: s[k] for k in SUMMARY_KEYS}
     out.update({"mu_lo68": s["mu_lo68"], "mu_hi68": s["mu_hi68"], "r_hat": s["r_hat"], "ess_bulk": s["ess_bulk"],
-                "n_divergent": s["n_divergent"], "posterior": str(out_path)})
+                "n_divergent": s["n_divergent"], "engine": str(idata.posterior.attrs.get("engine", "nuts")),
+                "posterior": str(out_path)})
     if built is not None:
         out["emulators"] = [str(p) for _, _, p in built]
     if corner:

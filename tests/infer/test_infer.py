@@ -350,6 +350,7 @@ def test_cli_emulate_and_reconstruct(sims, tmp_path, capsys):
               "model_probabilities"):
         assert k in res
     assert set(res["model_probabilities"]) == {"A", "B"}
+    assert res["engine"] == "quadrature"  # fixed weights: the default engine's exact draws
     assert post.is_file() and corner_png.is_file()
     back = I.load_posterior(post)
     assert back.posterior.sizes["draw"] == 500
