@@ -26,9 +26,10 @@ Stored executables. :func:`stored_kernel` keeps a hot kernel's compiled executab
 (``jax.experimental.serialize_executable``), keyed by the package's source hash, the machine and whatever the
 caller says the program depends on: a later process loads it in ~20 ms, where even a warm JAX cache traces and
 lowers the Python again for its key (0.1-0.3 s per kernel, under the GIL; ~5 s for a NUTS runner). Used for the
-ray-table evaluator, the deflection-map tracers and the sampler's NUTS, prior-predictive and flux-table kernels
-(``infer/sampler.py``, ``infer/stack.py``), and only while the persistent cache is on (otherwise the jitted function is used as it
-is). Each file starts with the SHA-256 of its contents, checked before anything is deserialized: a damaged file
+ray-table evaluator, the deflection-map tracers, the emulator's components kernel, the sampler's NUTS,
+prior-predictive and flux-table kernels (``infer/sampler.py``, ``infer/stack.py``) and the population NUTS
+(``population/fit.py``; :func:`run_stored` for the NUTS runs), and only while the persistent cache is on
+(otherwise the jitted function is used as it is). Each file starts with the SHA-256 of its contents, checked before anything is deserialized: a damaged file
 (one bit flipped in its machine code aborts the process when loaded) is deleted and compiled again.
 
 Compile counter. :func:`compile_stats` returns running totals of XLA compilations in this process (and their

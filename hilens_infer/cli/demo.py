@@ -14,7 +14,8 @@ def register(sub) -> None:
     p = sub.add_parser(
         "demo", help="run the whole chain on the built-in demo cluster and source; write a report folder",
         description="Simulate the built-in demo source behind the demo cluster, fit and validate the emulator, "
-                    "reconstruct a mock 5-sigma detection (exact quadrature draws, or NUTS with --engine nuts), run a small coverage study with fresh "
+                    "reconstruct a mock 5-sigma detection (exact quadrature draws, or NUTS with --engine nuts), "
+                    "run a small coverage study with fresh "
                     "ray-traced mocks and a bias experiment, compute the MeerKAT UHF observing time, and write "
                     "figures, report.md and summary.json to --out. Re-running with the same --out reuses steps "
                     "whose inputs are unchanged and recomputes (overwrites) the others.")

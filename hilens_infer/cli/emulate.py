@@ -184,7 +184,8 @@ def _reconstruct(args) -> int:
         lens_specs=args.lens, sim_draws=args.sim_draws, sim_dir=args.sim_dir, weights=weights,
         infer_weights=args.infer_weights, upper_limit=args.upper_limit, velocity_convention=args.velocity_convention,
         num_chains=args.chains, num_warmup=args.warmup, num_samples=args.samples, seed=args.seed,
-        target_accept_prob=args.target_accept, engine=args.engine, corner=args.corner, progress=lambda m: print(m, file=sys.stderr))
+        target_accept_prob=args.target_accept, engine=args.engine, corner=args.corner,
+        progress=lambda m: print(m, file=sys.stderr))
     for w in caught:
         print(f"warning: {w.category.__name__}: {w.message}", file=sys.stderr)
     if args.json:

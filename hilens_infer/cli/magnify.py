@@ -6,6 +6,7 @@ from ._paths import output_file
 import json
 import math
 
+from ..errors import InputError
 from ..validate import in_range
 
 
@@ -53,8 +54,6 @@ def register(sub) -> None:
 
 def _beam(text):
     """``--beam BMAJ[,BMIN[,BPA]]`` as (BMAJ, BMIN, BPA) [arcsec, arcsec, deg]."""
-    from ..errors import InputError
-
     try:
         vals = [float(v) for v in str(text).split(",")]
     except ValueError:
@@ -92,27 +91,16 @@ def run(args) -> int:
         kw["search_half_size_arcsec"] = args.search
     settings = GridSettings(**kw)
     line = None
-    wants_line = args.spectrum or args.cube
-    if wants_line or args.beam or args.log_mstar is not None or args.vflat is not None:
-        from ..errors import InputError
-        from ..hi.kinematics import SIGMA_HI_KMS
+    if args.spectrum or args.cube:
         from ..workflows.magnify import LineSettings
 
-        if not wants_line:
-            raise InputError("--beam, --log-mstar and --vflat describe the line: give --spectrum and/or --cube")
-        if (args.log_mstar is None) == (args.vflat is None):
-            raise InputError("--spectrum/--cube need exactly one of --log-mstar (the flat speed from the baryonic "
-                             "Tully-Fisher relation) or --vflat KMS")
         if args.beam and not args.cube:
             raise InputError("--beam convolves the cube: give --cube")
-        in_range("--channel-kms", args.channel_kms, 0.0, 500.0, lo_open=True, unit="km/s")
-        if args.log_mstar is not None:
-            in_range("--log-mstar", args.log_mstar, 4.0, 13.0, unit="(log10 Msun)")
-        if args.vflat is not None:
-            in_range("--vflat", args.vflat, 0.0, 1000.0, lo_open=True, unit="km/s")
-        sigma = SIGMA_HI_KMS if args.sigma_v is None else in_range("--sigma-v", args.sigma_v, 0.0, 200.0, unit="km/s")
-        line = LineSettings(log_mstar=args.log_mstar, v_flat_kms=args.vflat, sigma_kms=sigma, curve=args.curve,
-                            channel_kms=args.channel_kms)
+        kw = {} if args.sigma_v is None else {"sigma_kms": args.sigma_v}
+        line = LineSettings(log_mstar=args.log_mstar, v_flat_kms=args.vflat, curve=args.curve,
+                            channel_kms=args.channel_kms, **kw)  # checks the kinematics before any tracing
+    elif args.beam or args.log_mstar is not None or args.vflat is not None:
+        raise InputError("--beam, --log-mstar and --vflat describe the line: give --spectrum and/or --cube")
     beam = _beam(args.beam) if args.beam else None
     out = magnify_at(args.lens, args.source_ra, args.source_dec, args.z, args.log_mhi, args.inc, args.pa, args.rc,
                      z_lens=args.z_lens, settings=settings, image=args.image, spectrum=args.spectrum,

@@ -26,15 +26,16 @@ from __future__ import annotations
 from .basis import bspline_basis, clamped_knots
 from .fit import MIN_DRAWS_PER_COMPONENT, fit_emulator, min_simulated_draws
 from .io import FORMAT_NAME, FORMAT_VERSION
-from .mixture import mixture_cdf, mixture_components, mixture_log_prob, mixture_on_grid, mixture_quantile
-from .model import (Emulator, EmulatorArrays, EmulatorConfig, check_emulator_redshift, compiled_components, load_emulator,
-                    mu_of_mhi_bands)
+from .mixture import (mixture_cdf, mixture_components, mixture_log_prob, mixture_log_prob_numpy, mixture_on_grid,
+                      mixture_quantile)
+from .model import (Emulator, EmulatorArrays, EmulatorConfig, check_emulator_redshift, compiled_components,
+                    load_emulator, mu_of_mhi_bands)
 from .validate import MIN_DRAWS_PER_BIN, EmulatorValidation, validate_emulator
 
 __all__ = [
     "EmulatorConfig", "Emulator", "EmulatorArrays", "EmulatorValidation",
     "fit_emulator", "load_emulator", "validate_emulator", "mu_of_mhi_bands", "check_emulator_redshift",
     "min_simulated_draws", "MIN_DRAWS_PER_COMPONENT", "MIN_DRAWS_PER_BIN", "FORMAT_NAME", "FORMAT_VERSION",
-    "bspline_basis", "clamped_knots", "compiled_components", "mixture_components", "mixture_cdf", "mixture_log_prob", "mixture_quantile",
-    "mixture_on_grid",
+    "bspline_basis", "clamped_knots", "compiled_components", "mixture_components", "mixture_cdf", "mixture_log_prob",
+    "mixture_log_prob_numpy", "mixture_quantile", "mixture_on_grid",
 ]

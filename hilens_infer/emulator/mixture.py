@@ -1,6 +1,7 @@
 """The emulator's conditional Gaussian mixture in y = log10 mu, as pure JAX kernels: its components at given masses
 (:func:`mixture_components`, on :class:`~hilens_infer.emulator.model.EmulatorArrays`), log density, CDF and
-quantiles (:func:`mixture_log_prob`, :func:`mixture_cdf`, :func:`mixture_quantile`), and a lens-model mixture of
+quantiles (:func:`mixture_log_prob`, :func:`mixture_cdf`, :func:`mixture_quantile`; :func:`mixture_log_prob_numpy`
+the log density in NumPy, for eager callers), and a lens-model mixture of
 emulators on a mass grid as one mixture (:func:`mixture_on_grid`). What infer, calibration, systematics and
 population use of the emulator.
 """
@@ -47,6 +48,15 @@ def mixture_log_prob(log_w, mean, sd, y):
     y = jnp.asarray(y)[..., None]
     zz = (y - mean) / sd
     return logsumexp(log_w - 0.5 * zz * zz - jnp.log(sd) - _LOG_SQRT_2PI, axis=-1)
+
+
+def mixture_log_prob_numpy(log_w, mean, sd, y):
+    """:func:`mixture_log_prob` in NumPy (the same formula), for eager callers, where each jnp operation would compile
+    a kernel of its own per shape: log sum_k pi_k Normal(y | m_k, s_k) [log 1/dex]; components along the last axis."""
+    from scipy.special import logsumexp as logsumexp_np
+
+    zz = (np.asarray(y, dtype=float)[..., None] - mean) / sd
+    return logsumexp_np(log_w - 0.5 * zz * zz - np.log(sd) - _LOG_SQRT_2PI, axis=-1)
 
 
 def mixture_cdf(log_w, mean, sd, y):

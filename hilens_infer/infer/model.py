@@ -148,8 +148,8 @@ def _flux_quantile(u, e, tab: FluxTables):
     edge cuts it, since the edge moves linearly with e) and, on the unit interval s, the densities are
     mixed linearly, (1 - w) g_a(s) + w g_b(s): pointwise second-order accurate in the row spacing, also
     where mode weights change with e. The mixed CDF is the same mix of the row CDFs; its cell (the last
-    node at or below u) is found by counting the row's nodes at or below u and inverted exactly within the cell (quadratic CDF,
-    t = 2 r / (d_i + sqrt(d_i^2 + 2 a r)), the cancellation-free root, Press et al. 2007 Eq. 5.6.4).
+    node at or below u) is found by counting the row's nodes at or below u and inverted exactly within the cell
+    (quadratic CDF, t = 2 r / (d_i + sqrt(d_i^2 + 2 a r)), the cancellation-free root, Press et al. 2007 Eq. 5.6.4).
     """
     n_src, n_e = tab.e_grid.shape
     n_y = tab.dens.shape[-1]

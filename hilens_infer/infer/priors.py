@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..emulator import mixture_log_prob
+from ..emulator import mixture_log_prob, mixture_log_prob_numpy
 from ..errors import InputError
 from ..hi.scaling import maddox_log_mhi
 from ..validate import finite
@@ -45,6 +45,15 @@ class LogUniformPrior:
     def sample(self, key, n: int):
         """``n`` draws of log10 M_HI [log10 Msun]."""
         return jax.random.uniform(key, (int(n),), minval=self.lo, maxval=self.hi)
+
+    def log_prob_numpy(self, log_mhi) -> np.ndarray:
+        """:meth:`log_prob` in NumPy (for eager callers: no kernel compiled) [log 1/dex]."""
+        x = np.asarray(log_mhi, dtype=float)
+        return np.where((x >= self.lo) & (x <= self.hi), -math.log(self.hi - self.lo), -np.inf)
+
+    def sample_numpy(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` draws of log10 M_HI [log10 Msun] from a NumPy generator."""
+        return rng.uniform(self.lo, self.hi, size=int(n))
 
     def support(self, tail: float = 0.0) -> tuple[float, float]:
         """The range holding all the prior mass, (lo, hi) [log10 Msun]."""
@@ -140,6 +149,19 @@ class MstarPrior:
         k1, k2 = jax.random.split(key)
         c = jax.random.categorical(k1, lw, shape=(int(n),))
         return m[c] + s[c] * jax.random.normal(k2, (int(n),))
+
+    def log_prob_numpy(self, log_mhi) -> np.ndarray:
+        """:meth:`log_prob` in NumPy (for eager callers: no kernel compiled) [log 1/dex]."""
+        lw, m, s = self._comps
+        return mixture_log_prob_numpy(lw, m, s, log_mhi)
+
+    def sample_numpy(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` draws of log10 M_HI [log10 Msun] from a NumPy generator: a component by its weight, then its
+        Gaussian."""
+        lw, m, s = self._comps
+        p = np.exp(lw - np.max(lw))
+        k = rng.choice(lw.size, size=int(n), p=p / p.sum())
+        return m[k] + s[k] * rng.standard_normal(int(n))
 
     def _cdf(self, x):
         from scipy.special import ndtr

@@ -21,11 +21,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import logsumexp
 from scipy.special import logsumexp as logsumexp_np
+from scipy.special import softmax
 
 from ..cosmology import Cosmology, default_cosmology
-from ..emulator import Emulator, mixture_log_prob, mixture_on_grid
+from ..emulator import Emulator, mixture_log_prob, mixture_log_prob_numpy, mixture_on_grid
 from ..errors import EmulatorWarning, InputError
 from ..validate import mixture_weights
+from .model import take_node
 from .priors import LogUniformPrior, MstarPrior, parse_prior
 
 
@@ -189,11 +191,9 @@ def quadrature_posteriors(emulators, flux_jyhz, sigma_jyhz, prior, *, weights=No
 
 @dataclass
 class _Grids:
-    """What :func:`_solve` integrated on: x grid (n_x,) and log p(x) there, the lens-model mixture (n_x, K), c, the
-    e grids (n, n_e) with their trapezoid weights and log-likelihoods, the weights and the emulators."""
+    """What :func:`quadrature_draws` needs of :func:`_solve`'s integration: c = log10(49.7 D_L^2), the e grids
+    (n, n_e) [dex] with their log-likelihoods, the lens-model weights and the emulators."""
 
-    xg: np.ndarray
-    log_px: np.ndarray
     c: float
     eg: np.ndarray
     log_l: np.ndarray
@@ -225,7 +225,7 @@ def _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_sour
                 f"prior support [{lo:.3f}, {hi:.3f}] reaches beyond emulator {e.lens_model!r}'s range "
                 f"[{elo:g}, {ehi:g}]; p(mu | M_HI) is held at its edge value there"), stacklevel=3)
     xg = np.linspace(lo, hi, int(n_x))
-    log_px = prior_log_prob(prior, xg)
+    log_px = prior.log_prob_numpy(xg)
     log_px = np.where(np.isfinite(log_px), log_px, -1e300)
     lw, m, s = mixture_on_grid(emus, w, xg)
     live = lw > -25.0
@@ -250,7 +250,7 @@ def _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_sour
     dx = np.diff(xg)
     cdf = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(0.5 * (p[:, 1:] + p[:, :-1]) * dx, axis=1)], axis=1)
     cdf /= cdf[:, -1:]
-    return QuadraturePosteriors(xg, p, cdf, log_z), _Grids(xg, log_px, c, eg, log_l, w, emus)
+    return QuadraturePosteriors(xg, p, cdf, log_z), _Grids(c, eg, log_l, w, emus)
 
 
 def quadrature_draws(emulators, flux_jyhz: float, sigma_jyhz: float, prior, rng: np.random.Generator, n_draws: int,
@@ -269,9 +269,10 @@ def quadrature_draws(emulators, flux_jyhz: float, sigma_jyhz: float, prior, rng:
 
     ``rng``: NumPy generator. Returns ``log_mhi`` [log10 Msun], ``log_mu`` [dex] (n_draws,), ``model_resp``
     (n_draws, J), each lens model's responsibility softmax_j(log w_j + log p_j(y | x)), ``log_density`` (log p(x) +
-    log p(y | x) + log L, unnormalised [log 1/dex^2]), ``log_flux_constant`` c; with ``n_prior``, ``prior_log_mhi``,
-    ``prior_log_mu`` and ``prior_model_resp`` likewise. Unlike :func:`quadrature_posteriors` it does not warn
-    when the prior's 1e-6 tails reach beyond an emulator's mass range: the caller checks where the posterior lies.
+    log p(y | x) + log L, unnormalised [log 1/dex^2]), ``log_flux_constant`` c, ``grid`` (the grid sizes, in words);
+    with ``n_prior``, ``prior_log_mhi``, ``prior_log_mu`` and ``prior_model_resp`` likewise. Unlike
+    :func:`quadrature_posteriors` it does not warn when the prior's 1e-6 tails reach beyond an emulator's mass range:
+    the caller checks where the posterior lies.
     """
     qp, g = _solve(emulators, flux_jyhz, sigma_jyhz, prior, weights, upper_limit, z_source, cosmology, n_x, n_log,
                    n_lin, 16, False)
@@ -281,20 +282,18 @@ def quadrature_draws(emulators, flux_jyhz: float, sigma_jyhz: float, prior, rng:
     nd, npr = int(n_draws), int(n_prior)
     c, idx = np.unique(qp.cdf[0], return_index=True)
     x = np.interp(rng.uniform(size=nd), c, qp.log_mhi[idx])
-    x_all = np.concatenate([x, prior_log_mhi_draws(prior, rng, npr)])
-    # every lens model's mixture at every x in one call per emulator (one compiled shape)
-    comps = [tuple(np.asarray(a, float) for a in e.components(jnp.asarray(x_all))) for e in g.emulators]
-    log_wj = np.where(g.weights > 0, np.log(np.maximum(g.weights, 1e-300)), -1e3)
-    lw = np.concatenate([cj[0] + lwj for cj, lwj in zip(comps, log_wj)], axis=-1)  # (n, sum K)
-    m = np.concatenate([cj[1] for cj in comps], axis=-1)
-    s = np.concatenate([cj[2] for cj in comps], axis=-1)
-    owner = np.concatenate([np.full(cj[0].shape[-1], j) for j, cj in enumerate(comps)])
+    x_all = np.concatenate([x, prior.sample_numpy(rng, npr)])
+    # every lens model's mixture at every x in one call per emulator (one compiled shape), weights included
+    lw, m, s = mixture_on_grid(g.emulators, g.weights, x_all)  # (nd + npr, sum K)
+    owner = np.repeat(np.arange(len(g.emulators)), [e.n_components for e in g.emulators])
     y = _conditional_y(rng, x, lw[:nd], m[:nd], s[:nd], g.eg[0] + g.c, g.log_l[0])
-    log_pj = _log_pj(lw[:nd], m[:nd], s[:nd], owner, len(comps), y)  # (nd, J), weights included
-    out = {"log_mhi": x, "log_mu": y, "model_resp": _softmax(log_pj), "log_flux_constant": float(g.c)}
+    log_pj = _log_pj(lw[:nd], m[:nd], s[:nd], owner, y)  # (nd, J), weights included
+    out = {"log_mhi": x, "log_mu": y, "model_resp": softmax(log_pj, axis=1), "log_flux_constant": float(g.c),
+           "grid": f"log M_HI: {int(n_x)} nodes over the prior support; "
+                   f"log S_HI: {int(n_log)} log + {int(n_lin)} linear"}
     f, sg, up = (np.atleast_1d(np.asarray(v, t)) for v, t in ((flux_jyhz, float), (sigma_jyhz, float),
                                                               (upper_limit, bool)))
-    out["log_density"] = (prior_log_prob(prior, x) + logsumexp_np(log_pj, axis=1)
+    out["log_density"] = (prior.log_prob_numpy(x) + logsumexp_np(log_pj, axis=1)
                           + flux_log_likelihood((x + y - g.c)[None], f, sg, up)[0])
     if npr:
         sl = slice(nd, nd + npr)
@@ -303,42 +302,15 @@ def quadrature_draws(emulators, flux_jyhz: float, sigma_jyhz: float, prior, rng:
         rows = np.arange(npr)
         yp = m[sl][rows, k] + s[sl][rows, k] * rng.standard_normal(npr)
         out.update(prior_log_mhi=x_all[sl], prior_log_mu=yp,
-                   prior_model_resp=_softmax(_log_pj(lw[sl], m[sl], s[sl], owner, len(comps), yp)))
+                   prior_model_resp=softmax(_log_pj(lw[sl], m[sl], s[sl], owner, yp), axis=1))
     return out
 
 
-def prior_log_mhi_draws(prior, rng: np.random.Generator, n: int) -> np.ndarray:
-    """``n`` draws of log10 M_HI [log10 Msun] from a reconstruction prior, by NumPy (uniform for log-uniform; a
-    component by its weight, then its Gaussian, for the M* mixture)."""
-    if getattr(prior, "kind", "") == "mstar":
-        lw, m, s = (np.asarray(a, float) for a in prior.components())
-        k = rng.choice(lw.size, size=int(n), p=np.exp(lw) / np.exp(lw).sum())
-        return m[k] + s[k] * rng.standard_normal(int(n))
-    lo, hi = prior_support(prior)
-    return rng.uniform(lo, hi, size=int(n))
-
-
-def prior_log_prob(prior, x) -> np.ndarray:
-    """log p(log10 M_HI = ``x``) [log 1/dex] of a reconstruction prior, by NumPy (the values of its ``log_prob``)."""
-    x = np.asarray(x, float)
-    if getattr(prior, "kind", "") == "mstar":
-        lw, m, s = (np.asarray(a, float) for a in prior.components())
-        z = (x[:, None] - m) / s
-        return logsumexp_np(lw - 0.5 * z * z - np.log(s) - 0.5 * math.log(2.0 * math.pi), axis=1)
-    lo, hi = prior_support(prior)
-    return np.where((x >= lo) & (x <= hi), -math.log(hi - lo), -np.inf)
-
-
-def _log_pj(lw, m, s, owner, n_mod: int, y):
-    """log(w_j p_j(y | x)) per draw and lens model from the concatenated components (n, K) of all models."""
-    z = (y[:, None] - m) / s
-    lc = lw - 0.5 * z * z - np.log(s) - 0.5 * math.log(2.0 * math.pi)
-    return np.stack([logsumexp_np(lc[:, owner == j], axis=1) for j in range(n_mod)], axis=1)
-
-
-def _softmax(a):
-    r = np.exp(a - a.max(axis=1, keepdims=True))
-    return r / r.sum(axis=1, keepdims=True)
+def _log_pj(lw, m, s, owner, y):
+    """log(w_j p_j(y | x)) per draw and lens model j from the concatenated components (n, K) of all models
+    (``owner``: the model of each component)."""
+    return np.stack([mixture_log_prob_numpy(lw[:, owner == j], m[:, owner == j], s[:, owner == j], y)
+                     for j in range(int(owner.max()) + 1)], axis=1)
 
 
 _Y_CHUNK = 256  # draws per call of the compiled conditional sampler (one shape for any number of draws)
@@ -368,9 +340,8 @@ def _conditional_y_kernel(x, lw, m, s, y_off, log_l, u):
     cum = jnp.cumsum(mass, axis=1)
     ut = u * cum[:, -1]
     i = jnp.minimum(jnp.sum(cum < ut[:, None], axis=1), mass.shape[1] - 1)  # the cell holding ut
-    take = lambda v, j: jnp.take_along_axis(v, j[:, None], axis=1, mode="promise_in_bounds")[:, 0]  # noqa: E731
-    g0, g1, h0, m0 = take(g, i), take(g, i + 1), take(h, i), take(mass, i)
-    r = ut - (take(cum, i) - m0)
+    g0, g1, h0, m0 = take_node(g, i), take_node(g, i + 1), take_node(h, i), take_node(mass, i)
+    r = ut - (take_node(cum, i) - m0)
     slope = (g1 - g0) / h0
     t = 2.0 * r / (g0 + jnp.sqrt(jnp.maximum(g0 * g0 + 2.0 * slope * r, 0.0)))
-    return take(y, i) + jnp.clip(t, 0.0, h0)
+    return take_node(y, i) + jnp.clip(t, 0.0, h0)

@@ -244,34 +244,34 @@ def _quadrature_idata(sources, prep: Prepared, n_c: int, n_s: int, seed: int, n_
     engine; ``sample_stats`` holds ``lp``, the log posterior density up to a constant."""
     import arviz as az
 
-    n_src = len(prep.names)
-    post = {k: [] for k in ("log_mhi", "log_mu", "mu_hi", "flux_model", "model_resp")}
-    lp, prior_s, prior_pred = [], {k: [] for k in post}, []
-    for i in range(n_src):
+    def sites(log_mhi, log_mu, resp, c):
+        # the posterior's (and the prior's) variables of one source from its (log M_HI, log mu) draws
+        return {"log_mhi": log_mhi, "log_mu": log_mu, "mu_hi": 10.0 ** log_mu,
+                "flux_model": 10.0 ** (log_mhi + log_mu - c), "model_resp": resp}
+
+    post, prior_s, lp, prior_pred = [], [], [], []
+    for i in range(len(prep.names)):
         f, sg, up = float(prep.data.flux[i]), float(prep.data.sigma[i]), bool(prep.data.upper[i])
         rng = hrandom.rng(seed, spawn_key=(i,))
         d = quadrature_draws(prep.emulators[i], f, sg, prep.priors[i], rng, n_c * n_s, weights=prep.weights[i],
                              upper_limit=up, z_source=float(prep.z_source[i]), cosmology=cosmology, n_prior=n_prior)
         c = d["log_flux_constant"]
-        for k, v in (("log_mhi", d["log_mhi"]), ("log_mu", d["log_mu"]), ("mu_hi", 10.0 ** d["log_mu"]),
-                     ("flux_model", 10.0 ** (d["log_mhi"] + d["log_mu"] - c)), ("model_resp", d["model_resp"])):
-            post[k].append(v.reshape((n_c, n_s) + v.shape[1:]))
+        post.append({k: v.reshape((n_c, n_s) + v.shape[1:])
+                     for k, v in sites(d["log_mhi"], d["log_mu"], d["model_resp"], c).items()})
         lp.append(d["log_density"].reshape(n_c, n_s))
-        fm = 10.0 ** (d["prior_log_mhi"] + d["prior_log_mu"] - c)
-        for k, v in (("log_mhi", d["prior_log_mhi"]), ("log_mu", d["prior_log_mu"]), ("mu_hi", 10.0 ** d["prior_log_mu"]),
-                     ("flux_model", fm), ("model_resp", d["prior_model_resp"])):
-            prior_s[k].append(v[None])
-        prior_pred.append((fm + sg * rng.standard_normal(fm.shape))[None])
+        pr = sites(d["prior_log_mhi"], d["prior_log_mu"], d["prior_model_resp"], c)
+        prior_s.append({k: v[None] for k, v in pr.items()})
+        prior_pred.append((pr["flux_model"] + sg * rng.standard_normal(n_prior))[None])
     stack = lambda parts: np.stack(parts, axis=2)  # noqa: E731  (chain, draw, source, ...)
-    post = {k: stack(v) for k, v in post.items()}
-    prior_s = {k: stack(v) for k, v in prior_s.items()}
+    post = {k: stack([p[k] for p in post]) for k in post[0]}
+    prior_s = {k: stack([p[k] for p in prior_s]) for k in prior_s[0]}
     stats = {"lp": stack(lp)}
     coords, dims = _coords_dims(prep, "independent", stats)
     const = _constant_data(prep)
     _const_dims(prep, const, dims)
     attrs = _attrs(prep, seed, n_c, n_s, sampler="quadrature (independent draws)", inference_library="hilens_infer")
     attrs.update({"engine": "quadrature", "sampling_mode": "independent", "infer_weights": 0,
-                  "quadrature_grid": "log M_HI: 512 nodes over the prior support; log S_HI: 384 log + 128 linear"})
+                  "quadrature_grid": d["grid"]})
     _flux_input_attr(sources, attrs)
     log_lik, post_pred = pointwise_log_likelihood(post["flux_model"], prep.data.flux, prep.data.sigma,
                                                   prep.data.upper, jax.random.fold_in(hrandom.key(seed), 3))

@@ -30,16 +30,14 @@ import importlib
 _WHERE = {
     "cache_folders": "cache", "clear_cache_folders": "cache", "run_calibration": "calibrate",
     "select_to_dir": "catalog", "DEMO_LENS": "demo", "DEMO_SOURCE": "demo", "DemoConfig": "demo", "run_demo": "demo",
-    "fit_emulator_file": "emulate", "validate_emulator_file": "emulate", "magnify_at": "magnify", "LineSettings": "magnify", "line_profiles_for_source": "magnify",
+    "fit_emulator_file": "emulate", "validate_emulator_file": "emulate", "magnify_at": "magnify",
+    "LineSettings": "magnify", "line_profiles_for_source": "magnify",
     "fit_population_file": "population", "forecast_to_dir": "population", "reconstruct_to_file": "reconstruct",
     "campaign_from_specs": "simulate", "simulate_source": "simulate", "simulation_config": "simulate",
     "summarize_dir": "simulate", "survey_from_files": "survey", "run_systematics": "systematics",
 }
 
-__all__ = ["DEMO_LENS", "DEMO_SOURCE", "DemoConfig", "run_demo", "simulation_config", "simulate_source",
-           "campaign_from_specs", "summarize_dir", "select_to_dir", "fit_emulator_file", "validate_emulator_file",
-           "reconstruct_to_file", "magnify_at", "LineSettings", "line_profiles_for_source", "run_systematics", "run_calibration", "fit_population_file",
-           "forecast_to_dir", "survey_from_files", "cache_folders", "clear_cache_folders"]
+__all__ = list(_WHERE)
 
 
 def __getattr__(name):

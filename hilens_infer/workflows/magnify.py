@@ -2,6 +2,7 @@
 optionally with its 21-cm line (intrinsic and lensed spectrum, lensed cube) from the same rays."""
 from __future__ import annotations
 
+import io
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,7 @@ from ..errors import InputError
 from ..hi.kinematics import SIGMA_HI_KMS, X_TURN_DEFAULT, DiskKinematics, disk_kinematics
 from ..lens.registry import expand_lens_specs, load_lens
 from ..outputs import write_text_atomic
+from ..validate import in_range
 from ..raytrace import GridSettings, hi_disk_spectrum, magnify_hi_disk
 from ..raytrace.spectrum import channels_for, write_lensed_cube
 from ..sources import load_source
@@ -36,12 +38,22 @@ class LineSettings:
     curve: str = "arctan"
     channel_kms: float = 10.0
 
-    def kinematics(self, log_mhi: float, r_d_kpc: float) -> DiskKinematics:
-        """The :class:`~hilens_infer.hi.DiskKinematics` of a disk of ``log_mhi`` [log10 Msun] and scale length
-        ``r_d_kpc`` [kpc]."""
+    def __post_init__(self):
+        # checked here, before any ray is traced (the kinematics themselves need the disk's r_d)
         if (self.v_flat_kms is None) == (self.log_mstar is None):
             raise InputError("the line needs exactly one of log_mstar (the flat speed from the baryonic Tully-Fisher "
                              "relation) or v_flat_kms")
+        if self.log_mstar is not None:
+            in_range("log_mstar", self.log_mstar, 4.0, 13.0, unit="(log10 Msun)")
+        if self.v_flat_kms is not None:
+            in_range("v_flat_kms", self.v_flat_kms, 0.0, 1000.0, lo_open=True, unit="km/s")
+        in_range("sigma_kms", self.sigma_kms, 0.0, 200.0, unit="km/s")
+        in_range("x_turn", self.x_turn, 0.0, None, lo_open=True)
+        in_range("channel_kms", self.channel_kms, 0.0, 500.0, lo_open=True, unit="km/s")
+
+    def kinematics(self, log_mhi: float, r_d_kpc: float) -> DiskKinematics:
+        """The :class:`~hilens_infer.hi.DiskKinematics` of a disk of ``log_mhi`` [log10 Msun] and scale length
+        ``r_d_kpc`` [kpc]."""
         if self.v_flat_kms is not None:
             return DiskKinematics(v_flat_kms=self.v_flat_kms, r_turn_kpc=self.x_turn * r_d_kpc,
                                   sigma_kms=self.sigma_kms, curve=self.curve)
@@ -83,9 +95,10 @@ def magnify_at(lens_spec: str, source_ra: float, source_dec: float, z: float, lo
         sp = hi_disk_spectrum(res, kin, channels=ch)
         if spectrum:
             cols = sp.to_columns()
-            rows = np.column_stack([np.asarray(cols[k], float) for k in SPECTRUM_COLUMNS])
-            body = "\n".join(",".join(f"{v:.10g}" for v in r) for r in rows)
-            write_text_atomic(spectrum, ",".join(SPECTRUM_COLUMNS) + "\n" + body + "\n")
+            buf = io.StringIO()
+            np.savetxt(buf, np.column_stack([cols[k] for k in SPECTRUM_COLUMNS]), fmt="%.10g", delimiter=",",
+                       header=",".join(SPECTRUM_COLUMNS), comments="")
+            write_text_atomic(spectrum, buf.getvalue())
         if cube:
             write_lensed_cube(cube, res, kin, ch, beam_arcsec=beam_arcsec)
         out["line"] = {"kinematics": kin.describe(), "channel_kms": float(line.channel_kms), "n_channels": ch.n,
@@ -119,7 +132,8 @@ def line_profiles_for_source(source, lens_specs, log_mhi: float, line: LineSetti
         res = magnify_hi_disk(lens, x, y, src.z, log_mhi, inc, pa, r_c, settings=settings or GridSettings(),
                               cosmology=default_cosmology())
         kin = line.kinematics(log_mhi, res.r_d_kpc)
-        ch = ch or channels_for(kin, inc, src.z, line.channel_kms)
+        if ch is None:  # the same disk behind every model: one set of channels
+            ch = channels_for(kin, inc, src.z, line.channel_kms)
         out[spec] = hi_disk_spectrum(res, kin, channels=ch)
         if progress:
             progress(f"{src.name} behind {spec}: mu_HI = {res.mu:.3f}, line mu = {out[spec].mu:.3f}")

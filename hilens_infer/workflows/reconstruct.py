@@ -11,6 +11,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 from typing import Callable, Sequence
+
 from ..emulator import load_emulator
 from ..errors import InputError
 from ..infer import parse_prior, reconstruct, save_posterior, summarize

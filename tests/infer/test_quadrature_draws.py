@@ -125,15 +125,13 @@ def test_reconstruct_engines(emus):
 
 
 def test_numpy_prior_helpers_are_the_priors():
-    """The NumPy prior density and draws the engine uses are the priors' own: log p equal to 1e-12 (log-uniform and
+    """The priors' NumPy density and draws (what the engine uses) are their JAX ones: log p equal to 1e-12 (log-uniform and
     an M*-based mixture), draws following the prior's CDF (KS)."""
-    from hilens_infer.infer.quadrature import prior_log_mhi_draws, prior_log_prob
-
     rel = lambda lm: (9.0 + 0.6 * (np.asarray(lm) - 10.0), np.full(np.shape(lm), 0.25))  # noqa: E731
     for prior in (I.LogUniformPrior(8.0, 11.0), I.MstarPrior(10.3, 0.1, 0.4, 0.1, relation=rel)):
         x = np.linspace(7.0, 12.0, 501)
-        np.testing.assert_allclose(prior_log_prob(prior, x), np.asarray(prior.log_prob(x)), rtol=0, atol=1e-12)
-        d = prior_log_mhi_draws(prior, hrandom.rng(9), N)
+        np.testing.assert_allclose(prior.log_prob_numpy(x), np.asarray(prior.log_prob(x)), rtol=0, atol=1e-12)
+        d = prior.sample_numpy(hrandom.rng(9), N)
         xg = np.linspace(6.0, 13.0, 20001)
         pdf = np.exp(np.asarray(prior.log_prob(xg)))
         cdf = np.concatenate([[0.0], np.cumsum(0.5 * (pdf[1:] + pdf[:-1]) * np.diff(xg))])
